@@ -1,0 +1,12 @@
+//! Embeds an rpath to the libtorch `lib` folder so that the agent binaries and tests run
+//! without `LD_LIBRARY_PATH`. The folder comes from torch-sys (`DEP_TCH_LIBTORCH_LIB`).
+//! `--disable-new-dtags` writes DT_RPATH, which also serves the libraries' own
+//! dependencies (libtorch_cpu needs libcudart), unlike DT_RUNPATH.
+
+fn main() {
+    println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
+    if let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
+        println!("cargo:rustc-link-arg=-Wl,--disable-new-dtags");
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{lib}");
+    }
+}

@@ -1,0 +1,149 @@
+//! Checkpoints that survive SIGKILL at any moment.
+//!
+//! Each checkpoint is a folder `ckpt-<update>` holding `tensors.safetensors` (parameters,
+//! Adam moments, the churn probe set) and `state.json` (counters, RNG, codebook, the
+//! configuration it was trained with). It is written under a temporary name, fsynced and
+//! renamed; then the one-line file `LATEST` is replaced the same way. A reader follows
+//! `LATEST`, and falls back to the newest complete folder if `LATEST` is missing or
+//! points at something unreadable. The two newest checkpoints are kept.
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use tch::Tensor;
+
+use crate::config::Resolved;
+use crate::learner::{LearnerSpec, LearnerState};
+use crate::{Error, Result};
+
+/// The JSON half of a checkpoint.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CheckpointState {
+    /// Format version of this file.
+    pub version: u32,
+    /// The learner's counters, RNG and codebook.
+    pub learner: LearnerState,
+    /// The configuration it was trained with.
+    pub config: Resolved,
+    /// The learner spec.
+    pub spec: LearnerSpec,
+}
+
+const TENSORS: &str = "tensors.safetensors";
+const STATE: &str = "state.json";
+const LATEST: &str = "LATEST";
+
+fn fsync_dir(dir: &Path) {
+    if let Ok(f) = fs::File::open(dir) {
+        let _ = f.sync_all();
+    }
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut f = fs::File::create(path)?;
+    f.write_all(bytes)?;
+    f.sync_all()?;
+    Ok(())
+}
+
+/// Writes a checkpoint into `dir` atomically and returns its folder.
+pub fn save(
+    dir: &Path,
+    update: u64,
+    tensors: &[(String, Tensor)],
+    state: &CheckpointState,
+) -> Result<PathBuf> {
+    fs::create_dir_all(dir)?;
+    let name = format!("ckpt-{update:08}");
+    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp)?;
+    }
+    fs::create_dir_all(&tmp)?;
+    Tensor::write_safetensors(tensors, tmp.join(TENSORS))?;
+    fs::File::open(tmp.join(TENSORS))?.sync_all()?;
+    write_file(&tmp.join(STATE), &serde_json::to_vec_pretty(state)?)?;
+    fsync_dir(&tmp);
+    let dst = dir.join(&name);
+    if dst.exists() {
+        fs::remove_dir_all(&dst)?;
+    }
+    fs::rename(&tmp, &dst)?;
+    fsync_dir(dir);
+    let latest_tmp = dir.join(format!(".{LATEST}.tmp-{}", std::process::id()));
+    write_file(&latest_tmp, name.as_bytes())?;
+    fs::rename(&latest_tmp, dir.join(LATEST))?;
+    fsync_dir(dir);
+    prune(dir, 2);
+    Ok(dst)
+}
+
+fn complete_checkpoints(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("ckpt-"))
+                && p.join(TENSORS).is_file()
+                && p.join(STATE).is_file()
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+fn prune(dir: &Path, keep: usize) {
+    let all = complete_checkpoints(dir);
+    let latest = fs::read_to_string(dir.join(LATEST)).unwrap_or_default();
+    for p in all.iter().rev().skip(keep) {
+        if p.file_name().and_then(|n| n.to_str()) != Some(latest.trim()) {
+            let _ = fs::remove_dir_all(p);
+        }
+    }
+    // Temporary folders of a writer that was killed.
+    for e in fs::read_dir(dir).into_iter().flatten().flatten() {
+        let n = e.file_name();
+        let n = n.to_string_lossy();
+        if n.starts_with(".ckpt-") && !n.ends_with(&format!("-{}", std::process::id())) {
+            let _ = fs::remove_dir_all(e.path());
+        }
+    }
+}
+
+fn read_one(path: &Path) -> Result<(Vec<(String, Tensor)>, CheckpointState)> {
+    let state: CheckpointState = serde_json::from_slice(&fs::read(path.join(STATE))?)?;
+    let tensors = Tensor::read_safetensors(path.join(TENSORS))?;
+    Ok((tensors, state))
+}
+
+/// Loads the newest readable checkpoint in `dir`; `Ok(None)` when there is none.
+pub fn load(dir: &Path) -> Result<Option<(PathBuf, Vec<(String, Tensor)>, CheckpointState)>> {
+    let mut candidates = Vec::new();
+    if let Ok(name) = fs::read_to_string(dir.join(LATEST)) {
+        candidates.push(dir.join(name.trim()));
+    }
+    candidates.extend(complete_checkpoints(dir).into_iter().rev());
+    let mut last_err = None;
+    for c in candidates {
+        match read_one(&c) {
+            Ok((t, s)) => return Ok(Some((c, t, s))),
+            Err(e) => {
+                tracing::warn!(path = %c.display(), error = %e, "unreadable checkpoint, trying an older one");
+                last_err = Some(e);
+            }
+        }
+    }
+    match last_err {
+        Some(e) => Err(Error::Checkpoint(format!(
+            "no readable checkpoint in {}: {e}",
+            dir.display()
+        ))),
+        None => Ok(None),
+    }
+}

@@ -1,0 +1,360 @@
+//! Mini-Batch K-Means (Sculley 2010) over the agent's own representations.
+//!
+//! k-means++ start; each centre keeps a count of the samples it has absorbed and moves
+//! towards a new sample with learning rate 1/count, so that the mapping from features to
+//! indices changes slowly — what makes the indices usable as words. Centres that absorb
+//! nothing for three updates in a row are re-seeded (empty clusters). Plain `f32`
+//! slices: the codebook is small (K ≤ 255, dim 32) and needs no torch.
+//!
+//! One deviation from Sculley: before each update the counts are multiplied by `decay`
+//! (default 0.9). With `decay = 1` the learning rates fall as 1/n forever and the centres
+//! freeze while the encoder's features keep drifting during training (the unit test
+//! `indices_stay_stable_on_slowly_drifting_data` fails that way); with 0.9 a centre
+//! remembers about ten updates, follows the drift and still keeps its index.
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// A Mini-Batch K-Means codebook.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Codebook {
+    /// Number of centres K.
+    pub k: usize,
+    /// Vector length.
+    pub dim: usize,
+    /// K × dim centres, row-major; empty until the first fit.
+    pub centres: Vec<f32>,
+    /// Samples absorbed per centre (Sculley's per-centre learning rates are 1/count).
+    pub counts: Vec<f64>,
+    /// Updates in a row in which each centre absorbed nothing.
+    pub idle: Vec<u32>,
+    /// Mini-batch size of the online updates.
+    pub batch: usize,
+    /// Centres re-seeded so far.
+    pub reseeds: u64,
+    /// Factor applied to the counts before each update (1.0: Sculley's exact rule).
+    pub decay: f64,
+}
+
+impl Codebook {
+    /// An empty codebook of `k` centres of length `dim`.
+    pub fn new(k: usize, dim: usize) -> Self {
+        Self {
+            k,
+            dim,
+            centres: Vec::new(),
+            counts: vec![0.0; k],
+            idle: vec![0; k],
+            batch: 256,
+            reseeds: 0,
+            decay: 0.9,
+        }
+    }
+
+    /// Whether the codebook has centres yet.
+    pub fn is_ready(&self) -> bool {
+        self.centres.len() == self.k * self.dim
+    }
+
+    /// Centre `c`.
+    pub fn centre(&self, c: usize) -> &[f32] {
+        &self.centres[c * self.dim..(c + 1) * self.dim]
+    }
+
+    /// Index of the nearest centre to `x` (squared Euclidean), or `None` before the first fit.
+    pub fn nearest(&self, x: &[f32]) -> Option<usize> {
+        if !self.is_ready() {
+            return None;
+        }
+        let mut best = (f32::INFINITY, 0);
+        for c in 0..self.k {
+            let d = sq_dist(x, self.centre(c));
+            if d < best.0 {
+                best = (d, c);
+            }
+        }
+        Some(best.1)
+    }
+
+    /// Nearest-centre indices of the rows of `data` (n × dim), into `out`.
+    pub fn assign(&self, data: &[f32], out: &mut Vec<u8>) {
+        out.clear();
+        for x in data.chunks_exact(self.dim) {
+            out.push(self.nearest(x).map_or(protocol::SILENCE, |c| c as u8));
+        }
+    }
+
+    /// Absorbs the rows of `data` (n × dim): a k-means++ start on the first call, then
+    /// Sculley's online mini-batch updates in shuffled order. Returns how many samples each
+    /// centre absorbed.
+    pub fn update<R: Rng>(&mut self, data: &[f32], rng: &mut R) -> Vec<usize> {
+        let n = data.len() / self.dim;
+        if n == 0 {
+            return vec![0; self.k];
+        }
+        if !self.is_ready() {
+            self.init_plus_plus(data, rng);
+        }
+        for c in self.counts.iter_mut() {
+            *c *= self.decay;
+        }
+        let mut order: Vec<usize> = (0..n).collect();
+        for i in (1..n).rev() {
+            order.swap(i, rng.random_range(0..=i));
+        }
+        let mut absorbed = vec![0usize; self.k];
+        let mut assign = Vec::with_capacity(self.batch);
+        for chunk in order.chunks(self.batch) {
+            // Assign the whole mini-batch to the centres as they were, then move them.
+            assign.clear();
+            for &i in chunk {
+                let x = &data[i * self.dim..(i + 1) * self.dim];
+                assign.push(self.nearest(x).expect("codebook initialised above"));
+            }
+            for (&i, &c) in chunk.iter().zip(&assign) {
+                let x = &data[i * self.dim..(i + 1) * self.dim];
+                self.counts[c] += 1.0;
+                let lr = (1.0 / self.counts[c]) as f32;
+                let row = &mut self.centres[c * self.dim..(c + 1) * self.dim];
+                for (m, &xi) in row.iter_mut().zip(x) {
+                    *m += lr * (xi - *m);
+                }
+                absorbed[c] += 1;
+            }
+        }
+        self.reseed_empty(data, &absorbed, rng);
+        absorbed
+    }
+
+    /// k-means++ seeding from the rows of `data`.
+    fn init_plus_plus<R: Rng>(&mut self, data: &[f32], rng: &mut R) {
+        let n = data.len() / self.dim;
+        let row = |i: usize| &data[i * self.dim..(i + 1) * self.dim];
+        let mut centres = Vec::with_capacity(self.k * self.dim);
+        centres.extend_from_slice(row(rng.random_range(0..n)));
+        let mut d2: Vec<f32> = (0..n).map(|i| sq_dist(row(i), &centres[0..self.dim])).collect();
+        for c in 1..self.k {
+            let total: f64 = d2.iter().map(|&d| d as f64).sum();
+            let pick = if total > 0.0 {
+                let mut u = rng.random::<f64>() * total;
+                let mut pick = n - 1;
+                for (i, &d) in d2.iter().enumerate() {
+                    u -= d as f64;
+                    if u <= 0.0 {
+                        pick = i;
+                        break;
+                    }
+                }
+                pick
+            } else {
+                rng.random_range(0..n)
+            };
+            centres.extend_from_slice(row(pick));
+            let new = &centres[c * self.dim..(c + 1) * self.dim];
+            for (i, d) in d2.iter_mut().enumerate() {
+                *d = d.min(sq_dist(row(i), new));
+            }
+        }
+        self.centres = centres;
+        self.counts = vec![0.0; self.k];
+        self.idle = vec![0; self.k];
+    }
+
+    /// Re-seeds centres that absorbed nothing for 3 updates in a row at a sample far from
+    /// the other centres (k-means++ rule).
+    fn reseed_empty<R: Rng>(&mut self, data: &[f32], absorbed: &[usize], rng: &mut R) {
+        let n = data.len() / self.dim;
+        for c in 0..self.k {
+            self.idle[c] = if absorbed[c] == 0 { self.idle[c] + 1 } else { 0 };
+            if self.idle[c] < 3 {
+                continue;
+            }
+            let d2: Vec<f64> = (0..n)
+                .map(|i| {
+                    let x = &data[i * self.dim..(i + 1) * self.dim];
+                    let nearest = self.nearest(x).expect("ready");
+                    sq_dist(x, self.centre(nearest)) as f64
+                })
+                .collect();
+            let total: f64 = d2.iter().sum();
+            if total <= 0.0 {
+                continue;
+            }
+            let mut u = rng.random::<f64>() * total;
+            let mut pick = n - 1;
+            for (i, &d) in d2.iter().enumerate() {
+                u -= d;
+                if u <= 0.0 {
+                    pick = i;
+                    break;
+                }
+            }
+            let x = data[pick * self.dim..(pick + 1) * self.dim].to_vec();
+            self.centres[c * self.dim..(c + 1) * self.dim].copy_from_slice(&x);
+            self.counts[c] = 1.0;
+            self.idle[c] = 0;
+            self.reseeds += 1;
+        }
+    }
+
+    /// Entropy (bits) of the index distribution of `indices` (silence excluded).
+    pub fn usage_entropy(&self, indices: &[u8]) -> f64 {
+        let mut hist = vec![0u64; self.k];
+        let mut n = 0u64;
+        for &i in indices {
+            if (i as usize) < self.k {
+                hist[i as usize] += 1;
+                n += 1;
+            }
+        }
+        if n == 0 {
+            return 0.0;
+        }
+        hist.iter()
+            .filter(|&&h| h > 0)
+            .map(|&h| {
+                let p = h as f64 / n as f64;
+                -p * p.log2()
+            })
+            .sum()
+    }
+
+    /// Number of centres used by `indices`.
+    pub fn used(&self, indices: &[u8]) -> usize {
+        let mut seen = vec![false; self.k];
+        for &i in indices {
+            if (i as usize) < self.k {
+                seen[i as usize] = true;
+            }
+        }
+        seen.iter().filter(|&&s| s).count()
+    }
+}
+
+/// Share of positions at which two index vectors differ.
+pub fn churn(before: &[u8], after: &[u8]) -> f64 {
+    if before.is_empty() {
+        return 0.0;
+    }
+    let changed = before.iter().zip(after).filter(|(a, b)| a != b).count();
+    changed as f64 / before.len() as f64
+}
+
+fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_pcg::Pcg64Mcg;
+
+    fn blobs(rng: &mut Pcg64Mcg, centres: &[[f32; 2]], per: usize, spread: f32) -> (Vec<f32>, Vec<usize>) {
+        let mut data = Vec::new();
+        let mut labels = Vec::new();
+        for _ in 0..per {
+            for (l, c) in centres.iter().enumerate() {
+                data.push(c[0] + spread * (rng.random::<f32>() - 0.5));
+                data.push(c[1] + spread * (rng.random::<f32>() - 0.5));
+                labels.push(l);
+            }
+        }
+        (data, labels)
+    }
+
+    /// Every true cluster maps to exactly one index, and different clusters to different ones.
+    fn purity(cb: &Codebook, data: &[f32], labels: &[usize], n_true: usize) -> bool {
+        let mut map = vec![None; n_true];
+        for (x, &l) in data.chunks_exact(2).zip(labels) {
+            let c = cb.nearest(x).unwrap();
+            match map[l] {
+                None => map[l] = Some(c),
+                Some(m) if m != c => return false,
+                _ => {}
+            }
+        }
+        let mut seen: Vec<_> = map.iter().flatten().collect();
+        seen.sort();
+        seen.dedup();
+        seen.len() == n_true
+    }
+
+    #[test]
+    fn recovers_well_separated_clusters() {
+        let mut rng = Pcg64Mcg::seed_from_u64(1);
+        let truth = [[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]];
+        let (data, labels) = blobs(&mut rng, &truth, 200, 1.0);
+        let mut cb = Codebook::new(4, 2);
+        cb.update(&data, &mut rng);
+        cb.update(&data, &mut rng);
+        assert!(purity(&cb, &data, &labels, 4));
+        for t in truth {
+            let c = cb.centre(cb.nearest(&t).unwrap());
+            assert!((c[0] - t[0]).abs() < 0.5 && (c[1] - t[1]).abs() < 0.5, "{c:?} vs {t:?}");
+        }
+    }
+
+    #[test]
+    fn indices_stay_stable_on_slowly_drifting_data() {
+        let mut rng = Pcg64Mcg::seed_from_u64(2);
+        let mut truth = [[0.0f32, 0.0], [10.0, 0.0], [0.0, 10.0]];
+        let (data, _) = blobs(&mut rng, &truth, 100, 1.0);
+        let mut cb = Codebook::new(3, 2);
+        cb.update(&data, &mut rng);
+        let probe: Vec<f32> = truth.iter().flatten().copied().collect();
+        let mut before = Vec::new();
+        cb.assign(&probe, &mut before);
+        let mut total_churn = 0.0;
+        for _ in 0..50 {
+            for t in truth.iter_mut() {
+                t[0] += 0.1;
+                t[1] += 0.05;
+            }
+            let (data, _) = blobs(&mut rng, &truth, 100, 1.0);
+            cb.update(&data, &mut rng);
+            let probe: Vec<f32> = truth.iter().flatten().copied().collect();
+            let mut after = Vec::new();
+            cb.assign(&probe, &mut after);
+            total_churn += churn(&before, &after);
+            before = after;
+        }
+        assert_eq!(total_churn, 0.0, "indices changed while the data drifted slowly");
+        // The centres followed the drift (5 units in x).
+        let c = cb.centre(cb.nearest(&truth[0]).unwrap());
+        assert!((c[0] - truth[0][0]).abs() < 1.5, "{c:?} did not follow {:?}", truth[0]);
+    }
+
+    #[test]
+    fn empty_clusters_are_reseeded() {
+        let mut rng = Pcg64Mcg::seed_from_u64(3);
+        let mut cb = Codebook::new(3, 2);
+        let (data, _) = blobs(&mut rng, &[[0.0, 0.0], [5.0, 5.0], [9.0, 0.0]], 50, 0.5);
+        cb.update(&data, &mut rng);
+        // Now the data moves to one place far away: two centres go idle.
+        let (far, _) = blobs(&mut rng, &[[100.0, 100.0], [110.0, 100.0]], 200, 0.5);
+        for _ in 0..5 {
+            cb.update(&far, &mut rng);
+        }
+        let mut idx = Vec::new();
+        cb.assign(&far, &mut idx);
+        assert!(cb.used(&idx) >= 2, "reseeding should put centres where the data is");
+        assert!(cb.reseeds >= 1);
+    }
+
+    #[test]
+    fn entropy_and_churn_by_hand() {
+        let cb = Codebook::new(4, 1);
+        assert!((cb.usage_entropy(&[0, 1, 2, 3]) - 2.0).abs() < 1e-12);
+        assert_eq!(cb.usage_entropy(&[1, 1, protocol::SILENCE]), 0.0);
+        assert_eq!(churn(&[0, 1, 2, 3], &[0, 1, 3, 3]), 0.25);
+    }
+
+    #[test]
+    fn unfit_codebook_answers_silence() {
+        let cb = Codebook::new(4, 2);
+        let mut out = Vec::new();
+        cb.assign(&[1.0, 2.0], &mut out);
+        assert_eq!(out, vec![protocol::SILENCE]);
+    }
+}

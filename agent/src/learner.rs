@@ -1,0 +1,690 @@
+//! One agent's learner: its network, optimiser, codebook and rollout, with no I/O.
+//!
+//! The binary calls [`Learner::step`] once per lock-step with the agent's own observation
+//! frame, its reward and the done flags of the previous step, and the message input built
+//! from what the other agents sent ([`crate::comm`]). The learner stacks frames, finishes
+//! the previous transition, runs a PPO update when the rollout is full (CleanRL's order:
+//! bootstrap value → GAE in reverse → flatten → epochs over shuffled minibatches → debug
+//! statistics), refits the codebook with that rollout's representations, and finally
+//! picks the actions and the message of this step.
+
+use std::time::Instant;
+
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::adam::Adam;
+use crate::comm::msg_in_dim;
+use crate::config::{CommMode, Resolved};
+use crate::kmeans::{churn, Codebook};
+use crate::net::{logprob_entropy, NetShape, Policy};
+use crate::ppo::{explained_variance, gae, ppo_losses, LossCoefs};
+use crate::{Error, Result};
+
+/// What the learner must know about its place in the run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LearnerSpec {
+    /// This agent's id.
+    pub agent: usize,
+    /// Agents N.
+    pub agents: usize,
+    /// Copies B.
+    pub copies: usize,
+    /// One frame's observation length.
+    pub obs_dim: usize,
+    /// Actions |A|.
+    pub actions: usize,
+    /// Training budget in env steps (for learning-rate annealing).
+    pub total_steps: u64,
+    /// Seed of this agent's randomness.
+    pub seed: u64,
+}
+
+/// Statistics of one PPO update, named as in CleanRL where CleanRL has a name.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateStats {
+    /// Update number (1 for the first).
+    pub update: u64,
+    /// Env steps this agent has acted in (steps × copies).
+    pub global_step: u64,
+    /// Episodes finished in this agent's copies so far.
+    pub episodes: u64,
+    /// Mean return of the episodes finished since the last update (NaN if none).
+    pub episodic_return: f64,
+    /// Mean length of those episodes (NaN if none).
+    pub episodic_length: f64,
+    /// Learning rate used.
+    pub learning_rate: f64,
+    /// Value loss (last epoch mean).
+    pub value_loss: f64,
+    /// Policy loss.
+    pub policy_loss: f64,
+    /// Entropy.
+    pub entropy: f64,
+    /// −log ratio mean.
+    pub old_approx_kl: f64,
+    /// Schulman's approx-KL.
+    pub approx_kl: f64,
+    /// Clip fraction over all minibatches.
+    pub clipfrac: f64,
+    /// Explained variance of the values.
+    pub explained_variance: f64,
+    /// Share of the probe set whose index changed at this update (NaN before the codebook).
+    pub index_churn: f64,
+    /// Centres used by the messages of this rollout.
+    pub codebook_usage: f64,
+    /// Entropy (bits) of the indices sent in this rollout.
+    pub message_entropy: f64,
+    /// Centres re-seeded so far.
+    pub codebook_reseeds: f64,
+    /// Wall time of the update (PPO epochs and codebook).
+    pub update_ms: f64,
+}
+
+impl UpdateStats {
+    /// The statistics as `(name, value)` with CleanRL's metric names.
+    pub fn named(&self) -> Vec<(&'static str, f64)> {
+        vec![
+            ("charts/episodic_return", self.episodic_return),
+            ("charts/episodic_length", self.episodic_length),
+            ("charts/episodes", self.episodes as f64),
+            ("charts/learning_rate", self.learning_rate),
+            ("losses/value_loss", self.value_loss),
+            ("losses/policy_loss", self.policy_loss),
+            ("losses/entropy", self.entropy),
+            ("losses/old_approx_kl", self.old_approx_kl),
+            ("losses/approx_kl", self.approx_kl),
+            ("losses/clipfrac", self.clipfrac),
+            ("losses/explained_variance", self.explained_variance),
+            ("comm/index_churn", self.index_churn),
+            ("comm/codebook_usage", self.codebook_usage),
+            ("comm/message_entropy", self.message_entropy),
+            ("comm/codebook_reseeds", self.codebook_reseeds),
+            ("time/update_ms", self.update_ms),
+        ]
+    }
+}
+
+/// Rollout storage, step-major: entry `t * B + b`.
+#[derive(Debug, Default)]
+struct Rollout {
+    obs: Vec<f32>,
+    msg: Vec<f32>,
+    actions: Vec<i64>,
+    logprobs: Vec<f32>,
+    values: Vec<f32>,
+    rewards: Vec<f32>,
+    terminal: Vec<bool>,
+    indices: Vec<u8>,
+    steps: usize,
+}
+
+impl Rollout {
+    fn clear(&mut self) {
+        self.obs.clear();
+        self.msg.clear();
+        self.actions.clear();
+        self.logprobs.clear();
+        self.values.clear();
+        self.rewards.clear();
+        self.terminal.clear();
+        self.indices.clear();
+        self.steps = 0;
+    }
+}
+
+/// Counters and randomness that a checkpoint restores.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LearnerState {
+    /// Updates done.
+    pub update: u64,
+    /// Env steps acted in (steps × copies).
+    pub global_step: u64,
+    /// Episodes finished.
+    pub episodes: u64,
+    /// Adam's step count.
+    pub adam_t: u64,
+    /// The agent's random generator.
+    pub rng: Pcg64Mcg,
+    /// The codebook (if the mode has one).
+    pub codebook: Option<Codebook>,
+}
+
+/// One agent's learner.
+pub struct Learner {
+    cfg: Resolved,
+    spec: LearnerSpec,
+    mode: CommMode,
+    obs_in: usize,
+    msg_in: usize,
+    vs: nn::VarStore,
+    net: Policy,
+    opt: Adam,
+    codebook: Option<Codebook>,
+    rng: Pcg64Mcg,
+    frames: Vec<f32>,
+    started: bool,
+    rollout: Rollout,
+    pending: bool,
+    ep_return: Vec<f32>,
+    ep_len: Vec<u32>,
+    finished: Vec<(f32, u32)>,
+    probe: Option<Tensor>,
+    update: u64,
+    global_step: u64,
+    episodes: u64,
+    // Outputs of the last step, reused.
+    actions: Vec<u8>,
+    indices: Vec<u8>,
+    latent: Vec<f32>,
+    obs_buf: Vec<f32>,
+}
+
+impl Learner {
+    /// A fresh learner (libtorch on CPU, one thread: N agent processes share the cores).
+    pub fn new(cfg: Resolved, spec: LearnerSpec) -> Result<Self> {
+        if spec.agent >= spec.agents || spec.copies == 0 || spec.actions == 0 || spec.obs_dim == 0 {
+            return Err(Error::Config(format!("impossible learner spec {spec:?}")));
+        }
+        tch::set_num_threads(1);
+        tch::manual_seed(spec.seed as i64);
+        let mode = cfg.base.comm;
+        let hidden = cfg.base.hidden;
+        let obs_in = cfg.base.frames * spec.obs_dim;
+        let msg_in = msg_in_dim(mode, spec.agents, cfg.k, hidden);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = Policy::new(
+            &vs.root(),
+            NetShape {
+                obs_in: obs_in as i64,
+                msg_in: msg_in as i64,
+                hidden: hidden as i64,
+                actions: spec.actions as i64,
+                spherical: mode == CommMode::ClusterSpherical,
+            },
+        );
+        let opt = Adam::new(vs.variables().into_iter().collect());
+        let codebook = mode.uses_codebook().then(|| {
+            let mut c = Codebook::new(cfg.k, hidden);
+            c.batch = cfg.base.kmeans_batch.max(1);
+            c.decay = cfg.base.kmeans_decay;
+            c
+        });
+        let b = spec.copies;
+        Ok(Self {
+            rng: Pcg64Mcg::seed_from_u64(spec.seed),
+            frames: vec![0.0; b * obs_in],
+            started: false,
+            rollout: Rollout::default(),
+            pending: false,
+            ep_return: vec![0.0; b],
+            ep_len: vec![0; b],
+            finished: Vec::new(),
+            probe: None,
+            update: 0,
+            global_step: 0,
+            episodes: 0,
+            actions: vec![0; b],
+            indices: vec![protocol::SILENCE; b],
+            latent: vec![0.0; b * hidden],
+            obs_buf: Vec::new(),
+            cfg,
+            spec,
+            mode,
+            obs_in,
+            msg_in,
+            vs,
+            net,
+            opt,
+            codebook,
+        })
+    }
+
+    /// Length of the message input [`Learner::step`] expects per copy.
+    pub fn msg_in(&self) -> usize {
+        self.msg_in
+    }
+    /// The resolved configuration.
+    pub fn config(&self) -> &Resolved {
+        &self.cfg
+    }
+    /// The spec.
+    pub fn spec(&self) -> &LearnerSpec {
+        &self.spec
+    }
+    /// Updates done.
+    pub fn updates(&self) -> u64 {
+        self.update
+    }
+    /// Env steps acted in.
+    pub fn global_step(&self) -> u64 {
+        self.global_step
+    }
+    /// The codebook, if the mode has one.
+    pub fn codebook(&self) -> Option<&Codebook> {
+        self.codebook.as_ref()
+    }
+    /// Actions chosen at the last step, one per copy.
+    pub fn actions(&self) -> &[u8] {
+        &self.actions
+    }
+    /// Cluster indices of the last step (discrete modes and centroid), or silence.
+    pub fn indices(&self) -> &[u8] {
+        &self.indices
+    }
+    /// Vector messages of the last step (latent: φ_o's output; centroid: nearest centroid).
+    pub fn latent(&self) -> &[f32] {
+        &self.latent
+    }
+
+    /// Whether the next training [`Learner::step`] will run a PPO update (so the caller can
+    /// announce it first).
+    pub fn will_update(&self, train: bool) -> bool {
+        train && self.mode.learns() && self.rollout.steps >= self.cfg.num_steps
+    }
+
+    /// Drops a partly collected rollout (at the switch to evaluation).
+    pub fn discard_rollout(&mut self) {
+        self.rollout.clear();
+        self.pending = false;
+    }
+
+    /// One lock-step. `frame`: B × obs_dim cells; `rewards`/`dones`: of the previous step;
+    /// `msg`: B × [`Learner::msg_in`] message input. Returns the update's statistics when
+    /// one ran.
+    pub fn step(
+        &mut self,
+        frame: &[u8],
+        rewards: &[f32],
+        dones: &[bool],
+        msg: &[f32],
+        train: bool,
+    ) -> Result<Option<UpdateStats>> {
+        let b = self.spec.copies;
+        let d = self.spec.obs_dim;
+        if frame.len() != b * d || rewards.len() != b || dones.len() != b || msg.len() != b * self.msg_in {
+            return Err(Error::Config(format!(
+                "step input sizes: frame {} (want {}), rewards {}, dones {} (want {b}), msg {} (want {})",
+                frame.len(),
+                b * d,
+                rewards.len(),
+                dones.len(),
+                msg.len(),
+                b * self.msg_in
+            )));
+        }
+        // 1. Finish the previous transition.
+        if self.pending {
+            let base = self.rollout.rewards.len();
+            self.rollout.rewards.extend_from_slice(rewards);
+            self.rollout.terminal.extend_from_slice(dones);
+            debug_assert_eq!(base + b, self.rollout.steps * b);
+            for c in 0..b {
+                self.ep_return[c] += rewards[c];
+                self.ep_len[c] += 1;
+                if dones[c] {
+                    self.finished.push((self.ep_return[c], self.ep_len[c]));
+                    self.episodes += 1;
+                    self.ep_return[c] = 0.0;
+                    self.ep_len[c] = 0;
+                }
+            }
+            self.pending = false;
+        } else if !train {
+            for c in 0..b {
+                if dones[c] {
+                    self.ep_return[c] = 0.0;
+                    self.ep_len[c] = 0;
+                }
+            }
+        }
+        // 2. Stack frames (a new episode repeats its first frame).
+        let f = self.cfg.base.frames;
+        for c in 0..b {
+            let stack = &mut self.frames[c * f * d..(c + 1) * f * d];
+            let cur = &frame[c * d..(c + 1) * d];
+            if dones[c] || !self.started {
+                for k in 0..f {
+                    for (x, &y) in stack[k * d..(k + 1) * d].iter_mut().zip(cur) {
+                        *x = y as f32;
+                    }
+                }
+            } else {
+                stack.copy_within(d.., 0);
+                for (x, &y) in stack[(f - 1) * d..].iter_mut().zip(cur) {
+                    *x = y as f32;
+                }
+            }
+        }
+        self.started = true;
+        let obs = Tensor::from_slice(&self.frames).view([b as i64, self.obs_in as i64]);
+        let msg_t = (self.msg_in > 0)
+            .then(|| Tensor::from_slice(msg).view([b as i64, self.msg_in as i64]));
+        // 3. Update when the rollout is full.
+        let stats = if self.will_update(train) {
+            Some(self.update(&obs, msg_t.as_ref())?)
+        } else {
+            None
+        };
+        // 4. Act and speak.
+        self.act(&obs, msg_t.as_ref(), msg, train);
+        Ok(stats)
+    }
+
+    fn act(&mut self, obs: &Tensor, msg_t: Option<&Tensor>, msg: &[f32], train: bool) {
+        let b = self.spec.copies;
+        let a = self.spec.actions;
+        if self.mode == CommMode::Random {
+            for x in self.actions.iter_mut() {
+                *x = self.rng.random_range(0..a) as u8;
+            }
+            return;
+        }
+        let (z, probs, values) = tch::no_grad(|| {
+            let z = self.net.encode_obs(obs);
+            let (logits, values) = self.net.heads(&z, msg_t);
+            (z, logits.softmax(-1, Kind::Float), values)
+        });
+        let probs: Vec<f32> = Vec::try_from(probs.flatten(0, 1)).unwrap_or_default();
+        let values: Vec<f32> = Vec::try_from(values).unwrap_or_default();
+        let z: Vec<f32> = Vec::try_from(z.flatten(0, 1)).unwrap_or_default();
+        let sample = train || self.cfg.base.eval_sample;
+        for c in 0..b {
+            let p = &probs[c * a..(c + 1) * a];
+            let act = if sample {
+                let mut u: f32 = self.rng.random();
+                let mut pick = a - 1;
+                for (i, &pi) in p.iter().enumerate() {
+                    u -= pi;
+                    if u <= 0.0 {
+                        pick = i;
+                        break;
+                    }
+                }
+                pick
+            } else {
+                p.iter()
+                    .enumerate()
+                    .max_by(|x, y| x.1.total_cmp(y.1))
+                    .map_or(0, |(i, _)| i)
+            };
+            self.actions[c] = act as u8;
+            if train {
+                self.rollout.actions.push(act as i64);
+                self.rollout.logprobs.push(p[act].max(1e-12).ln());
+                self.rollout.values.push(values[c]);
+            }
+        }
+        // The message of this step.
+        let h = self.cfg.base.hidden;
+        match self.mode {
+            CommMode::Cluster | CommMode::ClusterSpherical => {
+                if let Some(cb) = &self.codebook {
+                    cb.assign(&z, &mut self.indices);
+                }
+            }
+            CommMode::Centroid => {
+                if let Some(cb) = &self.codebook {
+                    cb.assign(&z, &mut self.indices);
+                    for c in 0..b {
+                        let dst = &mut self.latent[c * h..(c + 1) * h];
+                        match cb.nearest(&z[c * h..(c + 1) * h]) {
+                            Some(i) => dst.copy_from_slice(cb.centre(i)),
+                            // Before the first fit the centroid is the representation itself.
+                            None => dst.copy_from_slice(&z[c * h..(c + 1) * h]),
+                        }
+                    }
+                }
+            }
+            CommMode::Latent => self.latent.copy_from_slice(&z),
+            CommMode::None | CommMode::Random => {}
+        }
+        if train {
+            self.rollout.obs.extend_from_slice(&self.frames);
+            self.rollout.msg.extend_from_slice(msg);
+            self.rollout.indices.extend_from_slice(&self.indices);
+            self.rollout.steps += 1;
+            self.pending = true;
+            self.global_step += b as u64;
+        }
+    }
+
+    /// The indices the probe set maps to now (None without a fitted codebook).
+    fn probe_indices(&self) -> Option<Vec<u8>> {
+        let (probe, cb) = (self.probe.as_ref()?, self.codebook.as_ref()?);
+        if !cb.is_ready() {
+            return None;
+        }
+        let z = tch::no_grad(|| self.net.encode_obs(probe));
+        let z: Vec<f32> = Vec::try_from(z.flatten(0, 1)).ok()?;
+        let mut out = Vec::new();
+        cb.assign(&z, &mut out);
+        Some(out)
+    }
+
+    fn update(&mut self, next_obs: &Tensor, next_msg: Option<&Tensor>) -> Result<UpdateStats> {
+        let start = Instant::now();
+        let b = self.spec.copies;
+        let t_steps = self.rollout.steps;
+        let n = t_steps * b;
+        let c = &self.cfg;
+        // Bootstrap value → GAE in reverse.
+        let next_values: Vec<f32> = tch::no_grad(|| {
+            let z = self.net.encode_obs(next_obs);
+            Vec::try_from(self.net.heads(&z, next_msg).1).unwrap_or_else(|_| vec![0.0; b])
+        });
+        let (adv, ret) = gae(
+            &self.rollout.rewards,
+            &self.rollout.values,
+            &self.rollout.terminal,
+            &next_values,
+            b,
+            c.base.gamma as f32,
+            c.base.gae_lambda as f32,
+        );
+        // Learning-rate annealing over the whole budget.
+        let per_update = (c.num_steps * b) as u64;
+        let num_updates = (self.spec.total_steps / per_update.max(1)).max(1);
+        let frac = if c.base.anneal_lr {
+            (1.0 - self.update as f64 / num_updates as f64).max(0.0)
+        } else {
+            1.0
+        };
+        let lr = c.learning_rate * frac.max(0.02);
+        // Flatten.
+        let b_obs = Tensor::from_slice(&self.rollout.obs).view([n as i64, self.obs_in as i64]);
+        let b_msg = (self.msg_in > 0).then(|| {
+            Tensor::from_slice(&self.rollout.msg).view([n as i64, self.msg_in as i64])
+        });
+        let b_actions = Tensor::from_slice(&self.rollout.actions);
+        let b_logprobs = Tensor::from_slice(&self.rollout.logprobs);
+        let b_adv = Tensor::from_slice(&adv);
+        let b_ret = Tensor::from_slice(&ret);
+        let b_values = Tensor::from_slice(&self.rollout.values);
+        if self.probe.is_none() && self.codebook.is_some() {
+            let k = n.min(c.base.churn_probe.max(1)) as i64;
+            self.probe = Some(b_obs.narrow(0, 0, k).copy());
+        }
+        let before = self.probe_indices();
+        let coefs = LossCoefs {
+            clip_coef: c.base.clip_coef,
+            clip_vloss: c.base.clip_vloss,
+            ent_coef: c.ent_coef,
+            vf_coef: c.base.vf_coef,
+            norm_adv: c.base.norm_adv,
+        };
+        let mb_size = (n / c.base.num_minibatches).max(1);
+        let mut clipfracs = Vec::new();
+        let mut last = None;
+        let mut order: Vec<i64> = (0..n as i64).collect();
+        'epochs: for _ in 0..c.base.update_epochs {
+            for i in (1..n).rev() {
+                order.swap(i, self.rng.random_range(0..=i));
+            }
+            for mb in order.chunks(mb_size) {
+                let idx = Tensor::from_slice(mb);
+                let mb_obs = b_obs.index_select(0, &idx);
+                let mb_msg = b_msg.as_ref().map(|m| m.index_select(0, &idx));
+                let z = self.net.encode_obs(&mb_obs);
+                let (logits, new_value) = self.net.heads(&z, mb_msg.as_ref());
+                let (new_logprob, entropy) =
+                    logprob_entropy(&logits, &b_actions.index_select(0, &idx));
+                let l = ppo_losses(
+                    &new_logprob,
+                    &b_logprobs.index_select(0, &idx),
+                    &entropy,
+                    &b_adv.index_select(0, &idx),
+                    &new_value,
+                    &b_values.index_select(0, &idx),
+                    &b_ret.index_select(0, &idx),
+                    coefs,
+                );
+                self.opt.zero_grad();
+                l.loss.backward();
+                self.opt.clip_grad_norm(c.base.max_grad_norm);
+                self.opt.step(lr);
+                clipfracs.push(l.clipfrac);
+                let kl = l.approx_kl;
+                last = Some(l);
+                if c.base.target_kl.is_some_and(|t| kl > t) {
+                    break 'epochs;
+                }
+            }
+        }
+        let l = last.ok_or_else(|| Error::Config("empty rollout".into()))?;
+        let ev = explained_variance(&self.rollout.values, &ret);
+        // Refit the codebook with this rollout's representations (by the updated encoder).
+        let (usage, msg_entropy) = match &self.codebook {
+            Some(cb) => (
+                cb.used(&self.rollout.indices) as f64,
+                cb.usage_entropy(&self.rollout.indices),
+            ),
+            None => (f64::NAN, f64::NAN),
+        };
+        if self.codebook.is_some() {
+            let z = tch::no_grad(|| self.net.encode_obs(&b_obs));
+            let z: Vec<f32> = Vec::try_from(z.flatten(0, 1)).unwrap_or_default();
+            if let Some(cb) = self.codebook.as_mut() {
+                cb.update(&z, &mut self.rng);
+            }
+        }
+        let after = self.probe_indices();
+        let index_churn = match (&before, &after) {
+            (Some(x), Some(y)) => churn(x, y),
+            _ => f64::NAN,
+        };
+        self.update += 1;
+        let (ret_mean, len_mean) = if self.finished.is_empty() {
+            (f64::NAN, f64::NAN)
+        } else {
+            let k = self.finished.len() as f64;
+            (
+                self.finished.iter().map(|x| x.0 as f64).sum::<f64>() / k,
+                self.finished.iter().map(|x| x.1 as f64).sum::<f64>() / k,
+            )
+        };
+        self.finished.clear();
+        self.rollout.clear();
+        Ok(UpdateStats {
+            update: self.update,
+            global_step: self.global_step,
+            episodes: self.episodes,
+            episodic_return: ret_mean,
+            episodic_length: len_mean,
+            learning_rate: lr,
+            value_loss: l.v_loss,
+            policy_loss: l.pg_loss,
+            entropy: l.entropy,
+            old_approx_kl: l.old_approx_kl,
+            approx_kl: l.approx_kl,
+            clipfrac: clipfracs.iter().sum::<f64>() / clipfracs.len().max(1) as f64,
+            explained_variance: ev,
+            index_churn,
+            codebook_usage: usage,
+            message_entropy: msg_entropy,
+            codebook_reseeds: self.codebook.as_ref().map_or(0.0, |c| c.reseeds as f64),
+            update_ms: start.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+
+    /// Everything a checkpoint holds: named tensors (parameters, Adam moments, probe set)
+    /// and the state.
+    pub fn snapshot(&self) -> (Vec<(String, Tensor)>, LearnerState) {
+        let mut tensors: Vec<(String, Tensor)> = self
+            .vs
+            .variables()
+            .into_iter()
+            .map(|(k, v)| (format!("param/{k}"), v.detach()))
+            .collect();
+        tensors.extend(self.opt.state());
+        if let Some(p) = &self.probe {
+            tensors.push(("probe".into(), p.shallow_clone()));
+        }
+        tensors.sort_by(|a, b| a.0.cmp(&b.0));
+        let state = LearnerState {
+            update: self.update,
+            global_step: self.global_step,
+            episodes: self.episodes,
+            adam_t: self.opt.t,
+            rng: self.rng.clone(),
+            codebook: self.codebook.clone(),
+        };
+        (tensors, state)
+    }
+
+    /// Restores a snapshot taken by [`Learner::snapshot`] of a learner of the same shape.
+    pub fn restore(&mut self, tensors: &[(String, Tensor)], state: LearnerState) -> Result<()> {
+        let vars = self.vs.variables();
+        for (name, var) in &vars {
+            let key = format!("param/{name}");
+            let (_, t) = tensors
+                .iter()
+                .find(|(n, _)| *n == key)
+                .ok_or_else(|| Error::Checkpoint(format!("missing tensor {key}")))?;
+            if t.size() != var.size() {
+                return Err(Error::Checkpoint(format!(
+                    "{key}: shape {:?}, this agent needs {:?} (different env, comm mode or flags?)",
+                    t.size(),
+                    var.size()
+                )));
+            }
+            let mut v = var.shallow_clone();
+            tch::no_grad(|| v.copy_(t));
+        }
+        self.opt.load_state(tensors).map_err(Error::Checkpoint)?;
+        self.opt.t = state.adam_t;
+        self.probe = tensors
+            .iter()
+            .find(|(n, _)| n == "probe")
+            .map(|(_, t)| t.shallow_clone());
+        if let (Some(cb), Some(saved)) = (&self.codebook, &state.codebook) {
+            if cb.k != saved.k || cb.dim != saved.dim {
+                return Err(Error::Checkpoint(format!(
+                    "codebook K={} dim={} in the checkpoint, this agent needs K={} dim={}",
+                    saved.k, saved.dim, cb.k, cb.dim
+                )));
+            }
+        }
+        self.codebook = state.codebook.or(self.codebook.take());
+        self.update = state.update;
+        self.global_step = state.global_step;
+        self.episodes = state.episodes;
+        self.rng = state.rng;
+        self.rollout.clear();
+        self.pending = false;
+        self.started = false;
+        Ok(())
+    }
+
+    /// Number of parameters (for logs).
+    pub fn parameter_count(&self) -> i64 {
+        self.vs.variables().values().map(|t| t.numel() as i64).sum()
+    }
+
+    /// Reusable scratch buffer for the caller's message input.
+    pub fn scratch(&mut self) -> &mut Vec<f32> {
+        &mut self.obs_buf
+    }
+}

@@ -1,0 +1,47 @@
+//! A ClusterComm agent, usable in-process without zenoh.
+//!
+//! Main types: [`learner::Learner`] (network, Adam, codebook, rollout and the PPO update),
+//! [`config::AgentConfig`] (every hyperparameter, CleanRL style) and
+//! [`config::CommMode`]; [`kmeans::Codebook`] is the Mini-Batch K-Means codebook,
+//! [`comm`] builds the message-encoder input, [`checkpoint`] writes and reads atomic
+//! checkpoints and [`metrics`] the per-update CSV. The agent binary adds the bus.
+//!
+//! The learner does no I/O; agents share no parameters — only protocol messages cross a
+//! process boundary.
+
+pub mod adam;
+pub mod checkpoint;
+pub mod comm;
+pub mod config;
+pub mod game;
+pub mod kmeans;
+pub mod learner;
+pub mod metrics;
+pub mod net;
+pub mod ppo;
+
+/// Everything the agent library can fail with.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// An impossible configuration.
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    /// A checkpoint is missing, damaged or does not fit this agent.
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
+    /// libtorch failed.
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+    /// A file could not be read or written.
+    #[error("io: {0}")]
+    Io(#[from] std::io::Error),
+    /// A metrics row could not be written.
+    #[error("metrics: {0}")]
+    Csv(#[from] csv::Error),
+    /// JSON (de)serialisation failed.
+    #[error("json: {0}")]
+    Json(#[from] serde_json::Error),
+}
+
+/// Result alias of the agent library.
+pub type Result<T> = std::result::Result<T, Error>;

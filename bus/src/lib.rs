@@ -1,0 +1,288 @@
+//! The zenoh edge shared by every ClusterComm process.
+//!
+//! [`ZenohArgs`] is the flattened flag group every binary takes (`--zenoh-config`,
+//! `--mode`, `-e/--connect`, `-l/--listen`, `--multicast-scouting`), as in zenoh's own
+//! examples; [`open`] turns it into a session with this project's defaults (peer mode,
+//! multicast scouting off). [`publisher`] declares the lock-step publishers (congestion
+//! control `Block`, express), [`FaultLog`] counts bad payloads and logs them at a bounded
+//! rate. Only this crate and the binaries touch zenoh; the libraries that learn and
+//! simulate do not.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use zenoh::qos::CongestionControl;
+use zenoh::{Session, Wait};
+
+pub use zenoh;
+
+/// Errors of the bus crate.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The zenoh configuration could not be built from the flags or file.
+    #[error("zenoh configuration: {0}")]
+    Config(String),
+    /// Zenoh refused an operation (open, declare, put).
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+}
+
+impl Error {
+    fn zenoh(e: impl std::fmt::Display) -> Self {
+        Error::Zenoh(e.to_string())
+    }
+}
+
+/// Result alias of the bus crate.
+pub type Result<T> = std::result::Result<T, Error>;
+
+/// Zenoh session mode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Peer: talks to the peers it is linked to (default).
+    Peer,
+    /// Client: talks through one router or peer.
+    Client,
+    /// Router.
+    Router,
+}
+
+impl Mode {
+    fn as_str(self) -> &'static str {
+        match self {
+            Mode::Peer => "peer",
+            Mode::Client => "client",
+            Mode::Router => "router",
+        }
+    }
+}
+
+/// The zenoh flags every ClusterComm binary takes.
+#[derive(clap::Args, Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ZenohArgs {
+    /// A zenoh configuration file (JSON5); the flags below override it.
+    #[arg(long = "zenoh-config", value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Zenoh session mode [default: peer].
+    #[arg(long, value_enum)]
+    pub mode: Option<Mode>,
+    /// Endpoints to connect to, e.g. tcp/10.0.0.1:7447 (repeatable).
+    #[arg(short = 'e', long, value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Endpoints to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).
+    #[arg(short = 'l', long, value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// Enable multicast scouting (off by default: containers have no multicast, and it
+    /// costs time at open).
+    #[arg(long)]
+    pub multicast_scouting: bool,
+}
+
+impl ZenohArgs {
+    /// The zenoh configuration these flags describe.
+    pub fn to_config(&self) -> Result<zenoh::Config> {
+        let mut c = match &self.config {
+            Some(path) => zenoh::Config::from_file(path)
+                .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?,
+            None => zenoh::Config::default(),
+        };
+        let set = |c: &mut zenoh::Config, k: &str, v: String| {
+            c.insert_json5(k, &v)
+                .map_err(|e| Error::Config(format!("{k} = {v}: {e}")))
+        };
+        if self.config.is_none() || self.mode.is_some() {
+            let mode = self.mode.unwrap_or(Mode::Peer);
+            set(&mut c, "mode", format!("\"{}\"", mode.as_str()))?;
+        }
+        if !self.connect.is_empty() {
+            set(&mut c, "connect/endpoints", json_list(&self.connect))?;
+        }
+        if !self.listen.is_empty() {
+            set(&mut c, "listen/endpoints", json_list(&self.listen))?;
+        }
+        if self.config.is_none() || self.multicast_scouting {
+            set(
+                &mut c,
+                "scouting/multicast/enabled",
+                self.multicast_scouting.to_string(),
+            )?;
+        }
+        Ok(c)
+    }
+
+    /// These flags as command-line arguments, to pass them on to a child process.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut v = Vec::new();
+        if let Some(p) = &self.config {
+            v.push("--zenoh-config".into());
+            v.push(p.display().to_string());
+        }
+        if let Some(m) = self.mode {
+            v.push("--mode".into());
+            v.push(m.as_str().into());
+        }
+        for e in &self.connect {
+            v.push("--connect".into());
+            v.push(e.clone());
+        }
+        for e in &self.listen {
+            v.push("--listen".into());
+            v.push(e.clone());
+        }
+        if self.multicast_scouting {
+            v.push("--multicast-scouting".into());
+        }
+        v
+    }
+}
+
+fn json_list(items: &[String]) -> String {
+    let quoted: Vec<String> = items
+        .iter()
+        .map(|s| format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\"")))
+        .collect();
+    format!("[{}]", quoted.join(","))
+}
+
+/// Opens a zenoh session from the flags (blocking).
+pub fn open(args: &ZenohArgs) -> Result<Session> {
+    let config = args.to_config()?;
+    zenoh::open(config).wait().map_err(Error::zenoh)
+}
+
+/// A publisher for lock-step traffic: congestion control `Block` (zenoh's default
+/// `Drop` loses messages silently under load) and express (no batching delay).
+pub fn publisher(session: &Session, key: String) -> Result<zenoh::pubsub::Publisher<'static>> {
+    session
+        .declare_publisher(key)
+        .congestion_control(CongestionControl::Block)
+        .express(true)
+        .wait()
+        .map_err(Error::zenoh)
+}
+
+/// Publishes `bytes` on `publisher`, logging (not failing) on error: a lost stats
+/// message must not stop a run.
+pub fn put(publisher: &zenoh::pubsub::Publisher<'_>, bytes: &[u8]) {
+    if let Err(e) = publisher.put(bytes.to_vec()).wait() {
+        tracing::warn!(key = %publisher.key_expr(), error = %e, "publish failed");
+    }
+}
+
+/// Declares a liveliness token; presence lasts while it is held.
+pub fn alive(session: &Session, key: String) -> Result<zenoh::liveliness::LivelinessToken> {
+    session
+        .liveliness()
+        .declare_token(key)
+        .wait()
+        .map_err(Error::zenoh)
+}
+
+/// Counts faulty payloads and logs them at most once per `every` (the count of the
+/// suppressed ones goes with the next line), so that a flood cannot flood the log.
+#[derive(Debug)]
+pub struct FaultLog {
+    what: &'static str,
+    count: AtomicU64,
+    every: Duration,
+    state: Mutex<(Option<Instant>, u64)>,
+}
+
+impl FaultLog {
+    /// A counter for faults of kind `what`, logging at most once per `every`.
+    pub fn new(what: &'static str, every: Duration) -> Self {
+        Self {
+            what,
+            count: AtomicU64::new(0),
+            every,
+            state: Mutex::new((None, 0)),
+        }
+    }
+
+    /// Counts one fault and logs it unless a line was logged less than `every` ago.
+    pub fn record(&self, key: &str, error: &dyn std::fmt::Display) {
+        let total = self.count.fetch_add(1, Ordering::Relaxed) + 1;
+        let Ok(mut st) = self.state.lock() else {
+            return;
+        };
+        let now = Instant::now();
+        let due = st.0.is_none_or(|last| now.duration_since(last) >= self.every);
+        if due {
+            let suppressed = st.1;
+            *st = (Some(now), 0);
+            drop(st);
+            tracing::warn!(what = self.what, key, %error, total, suppressed, "dropped a bad payload");
+        } else {
+            st.1 += 1;
+        }
+    }
+
+    /// Faults counted so far.
+    pub fn count(&self) -> u64 {
+        self.count.load(Ordering::Relaxed)
+    }
+}
+
+/// Closes `session`, waiting at most `timeout` (closing can take up to 10 s when peers
+/// are gone; nothing is lost by not waiting for it).
+pub fn close(session: Session, timeout: Duration) {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = session.close().wait();
+        let _ = tx.send(());
+    });
+    let _ = rx.recv_timeout(timeout);
+}
+
+/// A free TCP port on loopback (bound and released; racy by nature, fine for tests and
+/// for a launcher that starts its children right away).
+pub fn free_port() -> std::io::Result<u16> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0")?;
+    Ok(l.local_addr()?.port())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_become_config_and_args() {
+        let a = ZenohArgs {
+            connect: vec!["tcp/127.0.0.1:7447".into()],
+            listen: vec!["tcp/127.0.0.1:7448".into()],
+            ..Default::default()
+        };
+        a.to_config().expect("valid config");
+        assert_eq!(
+            a.to_args(),
+            vec![
+                "--connect",
+                "tcp/127.0.0.1:7447",
+                "--listen",
+                "tcp/127.0.0.1:7448"
+            ]
+        );
+    }
+
+    #[test]
+    fn bad_endpoint_is_a_config_error() {
+        let a = ZenohArgs {
+            connect: vec!["nonsense".into()],
+            ..Default::default()
+        };
+        assert!(matches!(a.to_config(), Err(Error::Config(_))));
+    }
+
+    #[test]
+    fn fault_log_counts_everything_and_logs_rarely() {
+        let f = FaultLog::new("test", Duration::from_secs(3600));
+        for _ in 0..100 {
+            f.record("k", &"bad");
+        }
+        assert_eq!(f.count(), 100);
+        assert_eq!(f.state.lock().unwrap().1, 99);
+    }
+}

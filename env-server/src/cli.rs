@@ -1,0 +1,77 @@
+//! Command-line flags shared by the env-server subcommands and passed on by the launcher.
+
+use crate::envs::{EnvConfig, EnvName};
+use crate::Result;
+
+/// Which environment, and its options.
+#[derive(clap::Args, Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EnvArgs {
+    /// Environment: bottleneck, closedrooms, redbluedoors or lbf.
+    #[arg(long, value_name = "NAME")]
+    pub env: String,
+    /// Number of agents (bottleneck: 2, 3 or 4; the others: 2) [default: the env's].
+    #[arg(long)]
+    pub agents: Option<usize>,
+    /// Side of the square view centred on each agent (odd).
+    #[arg(long, default_value_t = 5)]
+    pub view: usize,
+    /// Let agents see through walls and closed doors (no line-of-sight occlusion).
+    #[arg(long)]
+    pub see_through_walls: bool,
+    /// Episode length limit [default: the env's: 32/64 bottleneck, 16 closedrooms,
+    /// 512 redbluedoors, 128 lbf].
+    #[arg(long)]
+    pub max_steps: Option<u32>,
+    /// Level-based Foraging grid side.
+    #[arg(long, default_value_t = 8)]
+    pub lbf_size: usize,
+    /// Level-based Foraging food items.
+    #[arg(long, default_value_t = 2)]
+    pub lbf_food: usize,
+}
+
+impl EnvArgs {
+    /// Flags for `env` with every option at its default.
+    pub fn named(env: &str, agents: Option<usize>) -> Self {
+        Self {
+            env: env.to_owned(),
+            agents,
+            view: 5,
+            see_through_walls: false,
+            max_steps: None,
+            lbf_size: 8,
+            lbf_food: 2,
+        }
+    }
+
+    /// The validated environment configuration.
+    pub fn to_config(&self) -> Result<EnvConfig> {
+        let name = EnvName::parse(&self.env)?;
+        let mut cfg = EnvConfig::new(name, self.agents)?;
+        cfg.view = self.view;
+        cfg.see_through_walls = self.see_through_walls;
+        cfg.max_steps = self.max_steps;
+        cfg.lbf_size = self.lbf_size;
+        cfg.lbf_food = self.lbf_food;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// These flags as arguments for a child process.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut v = vec!["--env".to_owned(), self.env.clone()];
+        if let Some(n) = self.agents {
+            v.extend(["--agents".to_owned(), n.to_string()]);
+        }
+        v.extend(["--view".to_owned(), self.view.to_string()]);
+        if self.see_through_walls {
+            v.push("--see-through-walls".to_owned());
+        }
+        if let Some(m) = self.max_steps {
+            v.extend(["--max-steps".to_owned(), m.to_string()]);
+        }
+        v.extend(["--lbf-size".to_owned(), self.lbf_size.to_string()]);
+        v.extend(["--lbf-food".to_owned(), self.lbf_food.to_string()]);
+        v
+    }
+}

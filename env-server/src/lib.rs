@@ -1,0 +1,17 @@
+//! The ClusterComm environment server: a small gridworld engine, the four environments of
+//! the paper ([`envs`]), B copies stepped together ([`vec_env::VecEnv`]), random-policy
+//! rollouts and benchmarks ([`rollout`]), and the lock-step server ([`server`]) that
+//! serves them to agent processes over zenoh.
+//!
+//! Everything but [`zenoh_bus`] works in-process without zenoh; [`server::run`] takes
+//! its transport as a [`server::ServerBus`] and a channel of [`server::Event`]s.
+
+pub mod cli;
+pub mod envs;
+pub mod error;
+pub mod rollout;
+pub mod server;
+pub mod vec_env;
+pub mod zenoh_bus;
+
+pub use error::{Error, Result};

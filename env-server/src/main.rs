@@ -1,0 +1,260 @@
+//! `env-server`: serve, roll out, render and benchmark the ClusterComm environments.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use env_server::cli::EnvArgs;
+use env_server::server::{self, ServeConfig};
+use env_server::vec_env::VecEnv;
+use env_server::zenoh_bus::ZenohServerBus;
+use protocol::{Expect, Keys, MAX_COPIES};
+
+#[derive(Parser)]
+#[command(name = "env-server", version, about = "The ClusterComm environment server")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Serve an environment to agent processes over zenoh, in lock-step.
+    Serve(ServeArgs),
+    /// Roll out a policy locally (no zenoh) and print the mean reward, success and steps.
+    Rollout {
+        #[command(flatten)]
+        env: EnvArgs,
+        /// Policy to roll out (only `random`: trained policies run as agent processes).
+        #[arg(long, default_value = "random")]
+        policy: String,
+        /// Episodes to run.
+        #[arg(long, default_value_t = 1000)]
+        episodes: usize,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print the grid and each agent's view as text, stepping with random actions.
+    Render {
+        #[command(flatten)]
+        env: EnvArgs,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Random steps to take (the state after each is printed).
+        #[arg(long, default_value_t = 0)]
+        steps: usize,
+    },
+    /// Measure env steps per second with random actions and every observation encoded.
+    Bench {
+        #[command(flatten)]
+        env: EnvArgs,
+        /// Parallel copies stepped together.
+        #[arg(long, default_value_t = 1)]
+        copies: usize,
+        /// Seconds to run.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(clap::Args)]
+struct ServeArgs {
+    #[command(flatten)]
+    env: EnvArgs,
+    /// Run id: every key of the run is under cc/<run>/.
+    #[arg(long, default_value = "default")]
+    run: String,
+    /// Parallel env copies B (batched into one payload per agent per step).
+    #[arg(long, default_value_t = 16)]
+    copies: usize,
+    /// Seed of the environments.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Training budget in env steps (lock-steps × copies); 0 skips training.
+    #[arg(long, default_value_t = 100_000)]
+    train_steps: u64,
+    /// Evaluation episodes after training; 0 skips evaluation.
+    #[arg(long, default_value_t = 0)]
+    eval_episodes: u64,
+    /// Milliseconds an acting agent has to answer an observation before its action
+    /// becomes the no-op.
+    #[arg(long, default_value_t = 500)]
+    step_deadline_ms: u64,
+    /// Seconds an agent that announced a PPO update may take.
+    #[arg(long, default_value_t = 300)]
+    update_timeout_s: u64,
+    /// Seconds to wait for all agents at the start (default: forever).
+    #[arg(long)]
+    join_timeout_s: Option<u64>,
+    /// Folder for episodes.csv and env-stats.json.
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    #[command(flatten)]
+    zenoh: bus::ZenohArgs,
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Serve(a) => serve(a),
+        Command::Rollout {
+            env,
+            policy,
+            episodes,
+            seed,
+            json,
+        } => {
+            if policy != "random" {
+                bail!("unknown policy {policy:?}: only `random` rolls out here (trained policies run with `launcher eval`)");
+            }
+            if episodes == 0 {
+                bail!("--episodes must be at least 1");
+            }
+            let r = env_server::rollout::random_rollout(&env.to_config()?, episodes, seed)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{} ({} agents), {} episodes, random policy: mean reward {:.3}, success {:.3}, mean steps {:.2}",
+                    r.env, r.agents, r.episodes, r.mean_reward, r.success_rate, r.mean_steps
+                );
+            }
+            Ok(())
+        }
+        Command::Render { env, seed, steps } => render(&env, seed, steps),
+        Command::Bench {
+            env,
+            copies,
+            seconds,
+            seed,
+            json,
+        } => {
+            check_copies(copies)?;
+            if !(seconds > 0.0) {
+                bail!("--seconds must be positive");
+            }
+            let r = env_server::rollout::bench(&env.to_config()?, copies, seconds, seed)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{}: {:.0} env steps/s with {} copies",
+                    r.env, r.env_steps_per_sec, r.copies
+                );
+            }
+            Ok(())
+        }
+    }
+}
+
+fn check_copies(copies: usize) -> Result<()> {
+    if copies == 0 || copies > MAX_COPIES {
+        bail!("--copies must be between 1 and {MAX_COPIES}, got {copies}");
+    }
+    Ok(())
+}
+
+fn render(env: &EnvArgs, seed: u64, steps: usize) -> Result<()> {
+    use rand::{Rng, SeedableRng};
+    let cfg = env.to_config()?;
+    let mut v = VecEnv::new(&cfg, 1, seed)?;
+    let spec = v.spec().clone();
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed ^ 0x5eed);
+    v.reset_all();
+    let show = |v: &VecEnv, t: usize| {
+        println!("step {t}:\n{}", v.render(0));
+        for k in 0..spec.agents {
+            println!("agent {k} sees:\n{}", v.render_view(0, k));
+        }
+    };
+    show(&v, 0);
+    for t in 1..=steps {
+        let actions: Vec<u8> = (0..spec.agents)
+            .map(|_| rng.random_range(0..spec.actions) as u8)
+            .collect();
+        let names: Vec<&str> = actions
+            .iter()
+            .map(|&a| spec.action_names.get(a as usize).map_or("?", |s| s.as_ref()))
+            .collect();
+        v.step(&actions);
+        println!("actions: {names:?}; rewards: {:?}; done: {}", v.rewards(), v.dones()[0]);
+        show(&v, t);
+    }
+    Ok(())
+}
+
+fn serve(a: ServeArgs) -> Result<()> {
+    check_copies(a.copies)?;
+    let env = a.env.to_config()?;
+    let spec = env.spec();
+    let keys = Keys::new(&a.run)?;
+    let cfg = ServeConfig {
+        env,
+        copies: a.copies,
+        seed: a.seed,
+        train_steps: a.train_steps,
+        eval_episodes: a.eval_episodes,
+        step_deadline: Duration::from_millis(a.step_deadline_ms),
+        update_timeout: Duration::from_secs(a.update_timeout_s),
+        join_timeout: a.join_timeout_s.map(Duration::from_secs),
+        run_dir: a.run_dir.clone(),
+        counters_every: Duration::from_secs(1),
+    };
+    let cancel = Arc::new(AtomicBool::new(false));
+    {
+        let c = cancel.clone();
+        let mut signals = signal_hook::iterator::Signals::new([
+            signal_hook::consts::SIGINT,
+            signal_hook::consts::SIGTERM,
+        ])
+        .context("installing signal handlers")?;
+        std::thread::spawn(move || {
+            if signals.forever().next().is_some() {
+                c.store(true, Ordering::Relaxed);
+            }
+        });
+    }
+    let session = bus::open(&a.zenoh).context("opening the zenoh session")?;
+    let (tx, rx) = std::sync::mpsc::channel();
+    let expect = Expect {
+        agents: Some(spec.agents),
+        copies: Some(a.copies),
+        actions: Some(spec.actions),
+        ..Default::default()
+    };
+    let zbus = ZenohServerBus::new(&session, &keys, expect, tx)?;
+    tracing::info!(run = %a.run, env = spec.name.as_str(), agents = spec.agents, copies = a.copies, "serving");
+    let report = server::run(&cfg, &zbus, &rx, &cancel)?;
+    tracing::info!(
+        steps = report.steps,
+        episodes = report.counters.episodes,
+        missed = ?report.counters.missed_actions,
+        malformed = report.counters.malformed,
+        "finished"
+    );
+    // Give the shutdown message time to leave before the session closes.
+    std::thread::sleep(Duration::from_millis(200));
+    drop(zbus);
+    bus::close(session, Duration::from_secs(2));
+    Ok(())
+}

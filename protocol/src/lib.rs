@@ -1,0 +1,41 @@
+//! Wire types, key expressions, codec and validation for ClusterComm.
+//!
+//! Only this crate knows the wire format and the key expressions. Every payload is
+//! a 4-byte [`Header`] (magic, format version, [`Kind`]) followed by a bincode body.
+//! Decoding ([`decode`]) validates everything a peer could get wrong or forge against
+//! an [`Expect`] that the receiver fills from its own configuration; the typed
+//! [`DecodeError`] says which field was wrong.
+//!
+//! Main types: [`Obs`], [`Act`], [`Msg`] (the discrete topic: a step number and one
+//! cluster index per env copy, nothing else), [`Latent`], [`Status`], [`EpisodeStats`],
+//! [`EnvCounters`], [`TrainStats`], [`Control`], and [`Keys`] for key expressions.
+//!
+//! This crate depends on neither tokio, zenoh nor tch.
+
+mod codec;
+mod keys;
+mod payload;
+
+pub use codec::{
+    decode, decode_header, encode, encode_into, DecodeError, Expect, Header, Kind, Payload, HEADER_LEN,
+};
+pub use keys::{KeyError, Keys, Role};
+pub use payload::*;
+
+/// Wire format version; a payload with another version is rejected.
+pub const VERSION: u8 = 1;
+/// Two magic bytes that open every payload.
+pub const MAGIC: [u8; 2] = *b"CC";
+/// The reserved cluster index that means "no message" (silence).
+pub const SILENCE: u8 = u8::MAX;
+/// Largest codebook size that fits the discrete topic (indices are `u8`, 255 is silence).
+pub const MAX_K: usize = 255;
+/// Largest accepted payload in bytes (header included).
+pub const MAX_PAYLOAD: usize = 8 << 20;
+/// Largest number of agents in a run.
+pub const MAX_AGENTS: usize = 64;
+/// Largest number of parallel env copies in a run.
+pub const MAX_COPIES: usize = 4096;
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,395 @@
+//! The payloads of the bus (DESIGN §3) and their validation.
+
+use serde::{Deserialize, Serialize};
+
+use crate::codec::{DecodeError, Expect, Kind, Payload};
+use crate::{MAX_AGENTS, MAX_COPIES, MAX_K, SILENCE};
+
+/// Whether the env server is training or evaluating; agents learn only in `Train`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Phase {
+    /// Agents learn from what they collect.
+    Train,
+    /// Agents act with their trained policies and do not learn.
+    Eval,
+}
+
+/// `cc/<run>/obs/<k>`: agent k's observations of step `step` for all B copies, with its
+/// rewards and the done flags of the previous step.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Obs {
+    /// Step number t (0 for the first observation of the run or phase).
+    pub step: u64,
+    /// Training or evaluation.
+    pub phase: Phase,
+    /// B × obs_dim one-hot cells, copy-major.
+    pub obs: Vec<u8>,
+    /// Agent k's reward of step t−1, one per copy (zeros at t = 0).
+    pub rewards: Vec<f32>,
+    /// Whether copy b's episode ended at step t−1 (so `obs` of b starts a new episode).
+    pub dones: Vec<bool>,
+    /// Whether agent k's action for step t−1 missed the deadline and became the no-op.
+    pub missed: bool,
+}
+
+impl Payload for Obs {
+    const KIND: Kind = Kind::Obs;
+    fn validate(&self, e: &Expect) -> Result<(), DecodeError> {
+        check_step(self.step, e)?;
+        if let (Some(b), Some(d)) = (e.copies, e.obs_dim) {
+            check_len("obs", b * d, self.obs.len())?;
+        }
+        if let Some(b) = e.copies {
+            check_len("rewards", b, self.rewards.len())?;
+            check_len("dones", b, self.dones.len())?;
+        }
+        check_bounded("obs", self.obs.len(), MAX_COPIES * 4096)?;
+        check_bounded("rewards", self.rewards.len(), MAX_COPIES)?;
+        check_finite("rewards", &self.rewards)
+    }
+}
+
+/// `cc/<run>/act/<k>`: agent k's action for step `step`, one per copy.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Act {
+    /// The step these actions answer.
+    pub step: u64,
+    /// One action per copy.
+    pub actions: Vec<u8>,
+}
+
+impl Payload for Act {
+    const KIND: Kind = Kind::Act;
+    fn validate(&self, e: &Expect) -> Result<(), DecodeError> {
+        check_step(self.step, e)?;
+        check_bounded("actions", self.actions.len(), MAX_COPIES)?;
+        if let Some(b) = e.copies {
+            check_len("actions", b, self.actions.len())?;
+        }
+        if let Some(a) = e.actions {
+            if let Some(&bad) = self.actions.iter().find(|&&x| x as usize >= a) {
+                return Err(DecodeError::ActionOutOfRange {
+                    action: bad,
+                    actions: a,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `cc/<run>/msg/<k>`, **the discrete topic**: a step number and one cluster index per
+/// env copy (or [`SILENCE`]), nothing else. The sender is named by the key.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Msg {
+    /// The step at which the sender computed these messages.
+    pub step: u64,
+    /// One index per copy, < K or [`SILENCE`].
+    pub indices: Vec<u8>,
+}
+
+impl Payload for Msg {
+    const KIND: Kind = Kind::Msg;
+    fn validate(&self, e: &Expect) -> Result<(), DecodeError> {
+        check_step(self.step, e)?;
+        check_bounded("indices", self.indices.len(), MAX_COPIES)?;
+        if let Some(b) = e.copies {
+            check_len("indices", b, self.indices.len())?;
+        }
+        let k = e.k.unwrap_or(MAX_K);
+        if let Some(&bad) = self
+            .indices
+            .iter()
+            .find(|&&i| i != SILENCE && i as usize >= k)
+        {
+            return Err(DecodeError::IndexOutOfRange { index: bad, k });
+        }
+        Ok(())
+    }
+}
+
+/// `cc/<run>/latent/<k>`: continuous vectors for the LatentComm and CentroidComm
+/// baselines, B × dim floats. Kept off the discrete topic.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Latent {
+    /// The step at which the sender computed these vectors.
+    pub step: u64,
+    /// Vector length per copy.
+    pub dim: u16,
+    /// B × dim values, copy-major.
+    pub values: Vec<f32>,
+}
+
+impl Payload for Latent {
+    const KIND: Kind = Kind::Latent;
+    fn validate(&self, e: &Expect) -> Result<(), DecodeError> {
+        check_step(self.step, e)?;
+        check_bounded("values", self.values.len(), MAX_COPIES * 1024)?;
+        if let Some(d) = e.latent_dim {
+            check_len("dim", d, self.dim as usize)?;
+        }
+        if let Some(b) = e.copies {
+            check_len("values", b * self.dim as usize, self.values.len())?;
+        }
+        check_finite("values", &self.values)
+    }
+}
+
+/// What an agent is doing, so that the env server knows whom to wait for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum AgentState {
+    /// Acting: the short step deadline applies.
+    Acting,
+    /// Running a PPO update: the env waits (bounded by the update timeout).
+    Updating,
+    /// Leaving the run on purpose (after a checkpoint).
+    Leaving,
+}
+
+/// `cc/<run>/status/<k>`: an agent's announcement of its state.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Status {
+    /// Agent id.
+    pub agent: u16,
+    /// What the agent is doing now.
+    pub state: AgentState,
+    /// The step the agent is at.
+    pub step: u64,
+}
+
+impl Payload for Status {
+    const KIND: Kind = Kind::Status;
+    fn validate(&self, e: &Expect) -> Result<(), DecodeError> {
+        check_agent(self.agent as usize, e)?;
+        check_step(self.step, e)
+    }
+}
+
+/// One finished episode of one copy.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Episode {
+    /// Which copy.
+    pub copy: u32,
+    /// Per-agent return of the episode.
+    pub returns: Vec<f32>,
+    /// Whether the team succeeded.
+    pub success: bool,
+    /// Steps the episode took.
+    pub steps: u32,
+}
+
+/// `cc/<run>/stats/episodes`: the episodes that ended at one step.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeStats {
+    /// Env step (per copy) at which they ended.
+    pub step: u64,
+    /// Training or evaluation.
+    pub phase: Phase,
+    /// The finished episodes.
+    pub episodes: Vec<Episode>,
+}
+
+impl Payload for EpisodeStats {
+    const KIND: Kind = Kind::Episodes;
+    fn validate(&self, e: &Expect) -> Result<(), DecodeError> {
+        check_step(self.step, e)?;
+        check_bounded("episodes", self.episodes.len(), MAX_COPIES)?;
+        for ep in &self.episodes {
+            check_bounded("returns", ep.returns.len(), MAX_AGENTS)?;
+            if let Some(n) = e.agents {
+                check_len("returns", n, ep.returns.len())?;
+            }
+            if let Some(b) = e.copies {
+                if ep.copy as usize >= b {
+                    return Err(DecodeError::BatchLength {
+                        field: "copy",
+                        expected: b,
+                        got: ep.copy as usize,
+                    });
+                }
+            }
+            check_finite("returns", &ep.returns)?;
+        }
+        Ok(())
+    }
+}
+
+/// `cc/<run>/stats/env`: the env server's counters, published periodically.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EnvCounters {
+    /// Steps done (per copy).
+    pub step: u64,
+    /// Env steps done (steps × copies).
+    pub env_steps: u64,
+    /// Episodes finished.
+    pub episodes: u64,
+    /// Per agent: actions that missed the deadline and became the no-op (per step, not copy).
+    pub missed_actions: Vec<u64>,
+    /// Per agent: steps at which the agent was absent from liveliness.
+    pub absent_steps: Vec<u64>,
+    /// Payloads that failed to decode or validate.
+    pub malformed: u64,
+    /// Actions that arrived for a step already done.
+    pub late_actions: u64,
+}
+
+impl Payload for EnvCounters {
+    const KIND: Kind = Kind::EnvCounters;
+    fn validate(&self, e: &Expect) -> Result<(), DecodeError> {
+        check_bounded("missed_actions", self.missed_actions.len(), MAX_AGENTS)?;
+        check_bounded("absent_steps", self.absent_steps.len(), MAX_AGENTS)?;
+        if let Some(n) = e.agents {
+            check_len("missed_actions", n, self.missed_actions.len())?;
+            check_len("absent_steps", n, self.absent_steps.len())?;
+        }
+        Ok(())
+    }
+}
+
+/// `cc/<run>/stats/train/<k>`: an agent's statistics after a PPO update, named as in
+/// CleanRL (`losses/value_loss`, `charts/SPS`, …).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainStats {
+    /// Agent id.
+    pub agent: u16,
+    /// Update number (1 for the first).
+    pub update: u64,
+    /// Env steps this agent has seen (steps × copies).
+    pub global_step: u64,
+    /// Named values.
+    pub values: Vec<(String, f64)>,
+}
+
+/// Longest metric name accepted in [`TrainStats`].
+pub const MAX_METRIC_NAME: usize = 64;
+/// Most metrics accepted in one [`TrainStats`].
+pub const MAX_METRICS: usize = 64;
+
+impl Payload for TrainStats {
+    const KIND: Kind = Kind::TrainStats;
+    fn validate(&self, e: &Expect) -> Result<(), DecodeError> {
+        check_agent(self.agent as usize, e)?;
+        check_bounded("values", self.values.len(), MAX_METRICS)?;
+        for (name, _) in &self.values {
+            check_bounded("metric name", name.len(), MAX_METRIC_NAME)?;
+        }
+        Ok(())
+    }
+}
+
+/// `cc/<run>/info` (a zenoh queryable of the env server): what an agent needs to know
+/// to join a run, so that agents on other hosts need only the run id and their own id.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunInfo {
+    /// Environment name (`bottleneck`, `closedrooms`, `redbluedoors`, `lbf`).
+    pub env: String,
+    /// Agents N.
+    pub agents: u16,
+    /// Copies B.
+    pub copies: u32,
+    /// Observation length per copy (one frame).
+    pub obs_dim: u32,
+    /// Actions |A|.
+    pub actions: u16,
+    /// The no-op action.
+    pub noop_action: u8,
+    /// Episode length limit.
+    pub max_steps: u32,
+    /// Training budget in env steps (lock-steps × copies).
+    pub train_steps: u64,
+}
+
+impl Payload for RunInfo {
+    const KIND: Kind = Kind::RunInfo;
+    fn validate(&self, _e: &Expect) -> Result<(), DecodeError> {
+        check_bounded("env", self.env.len(), 64)?;
+        let agents = self.agents as usize;
+        if agents == 0 || agents > MAX_AGENTS {
+            return Err(DecodeError::AgentOutOfRange {
+                agent: agents,
+                agents: MAX_AGENTS,
+            });
+        }
+        let copies = self.copies as usize;
+        if copies == 0 || copies > MAX_COPIES {
+            return Err(DecodeError::BatchLength {
+                field: "copies",
+                expected: MAX_COPIES,
+                got: copies,
+            });
+        }
+        check_bounded("obs_dim", self.obs_dim as usize, 4096)?;
+        if self.actions == 0 || self.noop_action as u16 >= self.actions {
+            return Err(DecodeError::ActionOutOfRange {
+                action: self.noop_action,
+                actions: self.actions as usize,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// `cc/<run>/control`: run-wide commands.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Control {
+    /// The run is over: agents save a checkpoint, flush metrics and exit.
+    Shutdown {
+        /// Why (for logs).
+        reason: String,
+    },
+}
+
+impl Payload for Control {
+    const KIND: Kind = Kind::Control;
+    fn validate(&self, _e: &Expect) -> Result<(), DecodeError> {
+        match self {
+            Control::Shutdown { reason } => check_bounded("reason", reason.len(), 1024),
+        }
+    }
+}
+
+fn check_len(field: &'static str, expected: usize, got: usize) -> Result<(), DecodeError> {
+    if expected == got {
+        Ok(())
+    } else {
+        Err(DecodeError::BatchLength {
+            field,
+            expected,
+            got,
+        })
+    }
+}
+
+fn check_bounded(field: &'static str, got: usize, max: usize) -> Result<(), DecodeError> {
+    if got <= max {
+        Ok(())
+    } else {
+        Err(DecodeError::TooMany { field, got, max })
+    }
+}
+
+fn check_step(step: u64, e: &Expect) -> Result<(), DecodeError> {
+    let max = e.max_step.unwrap_or(u64::MAX >> 1);
+    if step <= max {
+        Ok(())
+    } else {
+        Err(DecodeError::StepOutOfRange { step, max })
+    }
+}
+
+fn check_agent(agent: usize, e: &Expect) -> Result<(), DecodeError> {
+    let agents = e.agents.unwrap_or(MAX_AGENTS);
+    if agent < agents {
+        Ok(())
+    } else {
+        Err(DecodeError::AgentOutOfRange { agent, agents })
+    }
+}
+
+fn check_finite(field: &'static str, xs: &[f32]) -> Result<(), DecodeError> {
+    if xs.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(DecodeError::NonFinite(field))
+    }
+}
