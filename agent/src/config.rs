@@ -116,9 +116,13 @@ pub struct AgentConfig {
     #[arg(long, default_value_t = 256)]
     pub kmeans_batch: usize,
     /// Factor applied to the codebook's counts before each update (1.0: Sculley's exact
-    /// 1/n learning rates, which freeze the centres while features drift).
-    #[arg(long, default_value_t = 0.9)]
+    /// 1/n learning rates; below 1 the centres keep following drifting features, at the
+    /// cost of index stability).
+    #[arg(long, default_value_t = 1.0)]
     pub kmeans_decay: f64,
+    /// Re-seed codebook centres that stayed empty for three updates.
+    #[arg(long)]
+    pub kmeans_reseed: bool,
     /// Probe samples used to measure index churn per codebook update.
     #[arg(long, default_value_t = 512)]
     pub churn_probe: usize,

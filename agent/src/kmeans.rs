@@ -2,15 +2,17 @@
 //!
 //! k-means++ start; each centre keeps a count of the samples it has absorbed and moves
 //! towards a new sample with learning rate 1/count, so that the mapping from features to
-//! indices changes slowly — what makes the indices usable as words. Centres that absorb
-//! nothing for three updates in a row are re-seeded (empty clusters). Plain `f32`
-//! slices: the codebook is small (K ≤ 255, dim 32) and needs no torch.
+//! indices changes slowly — what makes the indices usable as words. Empty clusters are
+//! harmless (their index is never sent); optionally (`reseed`) a centre that absorbed
+//! nothing for three updates in a row is re-seeded at a far sample. Plain `f32` slices:
+//! the codebook is small (K ≤ 255, dim 32) and needs no torch.
 //!
-//! One deviation from Sculley: before each update the counts are multiplied by `decay`
-//! (default 0.9). With `decay = 1` the learning rates fall as 1/n forever and the centres
-//! freeze while the encoder's features keep drifting during training (the unit test
-//! `indices_stay_stable_on_slowly_drifting_data` fails that way); with 0.9 a centre
-//! remembers about ten updates, follows the drift and still keeps its index.
+//! Two knobs beyond Sculley, both off by default because they cost index stability:
+//! `decay < 1` multiplies the counts before each update so that centres keep following
+//! drifting features (with 1/n rates they freeze); `reseed` moves idle centres onto the
+//! data, which steals the region around the new sample from its old index. Measured on
+//! ClosedRooms, either one lets the last codebook update re-map a message the listener
+//! relies on, and evaluation success drops (0.99 → 0.75 with both on).
 
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -34,6 +36,8 @@ pub struct Codebook {
     pub reseeds: u64,
     /// Factor applied to the counts before each update (1.0: Sculley's exact rule).
     pub decay: f64,
+    /// Re-seed centres idle for three updates in a row.
+    pub reseed: bool,
 }
 
 impl Codebook {
@@ -47,7 +51,8 @@ impl Codebook {
             idle: vec![0; k],
             batch: 256,
             reseeds: 0,
-            decay: 0.9,
+            decay: 1.0,
+            reseed: false,
         }
     }
 
@@ -122,7 +127,12 @@ impl Codebook {
                 absorbed[c] += 1;
             }
         }
-        self.reseed_empty(data, &absorbed, rng);
+        for c in 0..self.k {
+            self.idle[c] = if absorbed[c] == 0 { self.idle[c] + 1 } else { 0 };
+        }
+        if self.reseed {
+            self.reseed_empty(data, rng);
+        }
         absorbed
     }
 
@@ -162,10 +172,9 @@ impl Codebook {
 
     /// Re-seeds centres that absorbed nothing for 3 updates in a row at a sample far from
     /// the other centres (k-means++ rule).
-    fn reseed_empty<R: Rng>(&mut self, data: &[f32], absorbed: &[usize], rng: &mut R) {
+    fn reseed_empty<R: Rng>(&mut self, data: &[f32], rng: &mut R) {
         let n = data.len() / self.dim;
         for c in 0..self.k {
-            self.idle[c] = if absorbed[c] == 0 { self.idle[c] + 1 } else { 0 };
             if self.idle[c] < 3 {
                 continue;
             }
@@ -301,6 +310,7 @@ mod tests {
         let mut truth = [[0.0f32, 0.0], [10.0, 0.0], [0.0, 10.0]];
         let (data, _) = blobs(&mut rng, &truth, 100, 1.0);
         let mut cb = Codebook::new(3, 2);
+        cb.decay = 0.9;
         cb.update(&data, &mut rng);
         let probe: Vec<f32> = truth.iter().flatten().copied().collect();
         let mut before = Vec::new();
@@ -320,7 +330,7 @@ mod tests {
             before = after;
         }
         assert_eq!(total_churn, 0.0, "indices changed while the data drifted slowly");
-        // The centres followed the drift (5 units in x).
+        // With decay the centres also followed the drift (5 units in x).
         let c = cb.centre(cb.nearest(&truth[0]).unwrap());
         assert!((c[0] - truth[0][0]).abs() < 1.5, "{c:?} did not follow {:?}", truth[0]);
     }
@@ -329,6 +339,7 @@ mod tests {
     fn empty_clusters_are_reseeded() {
         let mut rng = Pcg64Mcg::seed_from_u64(3);
         let mut cb = Codebook::new(3, 2);
+        cb.reseed = true;
         let (data, _) = blobs(&mut rng, &[[0.0, 0.0], [5.0, 5.0], [9.0, 0.0]], 50, 0.5);
         cb.update(&data, &mut rng);
         // Now the data moves to one place far away: two centres go idle.
@@ -340,6 +351,28 @@ mod tests {
         cb.assign(&far, &mut idx);
         assert!(cb.used(&idx) >= 2, "reseeding should put centres where the data is");
         assert!(cb.reseeds >= 1);
+    }
+
+    #[test]
+    fn sculley_rates_keep_indices_on_drift_and_idle_centres_stay_put() {
+        let mut rng = Pcg64Mcg::seed_from_u64(4);
+        let mut truth = [[0.0f32, 0.0], [10.0, 0.0]];
+        let (data, _) = blobs(&mut rng, &truth, 100, 1.0);
+        let mut cb = Codebook::new(3, 2);
+        cb.update(&data, &mut rng);
+        let probe: Vec<f32> = truth.iter().flatten().copied().collect();
+        let (mut before, mut after) = (Vec::new(), Vec::new());
+        cb.assign(&probe, &mut before);
+        for _ in 0..20 {
+            for t in truth.iter_mut() {
+                t[1] += 0.05;
+            }
+            let (data, _) = blobs(&mut rng, &truth, 100, 1.0);
+            cb.update(&data, &mut rng);
+        }
+        cb.assign(&probe, &mut after);
+        assert_eq!(before, after);
+        assert_eq!(cb.reseeds, 0);
     }
 
     #[test]

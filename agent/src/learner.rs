@@ -210,6 +210,7 @@ impl Learner {
             let mut c = Codebook::new(cfg.k, hidden);
             c.batch = cfg.base.kmeans_batch.max(1);
             c.decay = cfg.base.kmeans_decay;
+            c.reseed = cfg.base.kmeans_reseed;
             c
         });
         let b = spec.copies;

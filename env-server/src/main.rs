@@ -11,7 +11,7 @@ use env_server::cli::EnvArgs;
 use env_server::server::{self, ServeConfig};
 use env_server::vec_env::VecEnv;
 use env_server::zenoh_bus::ZenohServerBus;
-use protocol::{Expect, Keys, MAX_COPIES};
+use protocol::{Expect, Keys, RunInfo, MAX_COPIES};
 
 #[derive(Parser)]
 #[command(name = "env-server", version, about = "The ClusterComm environment server")]
@@ -242,7 +242,17 @@ fn serve(a: ServeArgs) -> Result<()> {
         actions: Some(spec.actions),
         ..Default::default()
     };
-    let zbus = ZenohServerBus::new(&session, &keys, expect, tx)?;
+    let info = RunInfo {
+        env: spec.name.as_str().to_owned(),
+        agents: spec.agents as u16,
+        copies: a.copies as u32,
+        obs_dim: spec.obs_dim as u32,
+        actions: spec.actions as u16,
+        noop_action: spec.noop_action,
+        max_steps: spec.max_steps,
+        train_steps: a.train_steps,
+    };
+    let zbus = ZenohServerBus::new(&session, &keys, &info, expect, tx)?;
     tracing::info!(run = %a.run, env = spec.name.as_str(), agents = spec.agents, copies = a.copies, "serving");
     let report = server::run(&cfg, &zbus, &rx, &cancel)?;
     tracing::info!(

@@ -30,7 +30,7 @@ pub struct RolloutReport {
     pub mean_steps: f64,
 }
 
-/// Outcome of [`bench`].
+/// Outcome of [`bench()`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BenchReport {
     /// Environment name.
@@ -50,7 +50,7 @@ fn random_action(rng: &mut EnvRng, n: usize) -> u8 {
 
 /// The rng of the random policy, apart from every copy's.
 fn policy_rng(seed: u64) -> EnvRng {
-    copy_rng(seed ^ 0x5EED_0F_A11_AC7, usize::MAX)
+    copy_rng(seed ^ 0x5EED_0FA1_1AC7, usize::MAX)
 }
 
 /// Plays `episodes` episodes with uniformly random actions and reports mean reward,
@@ -113,13 +113,16 @@ pub fn bench(cfg: &EnvConfig, copies: usize, seconds: f64, seed: u64) -> Result<
     let check_every = (4096 / copies).max(1) as u64;
     let start = Instant::now();
     let mut iters = 0u64;
+    let mut until_check = check_every;
     let elapsed = loop {
         for a in actions.iter_mut() {
             *a = random_action(&mut rng, n_actions);
         }
         venv.step(&actions);
         iters += 1;
-        if iters % check_every == 0 {
+        until_check -= 1;
+        if until_check == 0 {
+            until_check = check_every;
             let t = start.elapsed().as_secs_f64();
             if t >= seconds {
                 break t;
@@ -190,18 +193,6 @@ mod tests {
         }
         for c in counts {
             assert!((9_000..11_000).contains(&c), "{counts:?}");
-        }
-    }
-}
-#[cfg(test)]
-mod tmp_table {
-    use super::*;
-    use crate::envs::EnvName;
-    #[test]
-    fn tmp_print_table() {
-        for (n, a) in [(EnvName::Bottleneck,2),(EnvName::Bottleneck,3),(EnvName::Bottleneck,4),(EnvName::ClosedRooms,2),(EnvName::Lbf,2),(EnvName::RedBlueDoors,2)] {
-            let r = random_rollout(&EnvConfig::new(n, Some(a)).unwrap(), 1000, 0).unwrap();
-            println!("TABLE {} {} {:.3} {:.3} {:.2}", r.env, r.agents, r.mean_reward, r.success_rate, r.mean_steps);
         }
     }
 }

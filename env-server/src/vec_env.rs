@@ -216,8 +216,14 @@ mod tests {
             VecEnv::new(&cfg(EnvName::Lbf), 0, 0),
             Err(Error::InvalidConfig(_))
         ));
-        let bad = EnvConfig { agents: 3, ..cfg(EnvName::Lbf) };
-        assert!(matches!(VecEnv::new(&bad, 2, 0), Err(Error::UnsupportedAgents { .. })));
+        let bad = EnvConfig {
+            agents: 3,
+            ..cfg(EnvName::Lbf)
+        };
+        assert!(matches!(
+            VecEnv::new(&bad, 2, 0),
+            Err(Error::UnsupportedAgents { .. })
+        ));
     }
 
     #[test]
@@ -267,7 +273,10 @@ mod tests {
     #[test]
     fn finished_copies_are_reset_and_reported() {
         // ClosedRooms with everyone staying: every copy times out after 3 steps.
-        let c = EnvConfig { max_steps: Some(3), ..cfg(EnvName::ClosedRooms) };
+        let c = EnvConfig {
+            max_steps: Some(3),
+            ..cfg(EnvName::ClosedRooms)
+        };
         let mut v = VecEnv::new(&c, 4, 1).unwrap();
         let first: Vec<u8> = v.obs(1).to_vec();
         let acts = vec![0u8; 8];
@@ -294,7 +303,7 @@ mod tests {
         let c = cfg(EnvName::Bottleneck);
         let mut v = VecEnv::new(&c, 2, 3).unwrap();
         let mut arng = copy_rng(3, 99);
-        let mut sums = vec![0.0f32; 4];
+        let mut sums = [0.0f32; 4];
         let mut checked = 0;
         for _ in 0..2000 {
             let acts: Vec<u8> = (0..4).map(|_| arng.random_range(0..5)).collect();
@@ -359,7 +368,10 @@ mod tests {
 
     #[test]
     fn reset_all_clears_the_step_buffers() {
-        let c = EnvConfig { max_steps: Some(1), ..cfg(EnvName::Lbf) };
+        let c = EnvConfig {
+            max_steps: Some(1),
+            ..cfg(EnvName::Lbf)
+        };
         let mut v = VecEnv::new(&c, 2, 0).unwrap();
         assert_eq!(v.step(&[0; 4]).len(), 2);
         v.reset_all();

@@ -9,7 +9,7 @@ use bus::zenoh::pubsub::{Publisher, Subscriber};
 use bus::zenoh::sample::SampleKind;
 use bus::zenoh::{Session, Wait};
 use bus::FaultLog;
-use protocol::{decode, Act, Expect, Keys, Role, Status};
+use protocol::{decode, encode, Act, Expect, Keys, Role, RunInfo, Status};
 
 use crate::server::{Event, ServerBus};
 use crate::{Error, Result};
@@ -22,6 +22,7 @@ pub struct ZenohServerBus {
     control: Publisher<'static>,
     faults: Arc<FaultLog>,
     _subs: Vec<Subscriber<()>>,
+    _info: bus::zenoh::query::Queryable<()>,
     _token: bus::zenoh::liveliness::LivelinessToken,
 }
 
@@ -30,11 +31,12 @@ fn z(e: impl std::fmt::Display) -> Error {
 }
 
 impl ZenohServerBus {
-    /// Declares everything for `agents` agents and starts forwarding their payloads
-    /// (validated against `expect`) to `events`.
+    /// Declares everything for `agents` agents, answers the info queryable with `info`, and
+    /// starts forwarding their payloads (validated against `expect`) to `events`.
     pub fn new(
         session: &Session,
         keys: &Keys,
+        info: &RunInfo,
         expect: Expect,
         events: Sender<Event>,
     ) -> Result<Self> {
@@ -108,6 +110,16 @@ impl ZenohServerBus {
             .wait()
             .map_err(z)?;
         subs.push(live);
+        let info_bytes = encode(info);
+        let info = session
+            .declare_queryable(keys.info())
+            .callback(move |query| {
+                if let Err(e) = query.reply(query.key_expr().clone(), info_bytes.clone()).wait() {
+                    tracing::warn!(error = %e, "cannot answer the info query");
+                }
+            })
+            .wait()
+            .map_err(z)?;
         let token = bus::alive(session, keys.alive(Role::Env)).map_err(z)?;
         Ok(Self {
             obs,
@@ -116,6 +128,7 @@ impl ZenohServerBus {
             control: pubr(keys.control())?,
             faults,
             _subs: subs,
+            _info: info,
             _token: token,
         })
     }

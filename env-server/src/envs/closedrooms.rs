@@ -111,15 +111,24 @@ impl Env for ClosedRooms {
         let speaker_on_goal = (sx, sy) == (self.goal_x, 1);
         let timeout = self.steps >= self.spec.max_steps;
         if listener_on_corner && lx != self.goal_x {
-            return StepResult { done: true, success: false };
+            return StepResult {
+                done: true,
+                success: false,
+            };
         }
         if listener_on_corner && speaker_on_goal {
             let r = 1.0 - 0.9 * self.steps as f32 / self.spec.max_steps as f32;
             rewards[0] = r;
             rewards[1] = r;
-            return StepResult { done: true, success: true };
+            return StepResult {
+                done: true,
+                success: true,
+            };
         }
-        StepResult { done: timeout, success: false }
+        StepResult {
+            done: timeout,
+            success: false,
+        }
     }
 
     fn observe(&self, agent: usize, out: &mut [u8]) {
@@ -173,7 +182,10 @@ mod tests {
             assert_eq!(e.grid.agent_pos(0), (3, 1));
             assert_eq!(e.grid.agent_pos(1), (3, 3));
             let top = if e.goal_x == 1 { "#G.0..#" } else { "#..0.G#" };
-            assert_eq!(e.render(), format!("#######\n{top}\n#######\n#G.1.G#\n#######\n"));
+            assert_eq!(
+                e.render(),
+                format!("#######\n{top}\n#######\n#G.1.G#\n#######\n")
+            );
             sides[(e.goal_x == 5) as usize] += 1;
         }
         assert!(sides[0] > 20 && sides[1] > 20, "{sides:?}");
@@ -191,7 +203,13 @@ mod tests {
         assert!(!res.done, "speaker on goal alone ends nothing");
         assert_eq!(rew, [0.0, 0.0]);
         let res = e.step(&[0, R], &mut r, &mut rew);
-        assert_eq!(res, StepResult { done: true, success: true });
+        assert_eq!(
+            res,
+            StepResult {
+                done: true,
+                success: true
+            }
+        );
         let want = 1.0 - 0.9 * 3.0 / 16.0;
         assert_eq!(rew, [want, want]);
     }
@@ -207,7 +225,13 @@ mod tests {
         assert!(!e.step(&[L, 0], &mut r, &mut rew).done);
         assert!(!e.step(&[L, 0], &mut r, &mut rew).done);
         let res = e.step(&[L, 0], &mut r, &mut rew);
-        assert_eq!(res, StepResult { done: true, success: true });
+        assert_eq!(
+            res,
+            StepResult {
+                done: true,
+                success: true
+            }
+        );
         assert_eq!(rew[0], 1.0 - 0.9 * 6.0 / 16.0);
     }
 
@@ -220,7 +244,13 @@ mod tests {
         e.step(&[L, R], &mut r, &mut rew);
         let res = e.step(&[L, R], &mut r, &mut rew);
         assert_eq!(e.grid.agent_pos(0), (1, 1));
-        assert_eq!(res, StepResult { done: true, success: false });
+        assert_eq!(
+            res,
+            StepResult {
+                done: true,
+                success: false
+            }
+        );
         assert_eq!(rew, [0.0, 0.0]);
     }
 
@@ -279,8 +309,8 @@ mod tests {
                                 assert_eq!(cell(&o, view, dx, dy, ch::AGENT), 0);
                                 assert_eq!(cell(&o, view, dx, dy, ch::OTHER_GOAL), 0);
                                 if 3 + dy < 2 {
-                                    let hidden = (0..CHANNELS)
-                                        .all(|c| cell(&o, view, dx, dy, c) == 0);
+                                    let hidden =
+                                        (0..CHANNELS).all(|c| cell(&o, view, dx, dy, c) == 0);
                                     assert!(hidden, "view {view} l=({lx},3) cell ({dx},{dy})");
                                 }
                             }
@@ -306,7 +336,9 @@ mod tests {
                 e.reset(&mut r);
             }
             e.observe(1, &mut o);
-            assert!(o.chunks(CHANNELS).all(|c| c[ch::AGENT] == 0 && c[ch::OTHER_GOAL] == 0));
+            assert!(o
+                .chunks(CHANNELS)
+                .all(|c| c[ch::AGENT] == 0 && c[ch::OTHER_GOAL] == 0));
             assert_eq!(e.grid.agent_pos(0).1, 1);
             assert_eq!(e.grid.agent_pos(1).1, 3);
         }
@@ -315,7 +347,10 @@ mod tests {
     #[test]
     fn with_see_through_walls_the_listener_does_see_the_speaker() {
         // The occlusion test above can fail: without line of sight it would.
-        let cfg = EnvConfig { see_through_walls: true, ..cfg() };
+        let cfg = EnvConfig {
+            see_through_walls: true,
+            ..cfg()
+        };
         let e = ClosedRooms::new(&cfg);
         let o = obs(&e, 1);
         assert_eq!(cell(&o, 5, 0, -2, ch::AGENT), 1);

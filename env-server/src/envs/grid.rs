@@ -117,10 +117,22 @@ impl Tile {
             Tile::Wall => '#',
             Tile::Floor => '.',
             Tile::Goal(_) => 'G',
-            Tile::Door { color: DoorColor::Red, open: false } => 'R',
-            Tile::Door { color: DoorColor::Red, open: true } => 'r',
-            Tile::Door { color: DoorColor::Blue, open: false } => 'B',
-            Tile::Door { color: DoorColor::Blue, open: true } => 'b',
+            Tile::Door {
+                color: DoorColor::Red,
+                open: false,
+            } => 'R',
+            Tile::Door {
+                color: DoorColor::Red,
+                open: true,
+            } => 'r',
+            Tile::Door {
+                color: DoorColor::Blue,
+                open: false,
+            } => 'B',
+            Tile::Door {
+                color: DoorColor::Blue,
+                open: true,
+            } => 'b',
             Tile::Food(_) => 'F',
         }
     }
@@ -270,7 +282,13 @@ impl View {
                 ranges.push((start, between.len()));
             }
         }
-        View { side, see_through, targets, ranges, between }
+        View {
+            side,
+            see_through,
+            targets,
+            ranges,
+            between,
+        }
     }
 }
 
@@ -614,7 +632,13 @@ mod tests {
         // Self in the centre, on floor; nothing else is marked there.
         assert_eq!(cell(&o, 5, 0, 0, ch::SELF), 1);
         assert_eq!(cell(&o, 5, 0, 0, ch::FLOOR), 1);
-        assert_eq!(o[12 * CHANNELS..13 * CHANNELS].iter().map(|&v| v as u32).sum::<u32>(), 2);
+        assert_eq!(
+            o[12 * CHANNELS..13 * CHANNELS]
+                .iter()
+                .map(|&v| v as u32)
+                .sum::<u32>(),
+            2
+        );
         assert_eq!(g.render_view(0), ".....\n....?\n..0#?\n....?\n.....\n");
         // Without the wall agent 1 is seen, as another agent.
         g.set_tile(4, 3, Tile::Floor);
@@ -633,13 +657,27 @@ mod tests {
     fn closed_doors_hide_open_doors_do_not() {
         let mut g = Grid::new(5, 1, 1, 5, false);
         g.place_agent(0, 0, 0);
-        g.set_tile(1, 0, Tile::Door { color: DoorColor::Red, open: false });
+        g.set_tile(
+            1,
+            0,
+            Tile::Door {
+                color: DoorColor::Red,
+                open: false,
+            },
+        );
         let mut o = vec![0u8; 25 * CHANNELS];
         g.observe(0, &mut o);
         assert_eq!(cell(&o, 5, 1, 0, ch::DOOR_CLOSED), 1);
         assert_eq!(cell(&o, 5, 1, 0, ch::RED), 1);
         assert!(hidden(&o, 5, 2, 0));
-        g.set_tile(1, 0, Tile::Door { color: DoorColor::Red, open: true });
+        g.set_tile(
+            1,
+            0,
+            Tile::Door {
+                color: DoorColor::Red,
+                open: true,
+            },
+        );
         g.observe(0, &mut o);
         assert_eq!(cell(&o, 5, 1, 0, ch::DOOR_OPEN), 1);
         assert_eq!(cell(&o, 5, 1, 0, ch::DOOR_CLOSED), 0);

@@ -66,7 +66,13 @@ impl Lbf {
         let spec = cfg.spec();
         let n = spec.agents;
         let mut env = Lbf {
-            grid: Grid::new(cfg.lbf_size, cfg.lbf_size, n, cfg.view, cfg.see_through_walls),
+            grid: Grid::new(
+                cfg.lbf_size,
+                cfg.lbf_size,
+                n,
+                cfg.view,
+                cfg.see_through_walls,
+            ),
             spec,
             steps: 0,
             size: cfg.lbf_size as i32,
@@ -112,7 +118,10 @@ impl Lbf {
             .random_cell(rng, |x, y, t| {
                 t == Tile::Floor && inner(x, y) && !self.food_near(x, y)
             })
-            .or_else(|| self.grid.random_cell(rng, |x, y, t| t == Tile::Floor && inner(x, y)))
+            .or_else(|| {
+                self.grid
+                    .random_cell(rng, |x, y, t| t == Tile::Floor && inner(x, y))
+            })
             .or_else(|| self.grid.random_cell(rng, |_, _, t| t == Tile::Floor));
         let (x, y) = cell.expect("validated: food and agents fit on the field");
         self.grid.set_tile(x, y, Tile::Food(self.food_level));
@@ -258,7 +267,8 @@ mod tests {
             let (a, b) = (food[0], food[1]);
             let (ddx, ddy) = ((a.0 - b.0).abs(), (a.1 - b.1).abs());
             assert!(ddx.max(ddy) > 1, "not neighbours");
-            assert!(!(ddx == 0 && ddy <= 2) && !(ddy == 0 && ddx <= 2), "spacing");
+            let in_line = (ddx == 0 && ddy <= 2) || (ddy == 0 && ddx <= 2);
+            assert!(!in_line, "spacing");
             assert_ne!(e.grid.agent_pos(0), e.grid.agent_pos(1));
             assert_eq!(e.food_left(), 2);
         }
@@ -298,7 +308,13 @@ mod tests {
         assert_eq!(e.grid.agent_pos(0), (4, 5));
         assert_eq!(e.grid.agent_pos(1), (5, 4));
         let res = e.step(&[LOAD, LOAD], &mut r, &mut rew);
-        assert_eq!(res, StepResult { done: true, success: true });
+        assert_eq!(
+            res,
+            StepResult {
+                done: true,
+                success: true
+            }
+        );
         assert_eq!(rew, [0.5 - 1.0 / 128.0; 2]);
         assert_eq!(e.steps(), 8);
     }
@@ -372,7 +388,11 @@ mod tests {
 
     #[test]
     fn more_food_on_a_bigger_field() {
-        let cfg = EnvConfig { lbf_size: 12, lbf_food: 4, ..cfg() };
+        let cfg = EnvConfig {
+            lbf_size: 12,
+            lbf_food: 4,
+            ..cfg()
+        };
         let mut e = Lbf::new(&cfg);
         let mut r = rng(1);
         for _ in 0..50 {
@@ -380,7 +400,11 @@ mod tests {
             assert_eq!(e.render().matches('F').count(), 4);
         }
         // A crowded field still places everything (rules relaxed).
-        let cfg = EnvConfig { lbf_size: 4, lbf_food: 4, ..cfg };
+        let cfg = EnvConfig {
+            lbf_size: 4,
+            lbf_food: 4,
+            ..cfg
+        };
         let mut e = Lbf::new(&cfg);
         for _ in 0..50 {
             e.reset(&mut r);

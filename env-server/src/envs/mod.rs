@@ -195,7 +195,7 @@ impl EnvConfig {
                 supported: self.name.supported_text(),
             });
         }
-        if self.view < 3 || self.view > MAX_VIEW || self.view % 2 == 0 {
+        if self.view < 3 || self.view > MAX_VIEW || self.view % 2 != 1 {
             return Err(Error::InvalidConfig(format!(
                 "view must be odd and between 3 and {MAX_VIEW}, got {}",
                 self.view
@@ -372,7 +372,10 @@ mod tests {
             let json = serde_json::to_string(&n).unwrap();
             assert_eq!(json, format!("\"{}\"", n.as_str()));
         }
-        assert_eq!(EnvName::parse("Closed-Rooms").unwrap(), EnvName::ClosedRooms);
+        assert_eq!(
+            EnvName::parse("Closed-Rooms").unwrap(),
+            EnvName::ClosedRooms
+        );
         assert!(matches!(EnvName::parse("maze"), Err(Error::UnknownEnv(_))));
     }
 
@@ -400,19 +403,42 @@ mod tests {
     fn bad_fields_are_rejected() {
         let base = EnvConfig::new(EnvName::Lbf, None).unwrap();
         for view in [0, 1, 2, 4, MAX_VIEW + 2] {
-            let cfg = EnvConfig { view, ..base.clone() };
-            assert!(matches!(cfg.validate(), Err(Error::InvalidConfig(_))), "{view}");
+            let cfg = EnvConfig {
+                view,
+                ..base.clone()
+            };
+            assert!(
+                matches!(cfg.validate(), Err(Error::InvalidConfig(_))),
+                "{view}"
+            );
             assert!(make(&cfg).is_err());
         }
-        let cfg = EnvConfig { max_steps: Some(0), ..base.clone() };
+        let cfg = EnvConfig {
+            max_steps: Some(0),
+            ..base.clone()
+        };
         assert!(cfg.validate().is_err());
-        let cfg = EnvConfig { lbf_size: 2, ..base.clone() };
+        let cfg = EnvConfig {
+            lbf_size: 2,
+            ..base.clone()
+        };
         assert!(cfg.validate().is_err());
-        let cfg = EnvConfig { lbf_food: 0, ..base.clone() };
+        let cfg = EnvConfig {
+            lbf_food: 0,
+            ..base.clone()
+        };
         assert!(cfg.validate().is_err());
-        let cfg = EnvConfig { lbf_size: 3, lbf_food: 2, ..base.clone() };
+        let cfg = EnvConfig {
+            lbf_size: 3,
+            lbf_food: 2,
+            ..base.clone()
+        };
         assert!(cfg.validate().is_err());
-        let cfg = EnvConfig { lbf_size: 3, lbf_food: 1, ..base };
+        let cfg = EnvConfig {
+            lbf_size: 3,
+            lbf_food: 1,
+            ..base
+        };
         assert!(cfg.validate().is_ok());
     }
 

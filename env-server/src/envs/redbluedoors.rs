@@ -97,7 +97,8 @@ impl RedBlueDoors {
             if let Tile::Door { color, open } = self.grid.tile(nx, ny) {
                 if open {
                     if self.grid.agent_at(nx, ny).is_none() {
-                        self.grid.set_tile(nx, ny, Tile::Door { color, open: false });
+                        self.grid
+                            .set_tile(nx, ny, Tile::Door { color, open: false });
                     }
                 } else {
                     self.grid.set_tile(nx, ny, Tile::Door { color, open: true });
@@ -127,8 +128,22 @@ impl Env for RedBlueDoors {
         g.wall_border();
         self.red = (0, rng.random_range(1..s - 1));
         self.blue = (s - 1, rng.random_range(1..s - 1));
-        g.set_tile(self.red.0, self.red.1, Tile::Door { color: DoorColor::Red, open: false });
-        g.set_tile(self.blue.0, self.blue.1, Tile::Door { color: DoorColor::Blue, open: false });
+        g.set_tile(
+            self.red.0,
+            self.red.1,
+            Tile::Door {
+                color: DoorColor::Red,
+                open: false,
+            },
+        );
+        g.set_tile(
+            self.blue.0,
+            self.blue.1,
+            Tile::Door {
+                color: DoorColor::Blue,
+                open: false,
+            },
+        );
         for k in 0..self.spec.agents {
             let (x, y) = g
                 .random_cell(rng, |_, _, t| t == Tile::Floor)
@@ -156,9 +171,7 @@ impl Env for RedBlueDoors {
             }
         }
         let r = match outcome {
-            Some(Outcome::Success) => {
-                1.0 - 0.9 * self.steps as f32 / self.spec.max_steps as f32
-            }
+            Some(Outcome::Success) => 1.0 - 0.9 * self.steps as f32 / self.spec.max_steps as f32,
             _ => 0.0,
         };
         for x in rewards.iter_mut().take(n) {
@@ -251,7 +264,13 @@ mod tests {
         assert_eq!(rew, [0.0, 0.0]);
         e.step(&[0, 0], &mut r, &mut rew);
         let res = e.step(&[0, TOGGLE], &mut r, &mut rew);
-        assert_eq!(res, StepResult { done: true, success: true });
+        assert_eq!(
+            res,
+            StepResult {
+                done: true,
+                success: true
+            }
+        );
         let want = 1.0 - 0.9 * 3.0 / 512.0;
         assert_eq!(rew, [want, want]);
     }
@@ -262,7 +281,13 @@ mod tests {
         let mut r = rng(0);
         let mut rew = [1.0f32; 2];
         let res = e.step(&[0, TOGGLE], &mut r, &mut rew);
-        assert_eq!(res, StepResult { done: true, success: false });
+        assert_eq!(
+            res,
+            StepResult {
+                done: true,
+                success: false
+            }
+        );
         assert_eq!(rew, [0.0, 0.0]);
     }
 
@@ -275,7 +300,13 @@ mod tests {
         e.step(&[TOGGLE, 0], &mut r, &mut rew);
         assert!(!e.is_open(e.red));
         let res = e.step(&[0, TOGGLE], &mut r, &mut rew);
-        assert_eq!(res, StepResult { done: true, success: false });
+        assert_eq!(
+            res,
+            StepResult {
+                done: true,
+                success: false
+            }
+        );
     }
 
     #[test]
@@ -302,7 +333,11 @@ mod tests {
         assert_eq!(cell(&o, 5, -1, 0, ch::DOOR_CLOSED), 1);
         assert_eq!(cell(&o, 5, -1, 0, ch::RED), 1);
         assert!(!e.step(&[L, 0], &mut r, &mut rew).done);
-        assert_eq!(e.grid.agent_pos(0), (red.0 + 1, red.1), "closed door blocks");
+        assert_eq!(
+            e.grid.agent_pos(0),
+            (red.0 + 1, red.1),
+            "closed door blocks"
+        );
         e.step(&[TOGGLE, 0], &mut r, &mut rew);
         e.step(&[L, 0], &mut r, &mut rew);
         assert_eq!(e.grid.agent_pos(0), red, "standing in the open door");
@@ -342,7 +377,10 @@ mod tests {
 
     #[test]
     fn episode_ends_at_max_steps() {
-        let cfg = EnvConfig { max_steps: Some(20), ..cfg() };
+        let cfg = EnvConfig {
+            max_steps: Some(20),
+            ..cfg()
+        };
         let mut e = RedBlueDoors::new(&cfg);
         let mut r = rng(0);
         let mut rew = [0.0f32; 2];
