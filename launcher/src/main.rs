@@ -1,1 +1,305 @@
-fn main(){}
+//! `launcher`: run ClusterComm teams on one machine.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use env_server::cli::EnvArgs;
+use launcher::progress::Progress;
+use launcher::run::{self, Outcome, RunConfig};
+use launcher::summary;
+use protocol::Keys;
+
+#[derive(Parser)]
+#[command(name = "launcher", version, about = "Train and evaluate ClusterComm teams: one env-server process and one process per agent on a zenoh bus")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train a team, evaluate it, and write the run folder.
+    Up(UpArgs),
+    /// Evaluate the trained agents of a run folder (each in its own process, no learning).
+    Eval(EvalArgs),
+}
+
+#[derive(clap::Args)]
+struct UpArgs {
+    #[command(flatten)]
+    env: EnvArgs,
+    /// Communication mode: none, latent, cluster, cluster-spherical, centroid, random.
+    #[arg(long, default_value = "cluster")]
+    comm: String,
+    /// Training budget in env steps = lock-steps × copies [default: per env: closedrooms
+    /// 50k, bottleneck 2/3/4 agents 400k/1.5M/3M, redbluedoors 3M, lbf 3M].
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Parallel env copies B (stepped together, one payload per agent per step).
+    #[arg(long, default_value_t = 16)]
+    copies: usize,
+    /// Seed of the environments and of the agents.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Run folder [default: runs/<env>-<agents>a-<comm>-s<seed>-<time>].
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Evaluation episodes after training.
+    #[arg(long, default_value_t = 1000)]
+    eval_episodes: u64,
+    /// Where the env server listens [default: tcp/127.0.0.1:<free port>]; recorded in
+    /// config.json so outside zenoh tools can attach to the run.
+    #[arg(long)]
+    listen: Option<String>,
+    /// Folder of the env-server and agent binaries [default: the launcher's own folder].
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
+    /// Extra argument for every agent, e.g. --agent-arg=--learning-rate=1e-3 (repeatable).
+    #[arg(long = "agent-arg", allow_hyphen_values = true)]
+    agent_args: Vec<String>,
+    /// Extra argument for the env server, e.g. --env-arg=--step-deadline-ms=1000 (repeatable).
+    #[arg(long = "env-arg", allow_hyphen_values = true)]
+    env_args: Vec<String>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(clap::Args)]
+struct EvalArgs {
+    /// A run folder written by `launcher up`.
+    run_dir: PathBuf,
+    /// Evaluation episodes.
+    #[arg(long, default_value_t = 1000)]
+    episodes: u64,
+    /// Print one JSON object {episodes, mean_reward, success_rate, mean_steps}.
+    #[arg(long)]
+    json: bool,
+    /// Folder of the env-server and agent binaries [default: the launcher's own folder].
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+const COMM_MODES: [&str; 6] = ["none", "latent", "cluster", "cluster-spherical", "centroid", "random"];
+
+fn default_steps(env: &str, agents: usize) -> u64 {
+    match (env, agents) {
+        ("closedrooms", _) => 50_000,
+        ("bottleneck", 2) => 400_000,
+        ("bottleneck", 3) => 1_500_000,
+        ("bottleneck", _) => 3_000_000,
+        _ => 3_000_000,
+    }
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "warn,zenoh=error".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cancel = Arc::new(AtomicBool::new(false));
+    {
+        let mut signals = signal_hook::iterator::Signals::new([
+            signal_hook::consts::SIGINT,
+            signal_hook::consts::SIGTERM,
+        ])
+        .context("installing signal handlers")?;
+        let c = cancel.clone();
+        std::thread::spawn(move || {
+            for _ in signals.forever() {
+                c.store(true, Ordering::Relaxed);
+            }
+        });
+    }
+    match Cli::parse().command {
+        Command::Up(a) => up(a, &cancel),
+        Command::Eval(a) => eval(a, &cancel),
+    }
+}
+
+fn endpoint() -> Result<String> {
+    Ok(format!("tcp/127.0.0.1:{}", bus::free_port().context("finding a free port")?))
+}
+
+fn run_id(dir: &std::path::Path) -> String {
+    let base: String = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '-' })
+        .take(40)
+        .collect();
+    format!("{base}-{:08x}", rand::random::<u32>())
+}
+
+fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
+    let env_cfg = a.env.to_config()?;
+    let spec = env_cfg.spec();
+    if !COMM_MODES.contains(&a.comm.as_str()) {
+        bail!("unknown --comm {:?}: expected one of {}", a.comm, COMM_MODES.join(", "));
+    }
+    if a.copies == 0 || a.copies > protocol::MAX_COPIES {
+        bail!("--copies must be between 1 and {}, got {}", protocol::MAX_COPIES, a.copies);
+    }
+    let steps = a.steps.unwrap_or_else(|| default_steps(spec.name.as_str(), spec.agents));
+    if steps == 0 && a.eval_episodes == 0 {
+        bail!("nothing to do: --steps and --eval-episodes are both 0");
+    }
+    let run_dir = a.run_dir.clone().unwrap_or_else(|| {
+        let t = chrono_like_now();
+        PathBuf::from("runs").join(format!(
+            "{}-{}a-{}-s{}-{t}",
+            spec.name.as_str(),
+            spec.agents,
+            a.comm,
+            a.seed
+        ))
+    });
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let mut env = a.env.clone();
+    env.agents = Some(spec.agents);
+    let cfg = RunConfig {
+        run_id: run_id(&run_dir),
+        env,
+        agents: spec.agents,
+        comm: a.comm.clone(),
+        steps,
+        copies: a.copies,
+        seed: a.seed,
+        eval_episodes: a.eval_episodes,
+        listen: match &a.listen {
+            Some(l) => l.clone(),
+            None => endpoint()?,
+        },
+        agent_listen: (0..spec.agents).map(|_| endpoint()).collect::<Result<_>>()?,
+        run_dir: run_dir.clone(),
+        agent_args: a.agent_args.clone(),
+        env_args: a.env_args.clone(),
+        resume: false,
+        bin_dir: match &a.bin_dir {
+            Some(d) => d.clone(),
+            None => run::default_bin_dir()?,
+        },
+        env_out: None,
+    };
+    summary::write_json(&run_dir.join("config.json"), &cfg)?;
+    eprintln!(
+        "training {} agents on {} with comm {} for {} env steps ({} copies); run folder {}",
+        cfg.agents,
+        spec.name.as_str(),
+        cfg.comm,
+        steps,
+        cfg.copies,
+        run_dir.display()
+    );
+    let start = Instant::now();
+    let outcome = run_with_progress(&cfg, cancel, a.quiet)?;
+    let wall = start.elapsed().as_secs_f64();
+    if outcome == Outcome::Interrupted {
+        eprintln!("interrupted; checkpoints and metrics so far are in {}", run_dir.display());
+        std::process::exit(130);
+    }
+    let s = summary::write(&cfg, wall)?;
+    println!("{}", summary::table(&s));
+    println!(
+        "{} env steps in {:.1} s ({:.0} env steps/s while training); summary: {}",
+        s.env_steps,
+        wall,
+        s.env_steps_per_sec,
+        run_dir.join("summary.json").display()
+    );
+    Ok(())
+}
+
+fn run_with_progress(cfg: &RunConfig, cancel: &Arc<AtomicBool>, quiet: bool) -> Result<Outcome> {
+    let keys = Keys::new(&cfg.run_id)?;
+    // The launcher watches the run from its own zenoh peer, connected to the env server.
+    let session = bus::open(&bus::ZenohArgs {
+        connect: vec![cfg.listen.clone()],
+        ..Default::default()
+    })
+    .ok();
+    let mut progress = Progress::new(session.as_ref(), &keys, cfg.steps, cfg.eval_episodes, quiet);
+    let outcome = run::launch(cfg, cancel, &mut progress);
+    drop(progress);
+    if let Some(s) = session {
+        bus::close(s, Duration::from_secs(1));
+    }
+    outcome
+}
+
+fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
+    let path = a.run_dir.join("config.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("reading {}: is {} a run folder of `launcher up`?", path.display(), a.run_dir.display()))?;
+    let trained: RunConfig = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let eval_dir = a.run_dir.join(format!("eval-{}", chrono_like_now()));
+    std::fs::create_dir_all(&eval_dir)?;
+    // Agents read their checkpoints from the trained run's agent folders.
+    let mut cfg = trained.clone();
+    cfg.run_id = run_id(&eval_dir);
+    cfg.steps = 0;
+    cfg.eval_episodes = a.episodes;
+    cfg.resume = true;
+    cfg.listen = endpoint()?;
+    cfg.agent_listen = (0..cfg.agents).map(|_| endpoint()).collect::<Result<_>>()?;
+    if let Some(d) = a.bin_dir {
+        cfg.bin_dir = d;
+    } else {
+        cfg.bin_dir = run::default_bin_dir()?;
+    }
+    // The env server writes its files into the eval folder; agents keep their own folders.
+    cfg.env_out = Some(eval_dir.clone());
+    summary::write_json(&eval_dir.join("config.json"), &cfg)?;
+    let start = Instant::now();
+    let outcome = run_with_progress(&cfg, cancel, a.quiet || a.json)?;
+    if outcome == Outcome::Interrupted {
+        std::process::exit(130);
+    }
+    let mut report_cfg = cfg.clone();
+    report_cfg.run_dir = eval_dir.clone();
+    let s = summary::write(&report_cfg, start.elapsed().as_secs_f64())?;
+    let e = s.eval.clone().context("the env server wrote no evaluation")?;
+    if a.json {
+        println!("{}", serde_json::to_string(&e)?);
+    } else {
+        println!("{}", summary::table(&s));
+    }
+    Ok(())
+}
+
+/// `YYYYmmdd-HHMMSS` in UTC, without a date crate.
+fn chrono_like_now() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    let (days, rem) = (secs / 86_400, secs % 86_400);
+    let (h, m, s) = (rem / 3600, rem % 3600 / 60, rem % 60);
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = days as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let y = yoe + era * 400;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let mo = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = if mo <= 2 { y + 1 } else { y };
+    format!("{y:04}{mo:02}{d:02}-{h:02}{m:02}{s:02}")
+}

@@ -1,0 +1,121 @@
+//! The progress bar of a run, fed from the bus: env steps and episodes from the env
+//! server's stats, recent return and success from the last 200 training episodes.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use bus::zenoh::{Session, Wait};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use protocol::{decode, EnvCounters, EpisodeStats, Expect, Keys, Phase};
+
+#[derive(Default)]
+struct Shared {
+    env_steps: u64,
+    episodes: VecDeque<(f64, bool)>,
+    eval_done: u64,
+    missed: u64,
+}
+
+/// A progress bar following one run.
+pub struct Progress {
+    bar: ProgressBar,
+    shared: Arc<Mutex<Shared>>,
+    eval_total: u64,
+    _subs: Vec<bus::zenoh::pubsub::Subscriber<()>>,
+}
+
+impl Progress {
+    /// A bar for `total` env steps (and `eval` evaluation episodes), following run `keys`
+    /// on `session`; hidden when `quiet` or when stderr is not a terminal.
+    pub fn new(session: Option<&Session>, keys: &Keys, total: u64, eval: u64, quiet: bool) -> Self {
+        let bar = ProgressBar::new(total.max(1));
+        if quiet {
+            bar.set_draw_target(ProgressDrawTarget::hidden());
+        }
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} env steps ({per_sec}, ETA {eta}) {msg}",
+            )
+            .expect("valid template"),
+        );
+        bar.enable_steady_tick(Duration::from_millis(200));
+        let shared = Arc::new(Mutex::new(Shared::default()));
+        let mut subs = Vec::new();
+        if let Some(s) = session {
+            let sh = shared.clone();
+            if let Ok(sub) = s
+                .declare_subscriber(keys.episodes())
+                .callback(move |sample| {
+                    if let Ok(st) = decode::<EpisodeStats>(&sample.payload().to_bytes(), &Expect::default()) {
+                        if let Ok(mut g) = sh.lock() {
+                            for e in &st.episodes {
+                                match st.phase {
+                                    Phase::Train => {
+                                        let r = e.returns.iter().map(|&x| x as f64).sum::<f64>()
+                                            / e.returns.len().max(1) as f64;
+                                        g.episodes.push_back((r, e.success));
+                                        while g.episodes.len() > 200 {
+                                            g.episodes.pop_front();
+                                        }
+                                    }
+                                    Phase::Eval => g.eval_done += 1,
+                                }
+                            }
+                        }
+                    }
+                })
+                .wait()
+            {
+                subs.push(sub);
+            }
+            let sh = shared.clone();
+            if let Ok(sub) = s
+                .declare_subscriber(keys.env_counters())
+                .callback(move |sample| {
+                    if let Ok(c) = decode::<EnvCounters>(&sample.payload().to_bytes(), &Expect::default()) {
+                        if let Ok(mut g) = sh.lock() {
+                            g.env_steps = c.env_steps;
+                            g.missed = c.missed_actions.iter().sum();
+                        }
+                    }
+                })
+                .wait()
+            {
+                subs.push(sub);
+            }
+        }
+        Self {
+            bar,
+            shared,
+            eval_total: eval,
+            _subs: subs,
+        }
+    }
+
+    /// Redraws from what the bus said.
+    pub fn tick(&mut self) {
+        let Ok(g) = self.shared.lock() else { return };
+        self.bar.set_position(g.env_steps);
+        let n = g.episodes.len();
+        let mut msg = String::new();
+        if n > 0 {
+            let ret = g.episodes.iter().map(|e| e.0).sum::<f64>() / n as f64;
+            let succ = g.episodes.iter().filter(|e| e.1).count() as f64 / n as f64;
+            msg = format!("return {ret:.2} success {succ:.2}");
+        }
+        if g.eval_done > 0 {
+            msg.push_str(&format!(" | eval {}/{}", g.eval_done, self.eval_total));
+        }
+        if g.missed > 0 {
+            msg.push_str(&format!(" | missed actions {}", g.missed));
+        }
+        self.bar.set_message(msg);
+    }
+
+    /// Ends the bar with a word.
+    pub fn finish(&mut self, word: &str) {
+        self.tick();
+        self.bar.abandon_with_message(format!("{} ({word})", self.bar.message()));
+    }
+}

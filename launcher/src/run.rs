@@ -1,0 +1,310 @@
+//! Starting, watching and stopping the processes of one run.
+
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use env_server::cli::EnvArgs;
+use serde::{Deserialize, Serialize};
+
+use crate::progress::Progress;
+
+/// Everything that defines a run; saved as `config.json` in the run folder.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunConfig {
+    /// Run id on the bus (every key under `cc/<run_id>/`).
+    pub run_id: String,
+    /// The environment and its options.
+    pub env: EnvArgs,
+    /// Agents N.
+    pub agents: usize,
+    /// Communication mode (passed to every agent).
+    pub comm: String,
+    /// Training budget in env steps (lock-steps × copies).
+    pub steps: u64,
+    /// Parallel env copies B.
+    pub copies: usize,
+    /// Seed.
+    pub seed: u64,
+    /// Evaluation episodes after training.
+    pub eval_episodes: u64,
+    /// Where the env server listens (outside zenoh tools can attach here).
+    pub listen: String,
+    /// Where each agent listens.
+    pub agent_listen: Vec<String>,
+    /// The run folder.
+    pub run_dir: PathBuf,
+    /// Extra arguments given to every agent (hyperparameters).
+    pub agent_args: Vec<String>,
+    /// Extra arguments given to the env server.
+    pub env_args: Vec<String>,
+    /// Resume the agents from their checkpoints.
+    pub resume: bool,
+    /// Folder holding the `env-server` and `agent` binaries.
+    pub bin_dir: PathBuf,
+    /// Where the env server writes episodes.csv and env-stats.json [default: run_dir]
+    /// (an evaluation writes into its own subfolder).
+    #[serde(default)]
+    pub env_out: Option<PathBuf>,
+}
+
+/// A child process with its log file.
+struct Proc {
+    name: String,
+    child: Child,
+    log: PathBuf,
+    status: Option<ExitStatus>,
+}
+
+impl Proc {
+    fn spawn(name: &str, bin: &Path, args: &[String], log: &Path) -> Result<Self> {
+        let out = File::create(log).with_context(|| format!("creating {}", log.display()))?;
+        let err = out.try_clone()?;
+        let child = Command::new(bin)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()))
+            .env("NO_COLOR", "1")
+            .spawn()
+            .with_context(|| format!("starting {} ({})", name, bin.display()))?;
+        Ok(Self {
+            name: name.to_owned(),
+            child,
+            log: log.to_owned(),
+            status: None,
+        })
+    }
+
+    fn poll(&mut self) -> Option<ExitStatus> {
+        if self.status.is_none() {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                self.status = Some(s);
+            }
+        }
+        self.status
+    }
+
+    fn signal(&self, sig: i32) {
+        if self.status.is_none() {
+            // SAFETY: kill(2) on our own child's pid; at worst the pid has exited.
+            unsafe {
+                libc::kill(self.child.id() as i32, sig);
+            }
+        }
+    }
+}
+
+/// The last `lines` lines of a log file.
+pub fn tail(path: &Path, lines: usize) -> String {
+    let Ok(mut f) = File::open(path) else {
+        return String::new();
+    };
+    let len = f.metadata().map(|m| m.len()).unwrap_or(0);
+    let _ = f.seek(SeekFrom::Start(len.saturating_sub(16 * 1024)));
+    let mut s = String::new();
+    let _ = f.read_to_string(&mut s);
+    let v: Vec<&str> = s.lines().collect();
+    v[v.len().saturating_sub(lines)..].join("\n")
+}
+
+/// How a launched run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// The env server finished its budget and every agent left cleanly.
+    Finished,
+    /// The user interrupted the run (SIGINT/SIGTERM).
+    Interrupted,
+}
+
+/// Finds the sibling binaries `env-server` and `agent`.
+pub fn default_bin_dir() -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating the launcher binary")?;
+    let dir = exe
+        .parent()
+        .context("the launcher binary has no parent folder")?
+        .to_path_buf();
+    Ok(dir)
+}
+
+fn check_bin(dir: &Path, name: &str) -> Result<PathBuf> {
+    let p = dir.join(name);
+    if !p.is_file() {
+        bail!(
+            "{} not found; build it with `cargo build --release -p env-server -p agent` or pass --bin-dir",
+            p.display()
+        );
+    }
+    Ok(p)
+}
+
+/// Starts the env server and the agents of `cfg`, shows progress, and waits for the end.
+/// Every child is stopped before this returns, whatever happens.
+pub fn launch(cfg: &RunConfig, cancel: &Arc<AtomicBool>, progress: &mut Progress) -> Result<Outcome> {
+    let env_bin = check_bin(&cfg.bin_dir, "env-server")?;
+    let agent_bin = check_bin(&cfg.bin_dir, "agent")?;
+    let logs = cfg.run_dir.join("logs");
+    std::fs::create_dir_all(&logs)?;
+
+    let mut env_args = vec!["serve".to_owned()];
+    env_args.extend(cfg.env.to_args());
+    env_args.extend(
+        [
+            "--agents", &cfg.agents.to_string(),
+            "--run", &cfg.run_id,
+            "--copies", &cfg.copies.to_string(),
+            "--seed", &cfg.seed.to_string(),
+            "--train-steps", &cfg.steps.to_string(),
+            "--eval-episodes", &cfg.eval_episodes.to_string(),
+            "--listen", &cfg.listen,
+            "--run-dir", &cfg.env_out.as_ref().unwrap_or(&cfg.run_dir).display().to_string(),
+        ]
+        .map(String::from),
+    );
+    // `--agents` may also be in cfg.env.to_args(); the last one wins in clap only if
+    // repeated flags are allowed, so drop the env's copy.
+    dedup_flag(&mut env_args, "--agents");
+    env_args.extend(cfg.env_args.iter().cloned());
+
+    let mut procs = Vec::new();
+    procs.push(Proc::spawn("env-server", &env_bin, &env_args, &logs.join("env-server.log"))?);
+    for k in 0..cfg.agents {
+        let mut a = vec![
+            "--run".to_owned(),
+            cfg.run_id.clone(),
+            "--id".into(),
+            k.to_string(),
+            "--run-dir".into(),
+            cfg.run_dir.join(format!("agent-{k}")).display().to_string(),
+            "--comm".into(),
+            cfg.comm.clone(),
+            "--seed".into(),
+            cfg.seed.to_string(),
+            "--connect".into(),
+            cfg.listen.clone(),
+            "--listen".into(),
+            cfg.agent_listen[k].clone(),
+        ];
+        if cfg.resume {
+            a.push("--resume".into());
+        }
+        a.extend(cfg.agent_args.iter().cloned());
+        match Proc::spawn(&format!("agent-{k}"), &agent_bin, &a, &logs.join(format!("agent-{k}.log"))) {
+            Ok(p) => procs.push(p),
+            Err(e) => {
+                stop_all(&mut procs);
+                return Err(e);
+            }
+        }
+    }
+    let result = supervise(&mut procs, cancel, progress);
+    stop_all(&mut procs);
+    result
+}
+
+fn dedup_flag(args: &mut Vec<String>, flag: &str) {
+    let positions: Vec<usize> = args
+        .iter()
+        .enumerate()
+        .filter(|(_, a)| *a == flag)
+        .map(|(i, _)| i)
+        .collect();
+    if positions.len() > 1 {
+        let i = positions[0];
+        args.drain(i..i + 2);
+    }
+}
+
+fn supervise(procs: &mut [Proc], cancel: &AtomicBool, progress: &mut Progress) -> Result<Outcome> {
+    let mut env_done_at: Option<Instant> = None;
+    // An agent leaves cleanly right after the env server's shutdown message, which can
+    // be a moment before the env server process itself has exited.
+    let mut agent_left_at: Option<Instant> = None;
+    loop {
+        progress.tick();
+        if cancel.load(Ordering::Relaxed) {
+            progress.finish("interrupted");
+            // The env server first: it tells the agents to checkpoint and leave.
+            procs[0].signal(libc::SIGTERM);
+            wait_all(procs, Duration::from_secs(5));
+            for p in procs.iter() {
+                p.signal(libc::SIGTERM);
+            }
+            wait_all(procs, Duration::from_secs(15));
+            return Ok(Outcome::Interrupted);
+        }
+        for i in 0..procs.len() {
+            if let Some(status) = procs[i].poll() {
+                let env_finished_ok = i == 0 && status.success();
+                let agent_after_env = i > 0 && env_done_at.is_some() && status.success();
+                if env_finished_ok {
+                    if env_done_at.is_none() {
+                        env_done_at = Some(Instant::now());
+                    }
+                    continue;
+                }
+                if agent_after_env {
+                    continue;
+                }
+                if i > 0 && status.success() {
+                    let t = *agent_left_at.get_or_insert_with(Instant::now);
+                    if t.elapsed() < Duration::from_secs(10) {
+                        continue;
+                    }
+                }
+                let p = &procs[i];
+                progress.finish("failed");
+                bail!(
+                    "{} exited unexpectedly ({status}); last lines of {}:\n{}",
+                    p.name,
+                    p.log.display(),
+                    tail(&p.log, 25)
+                );
+            }
+        }
+        if let Some(t) = env_done_at {
+            if procs.iter_mut().all(|p| p.poll().is_some()) {
+                progress.finish("done");
+                return Ok(Outcome::Finished);
+            }
+            if t.elapsed() > Duration::from_secs(60) {
+                let stuck: Vec<String> = procs
+                    .iter_mut()
+                    .filter_map(|p| p.poll().is_none().then(|| p.name.clone()))
+                    .collect();
+                progress.finish("failed");
+                bail!("the env server finished but {stuck:?} did not leave within 60 s");
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn wait_all(procs: &mut [Proc], timeout: Duration) {
+    let start = Instant::now();
+    while start.elapsed() < timeout {
+        if procs.iter_mut().all(|p| p.poll().is_some()) {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn stop_all(procs: &mut [Proc]) {
+    for p in procs.iter() {
+        p.signal(libc::SIGTERM);
+    }
+    wait_all(procs, Duration::from_secs(10));
+    for p in procs.iter_mut() {
+        if p.poll().is_none() {
+            let _ = p.child.kill();
+            let _ = p.child.wait();
+        }
+    }
+}

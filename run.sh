@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# One entry point that sets everything up on a fresh machine (libtorch from PyPI into a
+# per-user cache, the Rust build) and then runs what you ask for.
+#
+#   ./run.sh launcher up --agents 4 --env bottleneck   build (release) and train a team
+#   ./run.sh test                                      build and run every test
+#   ./run.sh env-server ... | ./run.sh agent ...       run another binary (release)
+#   ./run.sh build                                     build the release binaries only
+#   ./run.sh bench-lbf [--install]                     LBF stepping speed vs Python lbforaging
+#
+# Caches live in ${CLUSTERCOMM_CACHE:-~/.cache/clustercomm}: the torch install and the
+# cargo target folder. Nothing needs to be set by hand.
+set -euo pipefail
+here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+cd "$here"
+# shellcheck source=scripts/env.sh
+source scripts/env.sh
+setup_env
+
+cmd=${1:-help}
+[ $# -gt 0 ] && shift
+case "$cmd" in
+    launcher|env-server|agent)
+        cargo build --release --quiet -p launcher -p env-server -p agent
+        exec "$CARGO_TARGET_DIR/release/$cmd" "$@"
+        ;;
+    build)
+        cargo build --release -p launcher -p env-server -p agent
+        ;;
+    test)
+        # The end-to-end tests start the real binaries, so build them first.
+        cargo build --workspace --bins
+        cargo test --workspace "$@"
+        ;;
+    bench-lbf)
+        exec bash scripts/bench-lbf.sh "$@"
+        ;;
+    help|-h|--help)
+        sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
+        ;;
+    *)
+        echo "unknown command '$cmd'; try ./run.sh help" >&2
+        exit 2
+        ;;
+esac
