@@ -70,7 +70,8 @@ pub struct AgentConfig {
     /// Hidden width of the observation and message encoders.
     #[arg(long, default_value_t = 32)]
     pub hidden: usize,
-    /// Adam learning rate [default: 2.5e-3 for closedrooms and bottleneck, 1e-3 otherwise].
+    /// Adam learning rate [default: 2.5e-3 for closedrooms and bottleneck with 2 agents,
+    /// 1e-3 otherwise].
     #[arg(long)]
     pub learning_rate: Option<f64>,
     /// Anneal the learning rate linearly to 0 over the training budget.
@@ -100,7 +101,8 @@ pub struct AgentConfig {
     /// Clip the value loss too.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub clip_vloss: bool,
-    /// Entropy bonus coefficient [default: 0.01; 0.02 for redbluedoors and lbf].
+    /// Entropy bonus coefficient [default: 0.01 for closedrooms and bottleneck with 2
+    /// agents, 0.05 for bottleneck with 3-4 agents, 0.02 for redbluedoors and lbf].
     #[arg(long)]
     pub ent_coef: Option<f64>,
     /// Value loss coefficient.
@@ -159,9 +161,12 @@ pub struct Resolved {
 }
 
 impl AgentConfig {
-    /// Fills the environment-dependent defaults for environment `env`.
-    pub fn resolve(&self, env: &str) -> crate::Result<Resolved> {
+    /// Fills the environment-dependent defaults for environment `env` with `agents` agents.
+    pub fn resolve(&self, env: &str, agents: usize) -> crate::Result<Resolved> {
         let small = matches!(env, "bottleneck" | "closedrooms");
+        // Measured here: 3-4 agents in the bottleneck collapse their entropy before they
+        // find the team solution with the 2-agent settings.
+        let crowded = env == "bottleneck" && agents >= 3;
         let k = self.k.unwrap_or(if small { 8 } else { 16 });
         if !(2..=protocol::MAX_K).contains(&k) {
             return Err(crate::Error::Config(format!(
@@ -195,9 +200,15 @@ impl AgentConfig {
             k,
             learning_rate: self
                 .learning_rate
-                .unwrap_or(if small { 2.5e-3 } else { 1e-3 }),
+                .unwrap_or(if small && !crowded { 2.5e-3 } else { 1e-3 }),
             num_steps,
-            ent_coef: self.ent_coef.unwrap_or(if small { 0.01 } else { 0.02 }),
+            ent_coef: self.ent_coef.unwrap_or(if crowded {
+                0.05
+            } else if small {
+                0.01
+            } else {
+                0.02
+            }),
         })
     }
 }

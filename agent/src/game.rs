@@ -23,7 +23,7 @@ pub fn referential_game(mode: CommMode, updates: u64, copies: usize, seed: u64, 
         learning_rate: Some(5e-3),
         ..AgentConfig::default()
     }
-    .resolve("game")?;
+    .resolve("game", 2)?;
     let total = updates * (cfg.num_steps * copies) as u64;
     let spec = |agent| LearnerSpec {
         agent,

@@ -179,7 +179,6 @@ pub struct Learner {
     actions: Vec<u8>,
     indices: Vec<u8>,
     latent: Vec<f32>,
-    obs_buf: Vec<f32>,
 }
 
 impl Learner {
@@ -230,7 +229,6 @@ impl Learner {
             actions: vec![0; b],
             indices: vec![protocol::SILENCE; b],
             latent: vec![0.0; b * hidden],
-            obs_buf: Vec::new(),
             cfg,
             spec,
             mode,
@@ -370,27 +368,27 @@ impl Learner {
             None
         };
         // 4. Act and speak.
-        self.act(&obs, msg_t.as_ref(), msg, train);
+        self.act(&obs, msg_t.as_ref(), msg, train)?;
         Ok(stats)
     }
 
-    fn act(&mut self, obs: &Tensor, msg_t: Option<&Tensor>, msg: &[f32], train: bool) {
+    fn act(&mut self, obs: &Tensor, msg_t: Option<&Tensor>, msg: &[f32], train: bool) -> Result<()> {
         let b = self.spec.copies;
         let a = self.spec.actions;
         if self.mode == CommMode::Random {
             for x in self.actions.iter_mut() {
                 *x = self.rng.random_range(0..a) as u8;
             }
-            return;
+            return Ok(());
         }
         let (z, probs, values) = tch::no_grad(|| {
             let z = self.net.encode_obs(obs);
             let (logits, values) = self.net.heads(&z, msg_t);
             (z, logits.softmax(-1, Kind::Float), values)
         });
-        let probs: Vec<f32> = Vec::try_from(probs.flatten(0, 1)).unwrap_or_default();
-        let values: Vec<f32> = Vec::try_from(values).unwrap_or_default();
-        let z: Vec<f32> = Vec::try_from(z.flatten(0, 1)).unwrap_or_default();
+        let probs: Vec<f32> = Vec::try_from(probs.flatten(0, 1))?;
+        let values: Vec<f32> = Vec::try_from(values)?;
+        let z: Vec<f32> = Vec::try_from(z.flatten(0, 1))?;
         let sample = train || self.cfg.base.eval_sample;
         for c in 0..b {
             let p = &probs[c * a..(c + 1) * a];
@@ -450,6 +448,7 @@ impl Learner {
             self.pending = true;
             self.global_step += b as u64;
         }
+        Ok(())
     }
 
     /// The indices the probe set maps to now (None without a fitted codebook).
@@ -474,8 +473,8 @@ impl Learner {
         // Bootstrap value → GAE in reverse.
         let next_values: Vec<f32> = tch::no_grad(|| {
             let z = self.net.encode_obs(next_obs);
-            Vec::try_from(self.net.heads(&z, next_msg).1).unwrap_or_else(|_| vec![0.0; b])
-        });
+            Vec::try_from(self.net.heads(&z, next_msg).1)
+        })?;
         let (adv, ret) = gae(
             &self.rollout.rewards,
             &self.rollout.values,
@@ -566,7 +565,7 @@ impl Learner {
         };
         if self.codebook.is_some() {
             let z = tch::no_grad(|| self.net.encode_obs(&b_obs));
-            let z: Vec<f32> = Vec::try_from(z.flatten(0, 1)).unwrap_or_default();
+            let z: Vec<f32> = Vec::try_from(z.flatten(0, 1))?;
             if let Some(cb) = self.codebook.as_mut() {
                 cb.update(&z, &mut self.rng);
             }
@@ -682,10 +681,5 @@ impl Learner {
     /// Number of parameters (for logs).
     pub fn parameter_count(&self) -> i64 {
         self.vs.variables().values().map(|t| t.numel() as i64).sum()
-    }
-
-    /// Reusable scratch buffer for the caller's message input.
-    pub fn scratch(&mut self) -> &mut Vec<f32> {
-        &mut self.obs_buf
     }
 }

@@ -302,7 +302,7 @@ pub fn run(args: Args) -> Result<()> {
     if me >= n {
         bail!("--id {me} is out of range: run {} has {n} agents (ids 0..{n})", args.run);
     }
-    let cfg = args.cfg.resolve(&info.env)?;
+    let cfg = args.cfg.resolve(&info.env, info.agents as usize)?;
     let spec = LearnerSpec {
         agent: me,
         agents: n,
@@ -460,9 +460,6 @@ impl Node {
     }
 
     fn checkpoint(&self) -> Result<()> {
-        if !self.learner.config().base.comm.learns() && self.learner.updates() == 0 {
-            // Random agents have nothing to save, but eval still wants a checkpoint to load.
-        }
         let (tensors, state) = self.learner.snapshot();
         let st = CheckpointState {
             version: 1,

@@ -28,6 +28,11 @@ pub struct EnvArgs {
     /// Level-based Foraging food items.
     #[arg(long, default_value_t = 2)]
     pub lbf_food: usize,
+    /// Bottleneck with 3 or 4 agents: random start corners each episode (default: agent k
+    /// on corner k).
+    #[arg(long)]
+    #[serde(default)]
+    pub random_starts: bool,
 }
 
 impl EnvArgs {
@@ -41,6 +46,7 @@ impl EnvArgs {
             max_steps: None,
             lbf_size: 8,
             lbf_food: 2,
+            random_starts: false,
         }
     }
 
@@ -53,6 +59,7 @@ impl EnvArgs {
         cfg.max_steps = self.max_steps;
         cfg.lbf_size = self.lbf_size;
         cfg.lbf_food = self.lbf_food;
+        cfg.random_starts = self.random_starts;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -72,6 +79,9 @@ impl EnvArgs {
         }
         v.extend(["--lbf-size".to_owned(), self.lbf_size.to_string()]);
         v.extend(["--lbf-food".to_owned(), self.lbf_food.to_string()]);
+        if self.random_starts {
+            v.push("--random-starts".to_owned());
+        }
         v
     }
 }

@@ -150,7 +150,7 @@ fn main() -> Result<()> {
             json,
         } => {
             check_copies(copies)?;
-            if !(seconds > 0.0) {
+            if seconds.is_nan() || seconds <= 0.0 {
                 bail!("--seconds must be positive");
             }
             let r = env_server::rollout::bench(&env.to_config()?, copies, seconds, seed)?;

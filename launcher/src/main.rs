@@ -23,7 +23,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Train a team, evaluate it, and write the run folder.
-    Up(UpArgs),
+    Up(Box<UpArgs>),
     /// Evaluate the trained agents of a run folder (each in its own process, no learning).
     Eval(EvalArgs),
 }
@@ -36,12 +36,13 @@ struct UpArgs {
     #[arg(long, default_value = "cluster")]
     comm: String,
     /// Training budget in env steps = lock-steps × copies [default: per env: closedrooms
-    /// 50k, bottleneck 2/3/4 agents 400k/1.5M/3M, redbluedoors 3M, lbf 3M].
+    /// 50k, bottleneck 2/3/4 agents 400k/1.5M/1.5M, redbluedoors 3M, lbf 3M].
     #[arg(long)]
     steps: Option<u64>,
-    /// Parallel env copies B (stepped together, one payload per agent per step).
-    #[arg(long, default_value_t = 16)]
-    copies: usize,
+    /// Parallel env copies B (stepped together, one payload per agent per step)
+    /// [default: 16 for closedrooms and bottleneck with 2 agents, 64 otherwise].
+    #[arg(long)]
+    copies: Option<usize>,
     /// Seed of the environments and of the agents.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -93,9 +94,15 @@ fn default_steps(env: &str, agents: usize) -> u64 {
     match (env, agents) {
         ("closedrooms", _) => 50_000,
         ("bottleneck", 2) => 400_000,
-        ("bottleneck", 3) => 1_500_000,
-        ("bottleneck", _) => 3_000_000,
+        ("bottleneck", _) => 1_500_000,
         _ => 3_000_000,
+    }
+}
+
+fn default_copies(env: &str, agents: usize) -> usize {
+    match (env, agents) {
+        ("closedrooms", _) | ("bottleneck", 2) => 16,
+        _ => 64,
     }
 }
 
@@ -122,7 +129,7 @@ fn main() -> Result<()> {
         });
     }
     match Cli::parse().command {
-        Command::Up(a) => up(a, &cancel),
+        Command::Up(a) => up(*a, &cancel),
         Command::Eval(a) => eval(a, &cancel),
     }
 }
@@ -149,8 +156,11 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     if !COMM_MODES.contains(&a.comm.as_str()) {
         bail!("unknown --comm {:?}: expected one of {}", a.comm, COMM_MODES.join(", "));
     }
-    if a.copies == 0 || a.copies > protocol::MAX_COPIES {
-        bail!("--copies must be between 1 and {}, got {}", protocol::MAX_COPIES, a.copies);
+    let copies = a
+        .copies
+        .unwrap_or_else(|| default_copies(spec.name.as_str(), spec.agents));
+    if copies == 0 || copies > protocol::MAX_COPIES {
+        bail!("--copies must be between 1 and {}, got {copies}", protocol::MAX_COPIES);
     }
     let steps = a.steps.unwrap_or_else(|| default_steps(spec.name.as_str(), spec.agents));
     if steps == 0 && a.eval_episodes == 0 {
@@ -175,7 +185,7 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         agents: spec.agents,
         comm: a.comm.clone(),
         steps,
-        copies: a.copies,
+        copies,
         seed: a.seed,
         eval_episodes: a.eval_episodes,
         listen: match &a.listen {

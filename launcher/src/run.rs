@@ -239,8 +239,8 @@ fn supervise(procs: &mut [Proc], cancel: &AtomicBool, progress: &mut Progress) -
             wait_all(procs, Duration::from_secs(15));
             return Ok(Outcome::Interrupted);
         }
-        for i in 0..procs.len() {
-            if let Some(status) = procs[i].poll() {
+        for (i, p) in procs.iter_mut().enumerate() {
+            if let Some(status) = p.poll() {
                 let env_finished_ok = i == 0 && status.success();
                 let agent_after_env = i > 0 && env_done_at.is_some() && status.success();
                 if env_finished_ok {
@@ -258,7 +258,6 @@ fn supervise(procs: &mut [Proc], cancel: &AtomicBool, progress: &mut Progress) -
                         continue;
                     }
                 }
-                let p = &procs[i];
                 progress.finish("failed");
                 bail!(
                     "{} exited unexpectedly ({status}); last lines of {}:\n{}",

@@ -405,8 +405,15 @@ fn an_agent_that_stops_answering_costs_only_the_step_deadline() {
     // While both answer, a step takes a round trip; once agent 1 is silent (but still
     // present), every step waits for the deadline — and not much longer.
     let fast = step_times(&s0, 0..STOP_AT - 1);
-    assert!(median(&fast) < Duration::from_millis(40), "healthy steps: median {:?}", median(&fast));
     let slow = step_times(&s0, STOP_AT..STEPS - 1);
+    eprintln!(
+        "[e2e] step times: answered median {:?}; one agent silent: median {:?}, min {:?}, max {:?}",
+        median(&fast),
+        median(&slow),
+        slow.iter().min().unwrap(),
+        slow.iter().max().unwrap()
+    );
+    assert!(median(&fast) < Duration::from_millis(40), "healthy steps: median {:?}", median(&fast));
     for (i, d) in slow.iter().enumerate() {
         let t = STOP_AT + i as u64;
         assert!(*d >= DEADLINE * 9 / 10, "step {t} took {d:?}: less than the {DEADLINE:?} deadline");
@@ -468,6 +475,12 @@ fn a_vanished_agent_is_not_waited_for_and_is_back_when_it_returns() {
 
     // Gone: the server does not wait for it (steps go at agent 0's pace, not the deadline).
     let gone = step_times(&s0, VANISH_AT + 1..RETURN_AT - 1);
+    eprintln!(
+        "[e2e] step times while agent 1 was gone: median {:?}, mean {:?}, max {:?}",
+        median(&gone),
+        mean(&gone),
+        gone.iter().max().unwrap()
+    );
     assert!(
         median(&gone) < Duration::from_millis(30) && mean(&gone) < DEADLINE / 2,
         "steps while agent 1 was gone: median {:?}, mean {:?} (deadline {DEADLINE:?})",
@@ -486,6 +499,7 @@ fn a_vanished_agent_is_not_waited_for_and_is_back_when_it_returns() {
     let r = read_report(&scratch, STEPS);
     let missed = json_u64s(&r, "/counters/missed_actions");
     let absent = json_u64s(&r, "/counters/absent_steps");
+    eprintln!("[e2e] missed {missed:?}, absent {absent:?}");
     assert_eq!((missed[0], absent[0]), (0, 0), "agent 0 answered every step: {r:#}");
     let gone_steps = RETURN_AT - VANISH_AT;
     assert!(

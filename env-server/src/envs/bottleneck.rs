@@ -11,8 +11,9 @@
 //! * 2 agents (as in gym-multigrid's `BottleneckGame2A7x5F`): agent 0 starts at (1, 1)
 //!   with its goal zone (1, 3) and (2, 3) — the corner of the other room plus one cell
 //!   inward; agent 1 starts at (5, 3) with goal zone (5, 1) and (4, 1).
-//! * 3 or 4 agents: the agents start on distinct corners drawn at random from the four
-//!   room corners, and an agent's goal is the whole opposite row (`x = 1..5`).
+//! * 3 or 4 agents: agent k starts on corner k of (1, 1), (5, 1), (1, 3), (5, 3) (or, with
+//!   `random_starts`, on distinct corners drawn at random each episode), and an agent's
+//!   goal is the whole opposite row (`x = 1..5`).
 //!
 //! Actions: stay, right, down, left, up. Reward per agent: `−1/max_steps` every step,
 //! `+1` the first time it stands on its goal. Success: every agent on its goal at once,
@@ -36,6 +37,7 @@ pub struct Bottleneck {
     /// Whether each agent has already been paid its +1.
     reached: Vec<bool>,
     order: Vec<usize>,
+    random_starts: bool,
 }
 
 impl Bottleneck {
@@ -49,6 +51,7 @@ impl Bottleneck {
             steps: 0,
             reached: vec![false; n],
             order: (0..n).collect(),
+            random_starts: cfg.random_starts,
         };
         env.reset(&mut EnvRng::new(0));
         env
@@ -90,7 +93,9 @@ impl Env for Bottleneck {
             g.set_tile(4, 1, Tile::Goal(0b10));
         } else {
             let mut corners = [0, 1, 2, 3];
-            shuffle(&mut corners, rng);
+            if self.random_starts {
+                shuffle(&mut corners, rng);
+            }
             let mut masks = [0u8; 2]; // goal masks of rows y = 1 and y = 3
             for k in 0..n {
                 let (x, y) = CORNERS[corners[k]];
@@ -185,7 +190,10 @@ mod tests {
     #[test]
     fn three_and_four_agent_starts_are_distinct_corners_with_opposite_row_goals() {
         for n in [3, 4] {
-            let mut e = env(n);
+            let mut e = Bottleneck::new(&EnvConfig {
+                random_starts: true,
+                ..EnvConfig::new(EnvName::Bottleneck, Some(n)).unwrap()
+            });
             let mut seen = std::collections::HashSet::new();
             let mut r = rng(5);
             for _ in 0..50 {
@@ -210,6 +218,20 @@ mod tests {
                 assert_eq!(e.grid.tile(3, 2), Tile::Floor);
             }
             assert!(seen.len() > 5, "starts are random");
+        }
+    }
+
+    #[test]
+    fn fixed_starts_put_agent_k_on_corner_k() {
+        for n in [3, 4] {
+            let mut e = env(n);
+            let mut r = rng(9);
+            for _ in 0..20 {
+                e.reset(&mut r);
+                for k in 0..n {
+                    assert_eq!(e.grid.agent_pos(k), CORNERS[k]);
+                }
+            }
         }
     }
 

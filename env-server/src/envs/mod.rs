@@ -166,6 +166,11 @@ pub struct EnvConfig {
     pub lbf_size: usize,
     /// Level-based Foraging food count (default 2).
     pub lbf_food: usize,
+    /// Bottleneck with 3 or 4 agents: draw the start corners at random each episode
+    /// (default false: agent k always starts on corner k, as gym-multigrid's
+    /// `fixed_pos=True`).
+    #[serde(default)]
+    pub random_starts: bool,
 }
 
 impl EnvConfig {
@@ -180,6 +185,7 @@ impl EnvConfig {
             max_steps: None,
             lbf_size: 8,
             lbf_food: 2,
+            random_starts: false,
         };
         cfg.validate()?;
         Ok(cfg)
