@@ -109,7 +109,11 @@ impl Adam {
                 let key = format!("{prefix}{name}");
                 if let Some((_, t)) = tensors.iter().find(|(n, _)| *n == key) {
                     if t.size() != p.size() {
-                        return Err(format!("{key}: shape {:?}, expected {:?}", t.size(), p.size()));
+                        return Err(format!(
+                            "{key}: shape {:?}, expected {:?}",
+                            t.size(),
+                            p.size()
+                        ));
                     }
                     tch::no_grad(|| dst.copy_(t));
                 }
@@ -133,7 +137,10 @@ mod tests {
         loss.backward();
         opt.step(0.1);
         let v: Vec<f32> = Vec::try_from(p.detach()).unwrap();
-        assert!((v[0] - 0.9).abs() < 1e-4 && (v[1] - -1.9).abs() < 1e-4, "{v:?}");
+        assert!(
+            (v[0] - 0.9).abs() < 1e-4 && (v[1] - -1.9).abs() < 1e-4,
+            "{v:?}"
+        );
     }
 
     #[test]
@@ -146,6 +153,9 @@ mod tests {
         let n = opt.clip_grad_norm(1.0);
         assert!((n - 5.0).abs() < 1e-6);
         let g: Vec<f32> = Vec::try_from(p.grad()).unwrap();
-        assert!((g[0] - 0.6).abs() < 1e-5 && (g[1] - 0.8).abs() < 1e-5, "{g:?}");
+        assert!(
+            (g[0] - 0.6).abs() < 1e-5 && (g[1] - 0.8).abs() < 1e-5,
+            "{g:?}"
+        );
     }
 }

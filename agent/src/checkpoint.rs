@@ -122,8 +122,11 @@ fn read_one(path: &Path) -> Result<(Vec<(String, Tensor)>, CheckpointState)> {
     Ok((tensors, state))
 }
 
+/// A loaded checkpoint: its folder, its tensors and its state.
+pub type Loaded = (PathBuf, Vec<(String, Tensor)>, CheckpointState);
+
 /// Loads the newest readable checkpoint in `dir`; `Ok(None)` when there is none.
-pub fn load(dir: &Path) -> Result<Option<(PathBuf, Vec<(String, Tensor)>, CheckpointState)>> {
+pub fn load(dir: &Path) -> Result<Option<Loaded>> {
     let mut candidates = Vec::new();
     if let Ok(name) = fs::read_to_string(dir.join(LATEST)) {
         candidates.push(dir.join(name.trim()));

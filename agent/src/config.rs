@@ -198,9 +198,11 @@ impl AgentConfig {
         Ok(Resolved {
             base: self.clone(),
             k,
-            learning_rate: self
-                .learning_rate
-                .unwrap_or(if small && !crowded { 2.5e-3 } else { 1e-3 }),
+            learning_rate: self.learning_rate.unwrap_or(if small && !crowded {
+                2.5e-3
+            } else {
+                1e-3
+            }),
             num_steps,
             ent_coef: self.ent_coef.unwrap_or(if crowded {
                 0.05

@@ -15,7 +15,14 @@ use crate::Result;
 
 /// Trains a speaker and a listener for `updates` PPO updates with `copies` copies, then
 /// returns the listener's success rate over `eval_episodes` evaluation episodes.
-pub fn referential_game(mode: CommMode, updates: u64, copies: usize, seed: u64, eval_episodes: usize) -> Result<f64> {
+#[allow(clippy::needless_range_loop)] // k indexes several per-agent arrays at once
+pub fn referential_game(
+    mode: CommMode,
+    updates: u64,
+    copies: usize,
+    seed: u64,
+    eval_episodes: usize,
+) -> Result<f64> {
     let cfg = AgentConfig {
         comm: mode,
         k: Some(4),
@@ -34,15 +41,24 @@ pub fn referential_game(mode: CommMode, updates: u64, copies: usize, seed: u64, 
         total_steps: total,
         seed: seed + agent as u64,
     };
-    let mut agents = [Learner::new(cfg.clone(), spec(0))?, Learner::new(cfg.clone(), spec(1))?];
+    let mut agents = [
+        Learner::new(cfg.clone(), spec(0))?,
+        Learner::new(cfg.clone(), spec(1))?,
+    ];
     let mut rng = Pcg64Mcg::seed_from_u64(seed);
     let mut bits: Vec<u8> = (0..copies).map(|_| rng.random_range(0..2)).collect();
     let mut phase = 0u8; // 0: the speaker sees the bit; 1: the listener decides.
     let mut rewards = vec![0.0f32; copies];
     let mut dones = vec![true; copies];
-    let mut last_idx: [Vec<u8>; 2] = [vec![protocol::SILENCE; copies], vec![protocol::SILENCE; copies]];
+    let mut last_idx: [Vec<u8>; 2] = [
+        vec![protocol::SILENCE; copies],
+        vec![protocol::SILENCE; copies],
+    ];
     let mut last_vec: [Vec<f32>; 2] = [vec![0.0; copies * 32], vec![0.0; copies * 32]];
-    let mut msg = [vec![0.0f32; agents[0].msg_in() * copies], vec![0.0f32; agents[1].msg_in() * copies]];
+    let mut msg = [
+        vec![0.0f32; agents[0].msg_in() * copies],
+        vec![0.0f32; agents[1].msg_in() * copies],
+    ];
     let mut successes = 0usize;
     let mut judged = 0usize;
     let train_steps = updates as usize * cfg.num_steps + 1;
@@ -64,9 +80,13 @@ pub fn referential_game(mode: CommMode, updates: u64, copies: usize, seed: u64, 
         for k in 0..2 {
             let other = 1 - k;
             match mode {
-                CommMode::Cluster | CommMode::ClusterSpherical => {
-                    discrete_input(&mut msg[k], &[Some(&last_idx[other])], &dones, copies, cfg.k)
-                }
+                CommMode::Cluster | CommMode::ClusterSpherical => discrete_input(
+                    &mut msg[k],
+                    &[Some(&last_idx[other])],
+                    &dones,
+                    copies,
+                    cfg.k,
+                ),
                 CommMode::Latent | CommMode::Centroid => {
                     latent_input(&mut msg[k], &[Some(&last_vec[other])], &dones, copies, 32)
                 }

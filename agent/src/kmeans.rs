@@ -127,8 +127,8 @@ impl Codebook {
                 absorbed[c] += 1;
             }
         }
-        for c in 0..self.k {
-            self.idle[c] = if absorbed[c] == 0 { self.idle[c] + 1 } else { 0 };
+        for (idle, &a) in self.idle.iter_mut().zip(&absorbed) {
+            *idle = if a == 0 { *idle + 1 } else { 0 };
         }
         if self.reseed {
             self.reseed_empty(data, rng);
@@ -142,7 +142,9 @@ impl Codebook {
         let row = |i: usize| &data[i * self.dim..(i + 1) * self.dim];
         let mut centres = Vec::with_capacity(self.k * self.dim);
         centres.extend_from_slice(row(rng.random_range(0..n)));
-        let mut d2: Vec<f32> = (0..n).map(|i| sq_dist(row(i), &centres[0..self.dim])).collect();
+        let mut d2: Vec<f32> = (0..n)
+            .map(|i| sq_dist(row(i), &centres[0..self.dim]))
+            .collect();
         for c in 1..self.k {
             let total: f64 = d2.iter().map(|&d| d as f64).sum();
             let pick = if total > 0.0 {
@@ -259,7 +261,12 @@ mod tests {
     use rand::SeedableRng;
     use rand_pcg::Pcg64Mcg;
 
-    fn blobs(rng: &mut Pcg64Mcg, centres: &[[f32; 2]], per: usize, spread: f32) -> (Vec<f32>, Vec<usize>) {
+    fn blobs(
+        rng: &mut Pcg64Mcg,
+        centres: &[[f32; 2]],
+        per: usize,
+        spread: f32,
+    ) -> (Vec<f32>, Vec<usize>) {
         let mut data = Vec::new();
         let mut labels = Vec::new();
         for _ in 0..per {
@@ -300,7 +307,10 @@ mod tests {
         assert!(purity(&cb, &data, &labels, 4));
         for t in truth {
             let c = cb.centre(cb.nearest(&t).unwrap());
-            assert!((c[0] - t[0]).abs() < 0.5 && (c[1] - t[1]).abs() < 0.5, "{c:?} vs {t:?}");
+            assert!(
+                (c[0] - t[0]).abs() < 0.5 && (c[1] - t[1]).abs() < 0.5,
+                "{c:?} vs {t:?}"
+            );
         }
     }
 
@@ -329,10 +339,17 @@ mod tests {
             total_churn += churn(&before, &after);
             before = after;
         }
-        assert_eq!(total_churn, 0.0, "indices changed while the data drifted slowly");
+        assert_eq!(
+            total_churn, 0.0,
+            "indices changed while the data drifted slowly"
+        );
         // With decay the centres also followed the drift (5 units in x).
         let c = cb.centre(cb.nearest(&truth[0]).unwrap());
-        assert!((c[0] - truth[0][0]).abs() < 1.5, "{c:?} did not follow {:?}", truth[0]);
+        assert!(
+            (c[0] - truth[0][0]).abs() < 1.5,
+            "{c:?} did not follow {:?}",
+            truth[0]
+        );
     }
 
     #[test]
@@ -349,7 +366,10 @@ mod tests {
         }
         let mut idx = Vec::new();
         cb.assign(&far, &mut idx);
-        assert!(cb.used(&idx) >= 2, "reseeding should put centres where the data is");
+        assert!(
+            cb.used(&idx) >= 2,
+            "reseeding should put centres where the data is"
+        );
         assert!(cb.reseeds >= 1);
     }
 

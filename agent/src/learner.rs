@@ -303,7 +303,11 @@ impl Learner {
     ) -> Result<Option<UpdateStats>> {
         let b = self.spec.copies;
         let d = self.spec.obs_dim;
-        if frame.len() != b * d || rewards.len() != b || dones.len() != b || msg.len() != b * self.msg_in {
+        if frame.len() != b * d
+            || rewards.len() != b
+            || dones.len() != b
+            || msg.len() != b * self.msg_in
+        {
             return Err(Error::Config(format!(
                 "step input sizes: frame {} (want {}), rewards {}, dones {} (want {b}), msg {} (want {})",
                 frame.len(),
@@ -332,10 +336,10 @@ impl Learner {
             }
             self.pending = false;
         } else if !train {
-            for c in 0..b {
-                if dones[c] {
-                    self.ep_return[c] = 0.0;
-                    self.ep_len[c] = 0;
+            for ((&done, ret), len) in dones.iter().zip(&mut self.ep_return).zip(&mut self.ep_len) {
+                if done {
+                    *ret = 0.0;
+                    *len = 0;
                 }
             }
         }
@@ -359,8 +363,8 @@ impl Learner {
         }
         self.started = true;
         let obs = Tensor::from_slice(&self.frames).view([b as i64, self.obs_in as i64]);
-        let msg_t = (self.msg_in > 0)
-            .then(|| Tensor::from_slice(msg).view([b as i64, self.msg_in as i64]));
+        let msg_t =
+            (self.msg_in > 0).then(|| Tensor::from_slice(msg).view([b as i64, self.msg_in as i64]));
         // 3. Update when the rollout is full.
         let stats = if self.will_update(train) {
             Some(self.update(&obs, msg_t.as_ref())?)
@@ -372,7 +376,13 @@ impl Learner {
         Ok(stats)
     }
 
-    fn act(&mut self, obs: &Tensor, msg_t: Option<&Tensor>, msg: &[f32], train: bool) -> Result<()> {
+    fn act(
+        &mut self,
+        obs: &Tensor,
+        msg_t: Option<&Tensor>,
+        msg: &[f32],
+        train: bool,
+    ) -> Result<()> {
         let b = self.spec.copies;
         let a = self.spec.actions;
         if self.mode == CommMode::Random {
@@ -495,9 +505,8 @@ impl Learner {
         let lr = c.learning_rate * frac.max(0.02);
         // Flatten.
         let b_obs = Tensor::from_slice(&self.rollout.obs).view([n as i64, self.obs_in as i64]);
-        let b_msg = (self.msg_in > 0).then(|| {
-            Tensor::from_slice(&self.rollout.msg).view([n as i64, self.msg_in as i64])
-        });
+        let b_msg = (self.msg_in > 0)
+            .then(|| Tensor::from_slice(&self.rollout.msg).view([n as i64, self.msg_in as i64]));
         let b_actions = Tensor::from_slice(&self.rollout.actions);
         let b_logprobs = Tensor::from_slice(&self.rollout.logprobs);
         let b_adv = Tensor::from_slice(&adv);

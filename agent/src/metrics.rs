@@ -25,7 +25,10 @@ impl MetricsWriter {
             } else if !text.ends_with('\n') {
                 // A row cut short (power loss, full disk): drop it so that every row is whole.
                 let keep = text.rfind('\n').map_or(0, |i| i + 1);
-                OpenOptions::new().write(true).open(&path)?.set_len(keep as u64)?;
+                OpenOptions::new()
+                    .write(true)
+                    .open(&path)?
+                    .set_len(keep as u64)?;
             }
         }
         let fresh = !path.exists();
@@ -81,7 +84,12 @@ mod tests {
         w.row(&[1.0, 0.5]).unwrap();
         drop(w);
         // A torn row, as a SIGKILL mid-write could leave.
-        std::fs::OpenOptions::new().append(true).open(&p).unwrap().write_all(b"2,0.").unwrap();
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(&p)
+            .unwrap()
+            .write_all(b"2,0.")
+            .unwrap();
         let mut w = MetricsWriter::open(&p, cols).unwrap();
         w.row(&[3.0, f64::NAN]).unwrap();
         let text = std::fs::read_to_string(&p).unwrap();

@@ -65,9 +65,10 @@ impl Policy {
         let joint = if msg_enc.is_some() { 2 * h } else { h };
         let actor = linear(p / "actor", joint, shape.actions, 0.01);
         let critic = linear(p / "critic", joint, 1, 1.0);
-        let radius = shape
-            .spherical
-            .then(|| p.sub("scale_norm").var("r", &[1], nn::Init::Const((h as f64).sqrt())));
+        let radius = shape.spherical.then(|| {
+            p.sub("scale_norm")
+                .var("r", &[1], nn::Init::Const((h as f64).sqrt()))
+        });
         Self {
             obs_enc,
             msg_enc,
@@ -134,12 +135,19 @@ mod tests {
     #[test]
     fn radius_is_learned() {
         let vs = nn::VarStore::new(tch::Device::Cpu);
-        let shape = NetShape { obs_in: 4, msg_in: 0, hidden: 8, actions: 3, spherical: true };
+        let shape = NetShape {
+            obs_in: 4,
+            msg_in: 0,
+            hidden: 8,
+            actions: 3,
+            spherical: true,
+        };
         let p = Policy::new(&vs.root(), shape);
         let names: Vec<String> = vs.variables().into_keys().collect();
         assert!(names.iter().any(|n| n == "scale_norm.r"), "{names:?}");
         let z = p.encode_obs(&Tensor::ones([5, 4], (Kind::Float, tch::Device::Cpu)));
-        let norms: Vec<f32> = Vec::try_from(z.norm_scalaropt_dim(2, [1i64].as_slice(), false)).unwrap();
+        let norms: Vec<f32> =
+            Vec::try_from(z.norm_scalaropt_dim(2, [1i64].as_slice(), false)).unwrap();
         for n in norms {
             assert!((n - 8f32.sqrt()).abs() < 1e-4);
         }
@@ -148,7 +156,13 @@ mod tests {
     #[test]
     fn shapes_with_and_without_messages() {
         let vs = nn::VarStore::new(tch::Device::Cpu);
-        let shape = NetShape { obs_in: 6, msg_in: 9, hidden: 32, actions: 5, spherical: false };
+        let shape = NetShape {
+            obs_in: 6,
+            msg_in: 9,
+            hidden: 32,
+            actions: 5,
+            spherical: false,
+        };
         let p = Policy::new(&vs.root(), shape);
         let z = p.encode_obs(&Tensor::zeros([4, 6], (Kind::Float, tch::Device::Cpu)));
         let m = Tensor::zeros([4, 9], (Kind::Float, tch::Device::Cpu));

@@ -84,7 +84,11 @@ impl<T> Inbox<T> {
         }
     }
     fn get(&self, step: u64) -> Option<&T> {
-        self.recent.iter().rev().find(|(s, _)| *s == step).map(|(_, v)| v)
+        self.recent
+            .iter()
+            .rev()
+            .find(|(s, _)| *s == step)
+            .map(|(_, v)| v)
     }
 }
 
@@ -225,12 +229,14 @@ fn subscribe(
     subs.push(
         session
             .declare_subscriber(keys.episodes())
-            .callback(move |s| match decode::<EpisodeStats>(&s.payload().to_bytes(), &e) {
-                Ok(st) => {
-                    let _ = t.send(Event::Episodes(st));
-                }
-                Err(err) => f.record(s.key_expr().as_str(), &err),
-            })
+            .callback(
+                move |s| match decode::<EpisodeStats>(&s.payload().to_bytes(), &e) {
+                    Ok(st) => {
+                        let _ = t.send(Event::Episodes(st));
+                    }
+                    Err(err) => f.record(s.key_expr().as_str(), &err),
+                },
+            )
             .wait()
             .map_err(z)?,
     );
@@ -238,11 +244,13 @@ fn subscribe(
     subs.push(
         session
             .declare_subscriber(keys.control())
-            .callback(move |s| match decode::<Control>(&s.payload().to_bytes(), &Expect::default()) {
-                Ok(Control::Shutdown { reason }) => {
-                    let _ = t.send(Event::Shutdown(reason));
+            .callback(move |s| {
+                match decode::<Control>(&s.payload().to_bytes(), &Expect::default()) {
+                    Ok(Control::Shutdown { reason }) => {
+                        let _ = t.send(Event::Shutdown(reason));
+                    }
+                    Err(err) => f.record(s.key_expr().as_str(), &err),
                 }
-                Err(err) => f.record(s.key_expr().as_str(), &err),
             })
             .wait()
             .map_err(z)?,
@@ -275,8 +283,7 @@ pub fn run(args: Args) -> Result<()> {
         .run_dir
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("agent-{me}")));
-    std::fs::create_dir_all(&run_dir)
-        .with_context(|| format!("creating {}", run_dir.display()))?;
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let ckpt_dir = run_dir.join("checkpoints");
 
     let cancel = Arc::new(AtomicBool::new(false));
@@ -300,7 +307,10 @@ pub fn run(args: Args) -> Result<()> {
     let info = query_info(&session, &keys, Duration::from_secs(args.join_timeout_s))?;
     let n = info.agents as usize;
     if me >= n {
-        bail!("--id {me} is out of range: run {} has {n} agents (ids 0..{n})", args.run);
+        bail!(
+            "--id {me} is out of range: run {} has {n} agents (ids 0..{n})",
+            args.run
+        );
     }
     let cfg = args.cfg.resolve(&info.env, info.agents as usize)?;
     let spec = LearnerSpec {
@@ -334,7 +344,9 @@ pub fn run(args: Args) -> Result<()> {
                 learner.restore(&tensors, state.learner)?;
                 tracing::info!(agent = me, path = %path.display(), update = learner.updates(), "resumed");
             }
-            None => tracing::info!(agent = me, dir = %ckpt_dir.display(), "no checkpoint to resume from; starting fresh"),
+            None => {
+                tracing::info!(agent = me, dir = %ckpt_dir.display(), "no checkpoint to resume from; starting fresh")
+            }
         }
     }
     std::fs::write(
@@ -414,9 +426,20 @@ struct Node {
 }
 
 impl Node {
-    fn new(args: &Args, learner: Learner, run_dir: PathBuf, ckpt_dir: PathBuf, n: usize) -> Result<Self> {
+    fn new(
+        args: &Args,
+        learner: Learner,
+        run_dir: PathBuf,
+        ckpt_dir: PathBuf,
+        n: usize,
+    ) -> Result<Self> {
         let mut columns: Vec<String> = vec!["global_step".into(), "update".into()];
-        columns.extend(UpdateStats::default().named().iter().map(|(k, _)| k.to_string()));
+        columns.extend(
+            UpdateStats::default()
+                .named()
+                .iter()
+                .map(|(k, _)| k.to_string()),
+        );
         columns.extend(
             [
                 "charts/success_rate",
@@ -497,11 +520,13 @@ impl Node {
     }
 
     fn have_messages(&self, step: u64) -> bool {
-        (0..self.n).filter(|&j| j != self.me && self.alive[j]).all(|j| match self.mode {
-            CommMode::Cluster | CommMode::ClusterSpherical => self.inbox[j].get(step).is_some(),
-            CommMode::Latent | CommMode::Centroid => self.latent_inbox[j].get(step).is_some(),
-            CommMode::None | CommMode::Random => true,
-        })
+        (0..self.n)
+            .filter(|&j| j != self.me && self.alive[j])
+            .all(|j| match self.mode {
+                CommMode::Cluster | CommMode::ClusterSpherical => self.inbox[j].get(step).is_some(),
+                CommMode::Latent | CommMode::Centroid => self.latent_inbox[j].get(step).is_some(),
+                CommMode::None | CommMode::Random => true,
+            })
     }
 
     fn run_loop(
@@ -540,7 +565,11 @@ impl Node {
                 }
                 if let Some(o) = newer {
                     if o.step > obs.step {
-                        tracing::debug!(agent = self.me, skipped = obs.step, "fell behind; skipping an observation");
+                        tracing::debug!(
+                            agent = self.me,
+                            skipped = obs.step,
+                            "fell behind; skipping an observation"
+                        );
                         obs = o;
                     }
                 }
@@ -589,7 +618,10 @@ impl Node {
             CommMode::Cluster | CommMode::ClusterSpherical => {
                 let rec: Vec<Option<&[u8]>> = others
                     .iter()
-                    .map(|&j| prev.and_then(|p| self.inbox[j].get(p)).map(|v| v.as_slice()))
+                    .map(|&j| {
+                        prev.and_then(|p| self.inbox[j].get(p))
+                            .map(|v| v.as_slice())
+                    })
                     .collect();
                 self.silences += rec.iter().filter(|r| r.is_none()).count() as u64 * (t > 0) as u64;
                 discrete_input(&mut self.msg_in, &rec, &obs.dones, b, self.k);
@@ -597,7 +629,10 @@ impl Node {
             CommMode::Latent | CommMode::Centroid => {
                 let rec: Vec<Option<&[f32]>> = others
                     .iter()
-                    .map(|&j| prev.and_then(|p| self.latent_inbox[j].get(p)).map(|v| v.as_slice()))
+                    .map(|&j| {
+                        prev.and_then(|p| self.latent_inbox[j].get(p))
+                            .map(|v| v.as_slice())
+                    })
                     .collect();
                 self.silences += rec.iter().filter(|r| r.is_none()).count() as u64 * (t > 0) as u64;
                 latent_input(&mut self.msg_in, &rec, &obs.dones, b, self.hidden);
@@ -669,7 +704,10 @@ impl Node {
 
     fn after_update(&mut self, s: &UpdateStats, pubs: &mut Pubs, faults: &FaultLog) -> Result<()> {
         let now = Instant::now();
-        let dt = now.duration_since(self.last_update_at).as_secs_f64().max(1e-9);
+        let dt = now
+            .duration_since(self.last_update_at)
+            .as_secs_f64()
+            .max(1e-9);
         let sps = (s.global_step - self.last_update_step) as f64 / dt;
         self.last_update_at = now;
         self.last_update_step = s.global_step;
@@ -695,7 +733,8 @@ impl Node {
         ];
         row.extend(extra.iter().map(|(_, v)| *v));
         self.metrics.row(&row)?;
-        let mut values: Vec<(String, f64)> = named.iter().map(|(k, v)| (k.to_string(), *v)).collect();
+        let mut values: Vec<(String, f64)> =
+            named.iter().map(|(k, v)| (k.to_string(), *v)).collect();
         values.extend(extra.iter().map(|(k, v)| (k.to_string(), *v)));
         encode_into(
             &TrainStats {
@@ -707,8 +746,16 @@ impl Node {
             &mut pubs.buf,
         );
         bus::put(&pubs.train, &pubs.buf);
-        tracing::debug!(agent = self.me, update = s.update, global_step = s.global_step, ret = s.episodic_return, success, sps, "update");
-        if s.update % self.checkpoint_every == 0 {
+        tracing::debug!(
+            agent = self.me,
+            update = s.update,
+            global_step = s.global_step,
+            ret = s.episodic_return,
+            success,
+            sps,
+            "update"
+        );
+        if s.update.is_multiple_of(self.checkpoint_every) {
             self.checkpoint()?;
         }
         Ok(())

@@ -8,6 +8,7 @@ use tch::{Kind, Tensor};
 /// `terminal[t*B+b]` says the episode of copy b ended after the action at step t;
 /// `next_values` are the values of the observations that follow the last step.
 /// Returns `(advantages, returns)`.
+#[allow(clippy::needless_range_loop)] // b indexes the interleaved rollout, not one slice
 pub fn gae(
     rewards: &[f32],
     values: &[f32],
@@ -90,7 +91,9 @@ pub fn ppo_losses(
     let ratio = logratio.exp();
     let (old_approx_kl, approx_kl, clipfrac) = tch::no_grad(|| {
         let old = (-&logratio).mean(Kind::Float).double_value(&[]);
-        let kl = ((&ratio - 1.0) - &logratio).mean(Kind::Float).double_value(&[]);
+        let kl = ((&ratio - 1.0) - &logratio)
+            .mean(Kind::Float)
+            .double_value(&[]);
         let cf = (&ratio - 1.0)
             .abs()
             .gt(c.clip_coef)
@@ -137,7 +140,11 @@ pub fn explained_variance(pred: &[f32], target: &[f32]) -> f64 {
     let mean = |xs: &mut dyn Iterator<Item = f64>| xs.sum::<f64>() / n;
     let my = mean(&mut target.iter().map(|&x| x as f64));
     let vy = mean(&mut target.iter().map(|&x| (x as f64 - my).powi(2)));
-    let d: Vec<f64> = target.iter().zip(pred).map(|(&y, &p)| (y - p) as f64).collect();
+    let d: Vec<f64> = target
+        .iter()
+        .zip(pred)
+        .map(|(&y, &p)| (y - p) as f64)
+        .collect();
     let md = mean(&mut d.iter().copied());
     let vd = mean(&mut d.iter().map(|&x| (x - md).powi(2)));
     if vy == 0.0 {
@@ -186,14 +193,24 @@ mod tests {
     fn clipped_surrogate_on_a_small_case() {
         // Ratios e^0.5 ≈ 1.6487 with advantage +1 and e^-0.5 ≈ 0.6065 with advantage −1:
         // both are outside [0.8, 1.2], so the pessimistic (max) term is the clipped one.
-        let c = LossCoefs { clip_coef: 0.2, clip_vloss: false, ent_coef: 0.0, vf_coef: 0.0, norm_adv: false };
+        let c = LossCoefs {
+            clip_coef: 0.2,
+            clip_vloss: false,
+            ent_coef: 0.0,
+            vf_coef: 0.0,
+            norm_adv: false,
+        };
         let old = t(&[0.0, 0.0]);
         let new = t(&[0.5, -0.5]);
         let adv = t(&[1.0, -1.0]);
         let zero = t(&[0.0, 0.0]);
         let l = ppo_losses(&new, &old, &zero, &adv, &zero, &zero, &zero, c);
         // Sample 0: max(−1·1.6487, −1·1.2) = −1.2. Sample 1: max(0.6065, 0.8) = 0.8.
-        assert!((l.pg_loss - (-1.2 + 0.8) / 2.0).abs() < 1e-5, "{}", l.pg_loss);
+        assert!(
+            (l.pg_loss - (-1.2 + 0.8) / 2.0).abs() < 1e-5,
+            "{}",
+            l.pg_loss
+        );
         assert_eq!(l.clipfrac, 1.0);
         let kl = ((0.5f64.exp() - 1.0 - 0.5) + ((-0.5f64).exp() - 1.0 + 0.5)) / 2.0;
         assert!((l.approx_kl - kl).abs() < 1e-5);
@@ -201,7 +218,13 @@ mod tests {
 
     #[test]
     fn value_loss_clipping_takes_the_larger_error() {
-        let c = LossCoefs { clip_coef: 0.2, clip_vloss: true, ent_coef: 0.0, vf_coef: 1.0, norm_adv: false };
+        let c = LossCoefs {
+            clip_coef: 0.2,
+            clip_vloss: true,
+            ent_coef: 0.0,
+            vf_coef: 1.0,
+            norm_adv: false,
+        };
         let zero = t(&[0.0]);
         // old value 0, new 1, return 1: unclipped error 0, clipped (0.2) error 0.64.
         let l = ppo_losses(&zero, &zero, &zero, &zero, &t(&[1.0]), &zero, &t(&[1.0]), c);

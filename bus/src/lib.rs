@@ -39,7 +39,9 @@ impl Error {
 pub type Result<T> = std::result::Result<T, Error>;
 
 /// Zenoh session mode.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Mode {
     /// Peer: talks to the peers it is linked to (default).
@@ -209,7 +211,8 @@ impl FaultLog {
             return;
         };
         let now = Instant::now();
-        let due = st.0.is_none_or(|last| now.duration_since(last) >= self.every);
+        let due =
+            st.0.is_none_or(|last| now.duration_since(last) >= self.every);
         if due {
             let suppressed = st.1;
             *st = (Some(now), 0);

@@ -4,7 +4,9 @@
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// The environment name is not one of the known ones.
-    #[error("unknown environment {0:?}: expected one of bottleneck, closedrooms, redbluedoors, lbf")]
+    #[error(
+        "unknown environment {0:?}: expected one of bottleneck, closedrooms, redbluedoors, lbf"
+    )]
     UnknownEnv(String),
     /// The environment does not support this many agents.
     #[error("environment {env} does not support {agents} agents (supported: {supported})")]

@@ -14,7 +14,11 @@ use env_server::zenoh_bus::ZenohServerBus;
 use protocol::{Expect, Keys, RunInfo, MAX_COPIES};
 
 #[derive(Parser)]
-#[command(name = "env-server", version, about = "The ClusterComm environment server")]
+#[command(
+    name = "env-server",
+    version,
+    about = "The ClusterComm environment server"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -194,10 +198,18 @@ fn render(env: &EnvArgs, seed: u64, steps: usize) -> Result<()> {
             .collect();
         let names: Vec<&str> = actions
             .iter()
-            .map(|&a| spec.action_names.get(a as usize).map_or("?", |s| s.as_ref()))
+            .map(|&a| {
+                spec.action_names
+                    .get(a as usize)
+                    .map_or("?", |s| s.as_ref())
+            })
             .collect();
         v.step(&actions);
-        println!("actions: {names:?}; rewards: {:?}; done: {}", v.rewards(), v.dones()[0]);
+        println!(
+            "actions: {names:?}; rewards: {:?}; done: {}",
+            v.rewards(),
+            v.dones()[0]
+        );
         show(&v, t);
     }
     Ok(())

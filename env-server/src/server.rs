@@ -249,10 +249,9 @@ pub fn run(
     let train_start = Instant::now();
     let mut last_counters = Instant::now();
     let mut step: u64 = 0;
-    let mut eval_started_at_step = None;
+    let mut closing_rounds: u64 = 0;
     if phase == Phase::Eval {
         (eval_active, eval_started) = start_eval(b, cfg.eval_episodes);
-        eval_started_at_step = Some(0);
     }
 
     loop {
@@ -336,6 +335,29 @@ pub fn run(
                 }
             }
         }
+        // The observation after the last training step closes the agents' last rollout
+        // (its rewards and dones complete the final transition and trigger the update);
+        // the actions that answer it are not applied.
+        if phase == Phase::Train && step >= train_lock_steps {
+            report.train_seconds = train_start.elapsed().as_secs_f64();
+            report.train_env_steps = counters.env_steps;
+            // Step numbers stay monotonic on the bus; the counters count env steps only.
+            step += 1;
+            closing_rounds += 1;
+            if cfg.eval_episodes == 0 {
+                break;
+            }
+            tracing::info!(step, "training budget spent; evaluating");
+            phase = Phase::Eval;
+            venv.reset_all();
+            dones.iter_mut().for_each(|d| *d = true);
+            rewards
+                .iter_mut()
+                .for_each(|r| r.iter_mut().for_each(|x| *x = 0.0));
+            missed.iter_mut().for_each(|m| *m = false);
+            (eval_active, eval_started) = start_eval(b, cfg.eval_episodes);
+            continue;
+        }
         // 3. Step every copy.
         let records = venv.step(&actions);
         let mut finished = Vec::new();
@@ -384,7 +406,7 @@ pub fn run(
         }
         dones.copy_from_slice(venv.dones());
         step += 1;
-        counters.step = step;
+        counters.step = step - closing_rounds;
         if phase == Phase::Train {
             counters.env_steps += b as u64;
         }
@@ -394,31 +416,16 @@ pub fn run(
             last_counters = Instant::now();
             episodes_out.flush()?;
         }
-        // 4. Phase changes.
-        if phase == Phase::Train && step >= train_lock_steps {
-            report.train_seconds = train_start.elapsed().as_secs_f64();
-            report.train_env_steps = counters.env_steps;
-            if cfg.eval_episodes == 0 {
-                break;
-            }
-            tracing::info!(step, "training budget spent; evaluating");
-            phase = Phase::Eval;
-            venv.reset_all();
-            dones.iter_mut().for_each(|d| *d = true);
-            rewards.iter_mut().for_each(|r| r.iter_mut().for_each(|x| *x = 0.0));
-            (eval_active, eval_started) = start_eval(b, cfg.eval_episodes);
-            eval_started_at_step = Some(step);
-        }
+        // 4. The end of the evaluation.
         if phase == Phase::Eval && eval_acc.n >= cfg.eval_episodes {
             break;
         }
     }
-    let _ = eval_started_at_step;
     if phase == Phase::Train && report.train_seconds == 0.0 {
         report.train_seconds = train_start.elapsed().as_secs_f64();
         report.train_env_steps = counters.env_steps;
     }
-    report.steps = step;
+    report.steps = step - closing_rounds;
     report.train = train_acc.summary();
     report.train_last = last_share(&train_records);
     if phase == Phase::Eval && !report.interrupted {

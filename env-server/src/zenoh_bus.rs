@@ -89,7 +89,10 @@ impl ZenohServerBus {
                                 state: s.state,
                             });
                         }
-                        Ok(s) => f.record(key, &format!("status of agent {} on agent {agent}'s key", s.agent)),
+                        Ok(s) => f.record(
+                            key,
+                            &format!("status of agent {} on agent {agent}'s key", s.agent),
+                        ),
                         Err(err) => f.record(key, &err),
                     }
                 })
@@ -114,7 +117,10 @@ impl ZenohServerBus {
         let info = session
             .declare_queryable(keys.info())
             .callback(move |query| {
-                if let Err(e) = query.reply(query.key_expr().clone(), info_bytes.clone()).wait() {
+                if let Err(e) = query
+                    .reply(query.key_expr().clone(), info_bytes.clone())
+                    .wait()
+                {
                     tracing::warn!(error = %e, "cannot answer the info query");
                 }
             })

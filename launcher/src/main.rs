@@ -14,7 +14,11 @@ use launcher::summary;
 use protocol::Keys;
 
 #[derive(Parser)]
-#[command(name = "launcher", version, about = "Train and evaluate ClusterComm teams: one env-server process and one process per agent on a zenoh bus")]
+#[command(
+    name = "launcher",
+    version,
+    about = "Train and evaluate ClusterComm teams: one env-server process and one process per agent on a zenoh bus"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -88,7 +92,14 @@ struct EvalArgs {
     quiet: bool,
 }
 
-const COMM_MODES: [&str; 6] = ["none", "latent", "cluster", "cluster-spherical", "centroid", "random"];
+const COMM_MODES: [&str; 6] = [
+    "none",
+    "latent",
+    "cluster",
+    "cluster-spherical",
+    "centroid",
+    "random",
+];
 
 fn default_steps(env: &str, agents: usize) -> u64 {
     match (env, agents) {
@@ -135,7 +146,10 @@ fn main() -> Result<()> {
 }
 
 fn endpoint() -> Result<String> {
-    Ok(format!("tcp/127.0.0.1:{}", bus::free_port().context("finding a free port")?))
+    Ok(format!(
+        "tcp/127.0.0.1:{}",
+        bus::free_port().context("finding a free port")?
+    ))
 }
 
 fn run_id(dir: &std::path::Path) -> String {
@@ -144,7 +158,13 @@ fn run_id(dir: &std::path::Path) -> String {
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default()
         .chars()
-        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '-' })
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '-'
+            }
+        })
         .take(40)
         .collect();
     format!("{base}-{:08x}", rand::random::<u32>())
@@ -154,15 +174,24 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     let env_cfg = a.env.to_config()?;
     let spec = env_cfg.spec();
     if !COMM_MODES.contains(&a.comm.as_str()) {
-        bail!("unknown --comm {:?}: expected one of {}", a.comm, COMM_MODES.join(", "));
+        bail!(
+            "unknown --comm {:?}: expected one of {}",
+            a.comm,
+            COMM_MODES.join(", ")
+        );
     }
     let copies = a
         .copies
         .unwrap_or_else(|| default_copies(spec.name.as_str(), spec.agents));
     if copies == 0 || copies > protocol::MAX_COPIES {
-        bail!("--copies must be between 1 and {}, got {copies}", protocol::MAX_COPIES);
+        bail!(
+            "--copies must be between 1 and {}, got {copies}",
+            protocol::MAX_COPIES
+        );
     }
-    let steps = a.steps.unwrap_or_else(|| default_steps(spec.name.as_str(), spec.agents));
+    let steps = a
+        .steps
+        .unwrap_or_else(|| default_steps(spec.name.as_str(), spec.agents));
     if steps == 0 && a.eval_episodes == 0 {
         bail!("nothing to do: --steps and --eval-episodes are both 0");
     }
@@ -192,7 +221,9 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
             Some(l) => l.clone(),
             None => endpoint()?,
         },
-        agent_listen: (0..spec.agents).map(|_| endpoint()).collect::<Result<_>>()?,
+        agent_listen: (0..spec.agents)
+            .map(|_| endpoint())
+            .collect::<Result<_>>()?,
         run_dir: run_dir.clone(),
         agent_args: a.agent_args.clone(),
         env_args: a.env_args.clone(),
@@ -217,7 +248,10 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     let outcome = run_with_progress(&cfg, cancel, a.quiet)?;
     let wall = start.elapsed().as_secs_f64();
     if outcome == Outcome::Interrupted {
-        eprintln!("interrupted; checkpoints and metrics so far are in {}", run_dir.display());
+        eprintln!(
+            "interrupted; checkpoints and metrics so far are in {}",
+            run_dir.display()
+        );
         std::process::exit(130);
     }
     let s = summary::write(&cfg, wall)?;
@@ -251,9 +285,15 @@ fn run_with_progress(cfg: &RunConfig, cancel: &Arc<AtomicBool>, quiet: bool) -> 
 
 fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     let path = a.run_dir.join("config.json");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("reading {}: is {} a run folder of `launcher up`?", path.display(), a.run_dir.display()))?;
-    let trained: RunConfig = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "reading {}: is {} a run folder of `launcher up`?",
+            path.display(),
+            a.run_dir.display()
+        )
+    })?;
+    let trained: RunConfig =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
@@ -283,7 +323,10 @@ fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     let mut report_cfg = cfg.clone();
     report_cfg.run_dir = eval_dir.clone();
     let s = summary::write(&report_cfg, start.elapsed().as_secs_f64())?;
-    let e = s.eval.clone().context("the env server wrote no evaluation")?;
+    let e = s
+        .eval
+        .clone()
+        .context("the env server wrote no evaluation")?;
     if a.json {
         println!("{}", serde_json::to_string(&e)?);
     } else {

@@ -35,7 +35,7 @@ impl Progress {
         }
         bar.set_style(
             ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} env steps ({per_sec}, ETA {eta}) {msg}",
+                "{spinner} [{elapsed_precise}] {bar:30} {human_pos}/{human_len} env steps, ETA {eta} | {msg}",
             )
             .expect("valid template"),
         );
@@ -47,7 +47,9 @@ impl Progress {
             if let Ok(sub) = s
                 .declare_subscriber(keys.episodes())
                 .callback(move |sample| {
-                    if let Ok(st) = decode::<EpisodeStats>(&sample.payload().to_bytes(), &Expect::default()) {
+                    if let Ok(st) =
+                        decode::<EpisodeStats>(&sample.payload().to_bytes(), &Expect::default())
+                    {
                         if let Ok(mut g) = sh.lock() {
                             for e in &st.episodes {
                                 match st.phase {
@@ -73,7 +75,9 @@ impl Progress {
             if let Ok(sub) = s
                 .declare_subscriber(keys.env_counters())
                 .callback(move |sample| {
-                    if let Ok(c) = decode::<EnvCounters>(&sample.payload().to_bytes(), &Expect::default()) {
+                    if let Ok(c) =
+                        decode::<EnvCounters>(&sample.payload().to_bytes(), &Expect::default())
+                    {
                         if let Ok(mut g) = sh.lock() {
                             g.env_steps = c.env_steps;
                             g.missed = c.missed_actions.iter().sum();
@@ -98,11 +102,12 @@ impl Progress {
         let Ok(g) = self.shared.lock() else { return };
         self.bar.set_position(g.env_steps);
         let n = g.episodes.len();
-        let mut msg = String::new();
+        let secs = self.bar.elapsed().as_secs_f64().max(1e-3);
+        let mut msg = format!("{:.0} steps/s", g.env_steps as f64 / secs);
         if n > 0 {
             let ret = g.episodes.iter().map(|e| e.0).sum::<f64>() / n as f64;
             let succ = g.episodes.iter().filter(|e| e.1).count() as f64 / n as f64;
-            msg = format!("return {ret:.2} success {succ:.2}");
+            msg.push_str(&format!(" | return {ret:.2} success {succ:.2}"));
         }
         if g.eval_done > 0 {
             msg.push_str(&format!(" | eval {}/{}", g.eval_done, self.eval_total));
@@ -116,6 +121,7 @@ impl Progress {
     /// Ends the bar with a word.
     pub fn finish(&mut self, word: &str) {
         self.tick();
-        self.bar.abandon_with_message(format!("{} ({word})", self.bar.message()));
+        self.bar
+            .abandon_with_message(format!("{} ({word})", self.bar.message()));
     }
 }

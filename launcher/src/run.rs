@@ -70,7 +70,10 @@ impl Proc {
             .stdin(Stdio::null())
             .stdout(out)
             .stderr(err)
-            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()))
+            .env(
+                "RUST_LOG",
+                std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()),
+            )
             .env("NO_COLOR", "1")
             .spawn()
             .with_context(|| format!("starting {} ({})", name, bin.display()))?;
@@ -146,24 +149,40 @@ fn check_bin(dir: &Path, name: &str) -> Result<PathBuf> {
 
 /// Starts the env server and the agents of `cfg`, shows progress, and waits for the end.
 /// Every child is stopped before this returns, whatever happens.
-pub fn launch(cfg: &RunConfig, cancel: &Arc<AtomicBool>, progress: &mut Progress) -> Result<Outcome> {
+pub fn launch(
+    cfg: &RunConfig,
+    cancel: &Arc<AtomicBool>,
+    progress: &mut Progress,
+) -> Result<Outcome> {
     let env_bin = check_bin(&cfg.bin_dir, "env-server")?;
     let agent_bin = check_bin(&cfg.bin_dir, "agent")?;
-    let logs = cfg.run_dir.join("logs");
+    let logs = cfg.env_out.as_ref().unwrap_or(&cfg.run_dir).join("logs");
     std::fs::create_dir_all(&logs)?;
 
     let mut env_args = vec!["serve".to_owned()];
     env_args.extend(cfg.env.to_args());
     env_args.extend(
         [
-            "--agents", &cfg.agents.to_string(),
-            "--run", &cfg.run_id,
-            "--copies", &cfg.copies.to_string(),
-            "--seed", &cfg.seed.to_string(),
-            "--train-steps", &cfg.steps.to_string(),
-            "--eval-episodes", &cfg.eval_episodes.to_string(),
-            "--listen", &cfg.listen,
-            "--run-dir", &cfg.env_out.as_ref().unwrap_or(&cfg.run_dir).display().to_string(),
+            "--agents",
+            &cfg.agents.to_string(),
+            "--run",
+            &cfg.run_id,
+            "--copies",
+            &cfg.copies.to_string(),
+            "--seed",
+            &cfg.seed.to_string(),
+            "--train-steps",
+            &cfg.steps.to_string(),
+            "--eval-episodes",
+            &cfg.eval_episodes.to_string(),
+            "--listen",
+            &cfg.listen,
+            "--run-dir",
+            &cfg.env_out
+                .as_ref()
+                .unwrap_or(&cfg.run_dir)
+                .display()
+                .to_string(),
         ]
         .map(String::from),
     );
@@ -173,7 +192,12 @@ pub fn launch(cfg: &RunConfig, cancel: &Arc<AtomicBool>, progress: &mut Progress
     env_args.extend(cfg.env_args.iter().cloned());
 
     let mut procs = Vec::new();
-    procs.push(Proc::spawn("env-server", &env_bin, &env_args, &logs.join("env-server.log"))?);
+    procs.push(Proc::spawn(
+        "env-server",
+        &env_bin,
+        &env_args,
+        &logs.join("env-server.log"),
+    )?);
     for k in 0..cfg.agents {
         let mut a = vec![
             "--run".to_owned(),
@@ -195,7 +219,12 @@ pub fn launch(cfg: &RunConfig, cancel: &Arc<AtomicBool>, progress: &mut Progress
             a.push("--resume".into());
         }
         a.extend(cfg.agent_args.iter().cloned());
-        match Proc::spawn(&format!("agent-{k}"), &agent_bin, &a, &logs.join(format!("agent-{k}.log"))) {
+        match Proc::spawn(
+            &format!("agent-{k}"),
+            &agent_bin,
+            &a,
+            &logs.join(format!("agent-{k}.log")),
+        ) {
             Ok(p) => procs.push(p),
             Err(e) => {
                 stop_all(&mut procs);

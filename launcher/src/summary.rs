@@ -44,7 +44,8 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
     let path = cfg.run_dir.join("env-stats.json");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("reading {} (did the env server finish?)", path.display()))?;
-    let r: ServeReport = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let r: ServeReport =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     let s = Summary {
         env: cfg.env.env.clone(),
         agents: cfg.agents,
@@ -70,7 +71,8 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
 
 /// Writes pretty JSON atomically.
 pub fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
-    env_server::server::write_json_atomic(path, v).with_context(|| format!("writing {}", path.display()))
+    env_server::server::write_json_atomic(path, v)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// The evaluation as a small Markdown table (the paper's columns).
@@ -105,7 +107,12 @@ mod tests {
             env_steps: 100,
             wall_seconds: 1.0,
             env_steps_per_sec: 100.0,
-            eval: Some(EpisodeSummary { episodes: 1000, mean_reward: 0.8234, success_rate: 0.99, mean_steps: 3.051 }),
+            eval: Some(EpisodeSummary {
+                episodes: 1000,
+                mean_reward: 0.8234,
+                success_rate: 0.99,
+                mean_steps: 3.051,
+            }),
             train_last: EpisodeSummary::default(),
             missed_actions: vec![0, 0],
             malformed: 0,

@@ -17,7 +17,8 @@ mod keys;
 mod payload;
 
 pub use codec::{
-    decode, decode_header, encode, encode_into, DecodeError, Expect, Header, Kind, Payload, HEADER_LEN,
+    decode, decode_header, encode, encode_into, DecodeError, Expect, Header, Kind, Payload,
+    HEADER_LEN,
 };
 pub use keys::{KeyError, Keys, Role};
 pub use payload::*;

@@ -176,54 +176,109 @@ fn each_invalid_field_is_rejected() {
     // Batch lengths.
     let mut o = obs();
     o.obs.pop();
-    assert!(matches!(bad(encode(&o)), DecodeError::BatchLength { field: "obs", .. }));
+    assert!(matches!(
+        bad(encode(&o)),
+        DecodeError::BatchLength { field: "obs", .. }
+    ));
     let mut o = obs();
     o.dones.push(true);
-    assert!(matches!(bad(encode(&o)), DecodeError::BatchLength { field: "dones", .. }));
+    assert!(matches!(
+        bad(encode(&o)),
+        DecodeError::BatchLength { field: "dones", .. }
+    ));
     let mut o = obs();
     o.rewards[0] = f32::NAN;
     assert_eq!(bad(encode(&o)), DecodeError::NonFinite("rewards"));
     let mut o = obs();
     o.step = 1001;
-    assert!(matches!(bad(encode(&o)), DecodeError::StepOutOfRange { step: 1001, .. }));
+    assert!(matches!(
+        bad(encode(&o)),
+        DecodeError::StepOutOfRange { step: 1001, .. }
+    ));
     // Actions.
     assert_eq!(
-        bad(encode(&Act { step: 1, actions: vec![0, 5, 0] })),
-        DecodeError::ActionOutOfRange { action: 5, actions: 5 }
+        bad(encode(&Act {
+            step: 1,
+            actions: vec![0, 5, 0]
+        })),
+        DecodeError::ActionOutOfRange {
+            action: 5,
+            actions: 5
+        }
     );
     assert!(matches!(
-        bad(encode(&Act { step: 1, actions: vec![0, 1] })),
-        DecodeError::BatchLength { field: "actions", expected: 3, got: 2 }
+        bad(encode(&Act {
+            step: 1,
+            actions: vec![0, 1]
+        })),
+        DecodeError::BatchLength {
+            field: "actions",
+            expected: 3,
+            got: 2
+        }
     ));
     // Messages: index >= K, wrong batch length.
     assert_eq!(
-        bad(encode(&Msg { step: 1, indices: vec![0, 8, 1] })),
+        bad(encode(&Msg {
+            step: 1,
+            indices: vec![0, 8, 1]
+        })),
         DecodeError::IndexOutOfRange { index: 8, k: 8 }
     );
     assert!(matches!(
-        bad(encode(&Msg { step: 1, indices: vec![0; 4] })),
+        bad(encode(&Msg {
+            step: 1,
+            indices: vec![0; 4]
+        })),
         DecodeError::BatchLength { .. }
     ));
     // Latent: wrong dim, wrong length, NaN.
     assert!(matches!(
-        bad(encode(&Latent { step: 1, dim: 3, values: vec![0.0; 9] })),
+        bad(encode(&Latent {
+            step: 1,
+            dim: 3,
+            values: vec![0.0; 9]
+        })),
         DecodeError::BatchLength { field: "dim", .. }
     ));
     assert!(matches!(
-        bad(encode(&Latent { step: 1, dim: 2, values: vec![0.0; 5] })),
-        DecodeError::BatchLength { field: "values", .. }
+        bad(encode(&Latent {
+            step: 1,
+            dim: 2,
+            values: vec![0.0; 5]
+        })),
+        DecodeError::BatchLength {
+            field: "values",
+            ..
+        }
     ));
     assert_eq!(
-        bad(encode(&Latent { step: 1, dim: 2, values: vec![f32::INFINITY; 6] })),
+        bad(encode(&Latent {
+            step: 1,
+            dim: 2,
+            values: vec![f32::INFINITY; 6]
+        })),
         DecodeError::NonFinite("values")
     );
     // Agent ids.
     assert_eq!(
-        bad(encode(&Status { agent: 2, state: AgentState::Acting, step: 0 })),
-        DecodeError::AgentOutOfRange { agent: 2, agents: 2 }
+        bad(encode(&Status {
+            agent: 2,
+            state: AgentState::Acting,
+            step: 0
+        })),
+        DecodeError::AgentOutOfRange {
+            agent: 2,
+            agents: 2
+        }
     );
     assert!(matches!(
-        bad(encode(&TrainStats { agent: 5, update: 0, global_step: 0, values: vec![] })),
+        bad(encode(&TrainStats {
+            agent: 5,
+            update: 0,
+            global_step: 0,
+            values: vec![]
+        })),
         DecodeError::AgentOutOfRange { .. }
     ));
     assert!(matches!(
@@ -239,10 +294,24 @@ fn each_invalid_field_is_rejected() {
     let ep = |copy, n| EpisodeStats {
         step: 0,
         phase: Phase::Train,
-        episodes: vec![Episode { copy, returns: vec![0.0; n], success: false, steps: 1 }],
+        episodes: vec![Episode {
+            copy,
+            returns: vec![0.0; n],
+            success: false,
+            steps: 1,
+        }],
     };
-    assert!(matches!(bad(encode(&ep(3, 2))), DecodeError::BatchLength { field: "copy", .. }));
-    assert!(matches!(bad(encode(&ep(0, 3))), DecodeError::BatchLength { field: "returns", .. }));
+    assert!(matches!(
+        bad(encode(&ep(3, 2))),
+        DecodeError::BatchLength { field: "copy", .. }
+    ));
+    assert!(matches!(
+        bad(encode(&ep(0, 3))),
+        DecodeError::BatchLength {
+            field: "returns",
+            ..
+        }
+    ));
     let info = RunInfo {
         env: "x".into(),
         agents: 0,
@@ -253,11 +322,25 @@ fn each_invalid_field_is_rejected() {
         max_steps: 1,
         train_steps: 0,
     };
-    assert!(matches!(bad(encode(&info)), DecodeError::AgentOutOfRange { .. }));
-    let info = RunInfo { agents: 2, noop_action: 5, ..info };
-    assert!(matches!(bad(encode(&info)), DecodeError::ActionOutOfRange { .. }));
     assert!(matches!(
-        bad(encode(&EnvCounters { missed_actions: vec![0; 3], absent_steps: vec![0; 2], ..Default::default() })),
+        bad(encode(&info)),
+        DecodeError::AgentOutOfRange { .. }
+    ));
+    let info = RunInfo {
+        agents: 2,
+        noop_action: 5,
+        ..info
+    };
+    assert!(matches!(
+        bad(encode(&info)),
+        DecodeError::ActionOutOfRange { .. }
+    ));
+    assert!(matches!(
+        bad(encode(&EnvCounters {
+            missed_actions: vec![0; 3],
+            absent_steps: vec![0; 2],
+            ..Default::default()
+        })),
         DecodeError::BatchLength { .. }
     ));
 }

@@ -163,7 +163,10 @@ impl Drop for Scratch {
         if std::thread::panicking() {
             if let Some(d) = self.dir.take() {
                 let kept = d.keep();
-                eprintln!("[e2e] test failed: its files are kept in {}", kept.display());
+                eprintln!(
+                    "[e2e] test failed: its files are kept in {}",
+                    kept.display()
+                );
             }
         }
     }

@@ -5,15 +5,19 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use e2e::*;
-use protocol::{
-    decode, encode, Act, Expect, Keys, Latent, Msg, TrainStats, SILENCE,
-};
+use protocol::{decode, encode, Act, Expect, Keys, Latent, Msg, TrainStats, SILENCE};
 
 const COPIES: usize = 16;
 const K: usize = 8;
 const HIDDEN: usize = 32;
 
-fn serve(scratch: &Scratch, name: &str, run: &str, train_steps: u64, eval_episodes: u64) -> EnvServer {
+fn serve(
+    scratch: &Scratch,
+    name: &str,
+    run: &str,
+    train_steps: u64,
+    eval_episodes: u64,
+) -> EnvServer {
     let run_dir = scratch.join(format!("{name}-run"));
     let args = [
         "--env".to_string(),
@@ -37,7 +41,14 @@ fn agent_dir(scratch: &Scratch, k: usize) -> PathBuf {
 
 /// Starts agents 0 and 1 of `run` with `--comm <comm>` and their run folders in the
 /// scratch folder.
-fn agents(scratch: &Scratch, env: &EnvServer, run: &str, comm: &str, extra: &[&str], tag: &str) -> Vec<Child> {
+fn agents(
+    scratch: &Scratch,
+    env: &EnvServer,
+    run: &str,
+    comm: &str,
+    extra: &[&str],
+    tag: &str,
+) -> Vec<Child> {
     (0..2)
         .map(|k| {
             let mut cmd = command(&agent_bin());
@@ -83,10 +94,20 @@ impl Metrics {
             .flexible(true)
             .from_path(path)
             .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
-        let header: Vec<String> = r.headers().expect("a header").iter().map(String::from).collect();
+        let header: Vec<String> = r
+            .headers()
+            .expect("a header")
+            .iter()
+            .map(String::from)
+            .collect();
         let rows: Vec<Vec<String>> = r
             .records()
-            .map(|rec| rec.expect("a CSV record").iter().map(String::from).collect())
+            .map(|rec| {
+                rec.expect("a CSV record")
+                    .iter()
+                    .map(String::from)
+                    .collect()
+            })
             .collect();
         for (i, row) in rows.iter().enumerate() {
             assert_eq!(
@@ -150,9 +171,15 @@ fn check_metrics(dir: &Path) -> Metrics {
     }
     assert!(!m.rows.is_empty(), "{}: no data row", dir.display());
     let steps = m.ints("global_step");
-    assert!(steps.windows(2).all(|w| w[0] < w[1]) && steps[0] > 0, "global_step: {steps:?}");
+    assert!(
+        steps.windows(2).all(|w| w[0] < w[1]) && steps[0] > 0,
+        "global_step: {steps:?}"
+    );
     let updates = m.ints("update");
-    assert!(updates.windows(2).all(|w| w[1] == w[0] + 1), "update: {updates:?}");
+    assert!(
+        updates.windows(2).all(|w| w[1] == w[0] + 1),
+        "update: {updates:?}"
+    );
     for name in ["losses/value_loss", "charts/SPS"] {
         for v in m.values(name) {
             assert!(v.is_some_and(f64::is_finite), "{name}: {v:?}");
@@ -193,7 +220,10 @@ fn cluster_agents_train_write_metrics_and_checkpoints_and_resume() {
     let steps = json_u64(&report, "/steps");
     assert_eq!(json_u64(&report, "/train_env_steps"), 4096, "{report:#}");
     assert!(json_u64(&report, "/train/episodes") > 0, "{report:#}");
-    assert!(report["eval"].is_object(), "env-stats.json has no eval object: {report:#}");
+    assert!(
+        report["eval"].is_object(),
+        "env-stats.json has no eval object: {report:#}"
+    );
     assert_eq!(json_u64(&report, "/eval/episodes"), 100, "{report:#}");
     assert_eq!(report["interrupted"], false);
 
@@ -207,9 +237,12 @@ fn cluster_agents_train_write_metrics_and_checkpoints_and_resume() {
     let mut heard = BTreeSet::new();
     for k in 0..2 {
         let items = per_agent.get(&k).map_or(&[][..], Vec::as_slice);
-        eprintln!("[e2e] agent {k}: {} msg payloads heard in {steps} steps", items.len());
+        eprintln!(
+            "[e2e] agent {k}: {} msg payloads heard in {steps} steps",
+            items.len()
+        );
         assert!(
-            items.len() as u64 >= steps / 2,
+            items.len() as u64 >= steps * 9 / 10,
             "the test heard {} messages from agent {k} in a run of {steps} steps",
             items.len()
         );
@@ -221,15 +254,31 @@ fn cluster_agents_train_write_metrics_and_checkpoints_and_resume() {
                 step: m.step,
                 indices: vec![0; COPIES],
             });
-            assert_eq!(it.bytes.len(), bare.len(), "a msg payload carries more than step and indices");
-            assert!(m.step < steps, "msg of step {} in a run of {steps} steps", m.step);
-            assert!(last.is_none_or(|l| l < m.step), "agent {k}'s messages out of order");
+            assert_eq!(
+                it.bytes.len(),
+                bare.len(),
+                "a msg payload carries more than step and indices"
+            );
+            // Bus step numbers run one past the env steps: the observation that closes
+            // the last training rollout has a number of its own.
+            assert!(
+                m.step <= steps,
+                "msg of step {} in a run of {steps} steps",
+                m.step
+            );
+            assert!(
+                last.is_none_or(|l| l < m.step),
+                "agent {k}'s messages out of order"
+            );
             last = Some(m.step);
             heard.extend(m.indices.iter().copied().filter(|&i| i != SILENCE));
         }
     }
     eprintln!("[e2e] cluster indices heard: {heard:?}");
-    assert!(heard.len() >= 2, "the agents only ever sent the cluster indices {heard:?}");
+    assert!(
+        heard.len() >= 2,
+        "the agents only ever sent the cluster indices {heard:?}"
+    );
     assert!(
         latents.is_empty(),
         "{} payloads on the latent topic in cluster mode",
@@ -256,13 +305,23 @@ fn cluster_agents_train_write_metrics_and_checkpoints_and_resume() {
     // Training statistics reach the bus too.
     for (k, items) in by_agent(&keys, &train.snapshot()) {
         for it in items {
-            let s = decode::<TrainStats>(&it.bytes, &Expect { agents: Some(2), ..Default::default() })
-                .expect("TrainStats decode");
+            let s = decode::<TrainStats>(
+                &it.bytes,
+                &Expect {
+                    agents: Some(2),
+                    ..Default::default()
+                },
+            )
+            .expect("TrainStats decode");
             assert_eq!(s.agent as usize, k);
             assert!(s.values.iter().any(|(n, _)| n == "losses/value_loss"));
         }
     }
-    assert!(!train.is_empty(), "no TrainStats on {}", keys.all("stats/train"));
+    assert!(
+        !train.is_empty(),
+        "no TrainStats on {}",
+        keys.all("stats/train")
+    );
     drop(procs);
     drop(env);
 
@@ -272,16 +331,33 @@ fn cluster_agents_train_write_metrics_and_checkpoints_and_resume() {
     let mut procs2 = agents(&scratch, &env2, &run2, "cluster", &["--resume"], "-resume");
     finish(&mut env2, &mut procs2);
     for (k, p) in procs2.iter().enumerate() {
-        assert!(p.stderr().contains("resumed"), "agent {k} did not log \"resumed\"\n{}", p.log_tail(20));
+        assert!(
+            p.stderr().contains("resumed"),
+            "agent {k} did not log \"resumed\"\n{}",
+            p.log_tail(20)
+        );
         let dir = agent_dir(&scratch, k);
         let (update0, rows0, step0) = first[k];
         let update1 = json_u64(&latest_checkpoint(&dir), "/learner/update");
-        assert!(update1 > update0, "agent {k}: update {update0} before, {update1} after resuming");
+        assert!(
+            update1 > update0,
+            "agent {k}: update {update0} before, {update1} after resuming"
+        );
         let m = check_metrics(&dir);
-        assert!(m.rows.len() > rows0, "agent {k}: no metrics row after resuming");
+        assert!(
+            m.rows.len() > rows0,
+            "agent {k}: no metrics row after resuming"
+        );
         let updates = m.ints("update");
-        assert_eq!(updates[rows0], update0 + 1, "agent {k}: the update counter restarted");
-        assert!(m.ints("global_step")[rows0] > step0, "agent {k}: global_step restarted");
+        assert_eq!(
+            updates[rows0],
+            update0 + 1,
+            "agent {k}: the update counter restarted"
+        );
+        assert!(
+            m.ints("global_step")[rows0] > step0,
+            "agent {k}: global_step restarted"
+        );
         assert_eq!(update1, *updates.last().unwrap());
     }
 }
@@ -299,11 +375,23 @@ fn no_comm_publishes_nothing_on_the_message_topics() {
     let mut procs = agents(&scratch, &env, &run, "none", &[], "");
     finish(&mut env, &mut procs);
     assert_heard_actions(&keys, &acts);
-    assert!(msgs.is_empty(), "{} payloads on the msg topic with --comm none", msgs.len());
-    assert!(latents.is_empty(), "{} payloads on the latent topic with --comm none", latents.len());
+    assert!(
+        msgs.is_empty(),
+        "{} payloads on the msg topic with --comm none",
+        msgs.len()
+    );
+    assert!(
+        latents.is_empty(),
+        "{} payloads on the latent topic with --comm none",
+        latents.len()
+    );
     for k in 0..2 {
         let m = check_metrics(&agent_dir(&scratch, k));
-        assert_eq!(m.ints("comm/msgs_sent").last(), Some(&0), "agent {k} counts sent messages");
+        assert_eq!(
+            m.ints("comm/msgs_sent").last(),
+            Some(&0),
+            "agent {k} counts sent messages"
+        );
     }
 }
 
@@ -320,8 +408,15 @@ fn latent_comm_uses_the_latent_topic_only() {
     let mut procs = agents(&scratch, &env, &run, "latent", &[], "");
     finish(&mut env, &mut procs);
     assert_heard_actions(&keys, &acts);
-    assert!(msgs.is_empty(), "{} payloads on the msg topic with --comm latent", msgs.len());
-    let steps = json_u64(&read_json(&scratch.join("env-server-run/env-stats.json")), "/steps");
+    assert!(
+        msgs.is_empty(),
+        "{} payloads on the msg topic with --comm latent",
+        msgs.len()
+    );
+    let steps = json_u64(
+        &read_json(&scratch.join("env-server-run/env-stats.json")),
+        "/steps",
+    );
     let expect = Expect {
         copies: Some(COPIES),
         latent_dim: Some(HIDDEN),
@@ -330,9 +425,12 @@ fn latent_comm_uses_the_latent_topic_only() {
     let per_agent = by_agent(&keys, &latents.snapshot());
     for k in 0..2 {
         let items = per_agent.get(&k).map_or(&[][..], Vec::as_slice);
-        eprintln!("[e2e] agent {k}: {} latent payloads heard in {steps} steps", items.len());
+        eprintln!(
+            "[e2e] agent {k}: {} latent payloads heard in {steps} steps",
+            items.len()
+        );
         assert!(
-            items.len() as u64 >= steps / 2,
+            items.len() as u64 >= steps * 9 / 10,
             "the test heard {} latent payloads from agent {k} in {steps} steps",
             items.len()
         );
@@ -346,7 +444,11 @@ fn latent_comm_uses_the_latent_topic_only() {
                 dim: HIDDEN as u16,
                 values: vec![0.0; COPIES * HIDDEN],
             });
-            assert_eq!(it.bytes.len(), bare.len(), "a latent payload carries extra fields");
+            assert_eq!(
+                it.bytes.len(),
+                bare.len(),
+                "a latent payload carries extra fields"
+            );
         }
     }
 }
@@ -363,7 +465,10 @@ fn assert_heard_actions(keys: &Keys, acts: &Recorder) {
     for k in 0..2 {
         let items = per_agent.get(&k).map_or(&[][..], Vec::as_slice);
         eprintln!("[e2e] agent {k}: {} act payloads heard", items.len());
-        assert!(!items.is_empty(), "the test heard no action of agent {k}: is it linked to the agents?");
+        assert!(
+            !items.is_empty(),
+            "the test heard no action of agent {k}: is it linked to the agents?"
+        );
         for it in items {
             decode::<Act>(&it.bytes, &expect).unwrap_or_else(|e| panic!("{}: {e}", it.key));
         }
@@ -377,24 +482,60 @@ fn agent_command_line() {
     let bin = agent_bin();
     let help = run_cli(&bin, &["--help"], scratch.path(), "help");
     assert!(help.status.success(), "{help:?}");
-    for flag in ["--run", "--id", "--comm", "--resume", "--run-dir", "--connect", "--listen"] {
-        assert!(help.stdout.contains(flag), "`agent --help` lacks {flag}:\n{}", help.stdout);
+    for flag in [
+        "--run",
+        "--id",
+        "--comm",
+        "--resume",
+        "--run-dir",
+        "--connect",
+        "--listen",
+    ] {
+        assert!(
+            help.stdout.contains(flag),
+            "`agent --help` lacks {flag}:\n{}",
+            help.stdout
+        );
     }
-    let bad = run_cli(&bin, &["--id", "0", "--comm", "bogus"], scratch.path(), "bad-comm");
+    let bad = run_cli(
+        &bin,
+        &["--id", "0", "--comm", "bogus"],
+        scratch.path(),
+        "bad-comm",
+    );
     assert!(!bad.status.success());
-    assert!(bad.stderr.contains("cluster"), "the error should list the modes:\n{}", bad.stderr);
+    assert!(
+        bad.stderr.contains("cluster"),
+        "the error should list the modes:\n{}",
+        bad.stderr
+    );
 
     // Nobody serves the run: a clear error after the join timeout, not a hang.
     let nobody = loopback(free_port());
     let dir = scratch.join("lonely");
     let out = run_cli(
         &bin,
-        &["--run", &run_id("lonely"), "--id", "0", "--join-timeout-s", "1", "--connect", &nobody, "--run-dir", dir.to_str().unwrap()],
+        &[
+            "--run",
+            &run_id("lonely"),
+            "--id",
+            "0",
+            "--join-timeout-s",
+            "1",
+            "--connect",
+            &nobody,
+            "--run-dir",
+            dir.to_str().unwrap(),
+        ],
         scratch.path(),
         "no-server",
     );
     assert!(!out.status.success(), "{out:?}");
-    assert!(out.stderr.contains("no env server answered"), "{}", out.stderr);
+    assert!(
+        out.stderr.contains("no env server answered"),
+        "{}",
+        out.stderr
+    );
 
     // An id the run does not have.
     let run = run_id("badid");
@@ -402,10 +543,59 @@ fn agent_command_line() {
     let dir = scratch.join("agent-5");
     let out = run_cli(
         &bin,
-        &["--run", &run, "--id", "5", "--connect", &env.endpoint, "--run-dir", dir.to_str().unwrap()],
+        &[
+            "--run",
+            &run,
+            "--id",
+            "5",
+            "--connect",
+            &env.endpoint,
+            "--run-dir",
+            dir.to_str().unwrap(),
+        ],
         scratch.path(),
         "bad-id",
     );
     assert!(!out.status.success(), "{out:?}");
-    assert!(out.stderr.contains("--id 5") && out.stderr.contains("2 agents"), "{}", out.stderr);
+    assert!(
+        out.stderr.contains("--id 5") && out.stderr.contains("2 agents"),
+        "{}",
+        out.stderr
+    );
+}
+
+/// Regression: the observation after the last training step used to be missing, so the
+/// last rollout of every budget was never learned from (one rollout: zero updates).
+#[test]
+fn every_full_rollout_of_the_budget_is_learned_from() {
+    let _serial = heavy_lock();
+    let scratch = Scratch::new("lastrollout");
+    let run = run_id("lastrollout");
+    // ClosedRooms rollouts are 32 steps × 16 copies = 512 env steps: exactly 3 rollouts,
+    // with and without an evaluation afterwards.
+    for (tag, eval) in [("", 0u64), ("-eval", 20)] {
+        let run = format!("{run}{tag}");
+        let mut env = serve(&scratch, &format!("env-server{tag}"), &run, 3 * 512, eval);
+        let mut procs = agents(
+            &scratch,
+            &env,
+            &run,
+            "cluster",
+            &["--checkpoint-every", "1"],
+            tag,
+        );
+        finish(&mut env, &mut procs);
+        for k in 0..2 {
+            let dir = agent_dir(&scratch, k);
+            let m = check_metrics(&dir);
+            assert_eq!(m.ints("update").last(), Some(&3), "agent {k}{tag}: updates");
+            let st = latest_checkpoint(&dir);
+            assert_eq!(
+                json_u64(&st, "/learner/update"),
+                3,
+                "agent {k}{tag}: checkpoint"
+            );
+            std::fs::remove_dir_all(&dir).unwrap();
+        }
+    }
 }

@@ -13,8 +13,8 @@ use bus::zenoh::pubsub::Subscriber;
 use bus::zenoh::{Session, Wait};
 use e2e::*;
 use protocol::{
-    decode, encode, Act, Control, EnvCounters, EpisodeStats, Expect, Keys, Msg, Obs, Phase, Role,
-    RunInfo, Status, AgentState, HEADER_LEN,
+    decode, encode, Act, AgentState, Control, EnvCounters, EpisodeStats, Expect, Keys, Msg, Obs,
+    Phase, Role, RunInfo, Status, HEADER_LEN,
 };
 use rand::Rng;
 
@@ -65,7 +65,11 @@ fn query_info(b: &Bus, keys: &Keys) -> RunInfo {
                     .expect("the run info reply decodes");
             }
         }
-        assert!(Instant::now() < end, "no reply on {} within {START_TIMEOUT:?}", keys.info());
+        assert!(
+            Instant::now() < end,
+            "no reply on {} within {START_TIMEOUT:?}",
+            keys.info()
+        );
     }
 }
 
@@ -88,12 +92,15 @@ struct Presence {
 impl Presence {
     fn appear(&mut self) {
         if self.token.is_none() {
-            self.token = Some(bus::alive(&self.session, self.key.clone()).expect("liveliness token"));
+            self.token =
+                Some(bus::alive(&self.session, self.key.clone()).expect("liveliness token"));
         }
     }
     fn vanish(&mut self) {
         if let Some(t) = self.token.take() {
-            t.undeclare().wait().expect("undeclaring the liveliness token");
+            t.undeclare()
+                .wait()
+                .expect("undeclaring the liveliness token");
         }
     }
 }
@@ -176,7 +183,9 @@ impl Scripted {
                 if reply == Reply::Answer {
                     let a = Act {
                         step: obs.step,
-                        actions: (0..copies).map(|_| rng.random_range(0..actions) as u8).collect(),
+                        actions: (0..copies)
+                            .map(|_| rng.random_range(0..actions) as u8)
+                            .collect(),
                     };
                     bus::put(&act, &encode(&a));
                 }
@@ -223,7 +232,11 @@ impl Scripted {
             let _ = s.undeclare().wait();
         }
         let errors = self.errors.lock().unwrap().clone();
-        assert!(errors.is_empty(), "agent {}: observations that did not decode: {errors:?}", self.k);
+        assert!(
+            errors.is_empty(),
+            "agent {}: observations that did not decode: {errors:?}",
+            self.k
+        );
         self.seen()
     }
 }
@@ -237,13 +250,14 @@ impl Drop for Scripted {
     }
 }
 
-/// `seen` covers exactly the steps `0..steps`, in order.
+/// `seen` covers exactly the steps `0..=steps`, in order: `steps` env steps, plus the
+/// observation after the last one, which closes the agents' last rollout.
 fn assert_every_step(seen: &[Seen], steps: u64, who: &str) {
     let got: Vec<u64> = seen.iter().map(|s| s.step).collect();
-    let want: Vec<u64> = (0..steps).collect();
+    let want: Vec<u64> = (0..=steps).collect();
     assert!(
         got == want,
-        "{who} should have seen the observations of steps 0..{steps} once each, in order; got {} \
+        "{who} should have seen the observations of steps 0..={steps} once each, in order; got {} \
          observations: first {:?}, last {:?}",
         got.len(),
         got.first(),
@@ -279,8 +293,14 @@ fn read_report(scratch: &Scratch, lock_steps: u64) -> serde_json::Value {
     assert_eq!(json_u64(&r, "/steps"), lock_steps, "lock-steps done");
     assert_eq!(json_u64(&r, "/counters/step"), lock_steps);
     assert_eq!(json_u64(&r, "/train_env_steps"), lock_steps * COPIES as u64);
-    assert_eq!(json_u64(&r, "/counters/env_steps"), lock_steps * COPIES as u64);
-    assert!(json_u64(&r, "/counters/episodes") > 0, "no episode finished: {r:#}");
+    assert_eq!(
+        json_u64(&r, "/counters/env_steps"),
+        lock_steps * COPIES as u64
+    );
+    assert!(
+        json_u64(&r, "/counters/episodes") > 0,
+        "no episode finished: {r:#}"
+    );
     assert_eq!(
         json_u64(&r, "/train/episodes"),
         json_u64(&r, "/counters/episodes"),
@@ -304,7 +324,7 @@ fn scripted_agents_complete_episodes_and_stats_arrive() {
     assert_eq!((info.agents, info.copies), (2, COPIES as u32));
     assert_eq!(info.train_steps, STEPS * COPIES as u64);
     assert_eq!(info.actions, 5, "ClosedRooms: stay, right, down, left, up");
-    assert!(info.obs_dim > 0 && info.noop_action < 5 as u8);
+    assert!(info.obs_dim > 0 && info.noop_action < 5);
 
     let episodes = env.bus.record(&keys.episodes());
     let counters = env.bus.record(&keys.env_counters());
@@ -318,7 +338,10 @@ fn scripted_agents_complete_episodes_and_stats_arrive() {
         a0.seen().is_empty() && a1.seen().is_empty(),
         "the server published observations before every agent was present"
     );
-    assert!(env.child.try_status().is_none(), "env-server exited while waiting for agents");
+    assert!(
+        env.child.try_status().is_none(),
+        "env-server exited while waiting for agents"
+    );
     a1.appear();
 
     env.child.expect_success(RUN_TIMEOUT);
@@ -327,7 +350,11 @@ fn scripted_agents_complete_episodes_and_stats_arrive() {
     assert_every_step(&s1, STEPS, "agent 1");
     for s in s0.iter().chain(&s1) {
         assert_eq!(s.phase, Phase::Train, "step {}", s.step);
-        assert!(!s.missed, "step {}: an answered action was reported missed", s.step);
+        assert!(
+            !s.missed,
+            "step {}: an answered action was reported missed",
+            s.step
+        );
     }
 
     let r = read_report(&scratch, STEPS);
@@ -349,23 +376,52 @@ fn scripted_agents_complete_episodes_and_stats_arrive() {
         let st = decode::<EpisodeStats>(&item.bytes, &expect)
             .unwrap_or_else(|e| panic!("episode stats do not decode: {e}"));
         assert_eq!(st.phase, Phase::Train);
-        assert!(!st.episodes.is_empty(), "empty episode stats at step {}", st.step);
+        assert!(
+            !st.episodes.is_empty(),
+            "empty episode stats at step {}",
+            st.step
+        );
         for ep in &st.episodes {
-            assert!((1..=16).contains(&ep.steps), "ClosedRooms episodes last 1..=16 steps: {ep:?}");
-            assert!(ep.steps as u64 <= st.step + 1, "episode longer than the run so far: {ep:?}");
+            assert!(
+                (1..=16).contains(&ep.steps),
+                "ClosedRooms episodes last 1..=16 steps: {ep:?}"
+            );
+            assert!(
+                ep.steps as u64 <= st.step + 1,
+                "episode longer than the run so far: {ep:?}"
+            );
         }
         n += st.episodes.len() as u64;
     }
-    assert_eq!(n, total_episodes, "episodes on {} vs env-stats.json", keys.episodes());
+    assert_eq!(
+        n,
+        total_episodes,
+        "episodes on {} vs env-stats.json",
+        keys.episodes()
+    );
 
     // episodes.csv: a header and one row per episode.
     let csv_text = std::fs::read_to_string(scratch.join("run/episodes.csv")).unwrap();
-    assert_eq!(csv_text.lines().count() as u64, total_episodes + 1, "episodes.csv rows");
+    assert_eq!(
+        csv_text.lines().count() as u64,
+        total_episodes + 1,
+        "episodes.csv rows"
+    );
 
     // The final counters and the shutdown reach the bus.
-    let last = counters.snapshot().last().cloned().expect("no EnvCounters were published");
-    let last = decode::<EnvCounters>(&last.bytes, &Expect { agents: Some(2), ..Default::default() })
-        .expect("EnvCounters decode");
+    let last = counters
+        .snapshot()
+        .last()
+        .cloned()
+        .expect("no EnvCounters were published");
+    let last = decode::<EnvCounters>(
+        &last.bytes,
+        &Expect {
+            agents: Some(2),
+            ..Default::default()
+        },
+    )
+    .expect("EnvCounters decode");
     assert_eq!(last.step, STEPS);
     assert_eq!(last.episodes, total_episodes);
     assert_eq!(last.missed_actions, [0, 0]);
@@ -413,17 +469,30 @@ fn an_agent_that_stops_answering_costs_only_the_step_deadline() {
         slow.iter().min().unwrap(),
         slow.iter().max().unwrap()
     );
-    assert!(median(&fast) < Duration::from_millis(40), "healthy steps: median {:?}", median(&fast));
+    assert!(
+        median(&fast) < Duration::from_millis(40),
+        "healthy steps: median {:?}",
+        median(&fast)
+    );
     for (i, d) in slow.iter().enumerate() {
         let t = STOP_AT + i as u64;
-        assert!(*d >= DEADLINE * 9 / 10, "step {t} took {d:?}: less than the {DEADLINE:?} deadline");
-        assert!(*d < Duration::from_secs(1), "step {t} took {d:?}: far more than the deadline");
+        assert!(
+            *d >= DEADLINE * 9 / 10,
+            "step {t} took {d:?}: less than the {DEADLINE:?} deadline"
+        );
+        assert!(
+            *d < Duration::from_secs(1),
+            "step {t} took {d:?}: far more than the deadline"
+        );
     }
     let m = median(&slow);
-    assert!(m < DEADLINE * 2, "steps with a silent agent: median {m:?}, deadline {DEADLINE:?}");
+    assert!(
+        m < DEADLINE * 2,
+        "steps with a silent agent: median {m:?}, deadline {DEADLINE:?}"
+    );
 
     let skipped = s1.iter().filter(|s| !s.answered).count() as u64;
-    assert_eq!(skipped, STEPS - STOP_AT);
+    assert_eq!(skipped, STEPS + 1 - STOP_AT);
     let r = read_report(&scratch, STEPS);
     let missed = json_u64s(&r, "/counters/missed_actions");
     assert_eq!(missed[0], 0, "agent 0 answered every step: {r:#}");
@@ -432,12 +501,23 @@ fn an_agent_that_stops_answering_costs_only_the_step_deadline() {
         "agent 1 skipped {skipped} steps, the server counted {} missed actions",
         missed[1]
     );
-    assert_eq!(json_u64s(&r, "/counters/absent_steps"), [0, 0], "agent 1 kept its token: {r:#}");
+    assert_eq!(
+        json_u64s(&r, "/counters/absent_steps"),
+        [0, 0],
+        "agent 1 kept its token: {r:#}"
+    );
     // Each observation tells its agent whether its previous action was missed: agent 1
     // hears it for every counted miss but the one of the last step (no observation follows).
     let flagged = s1.iter().filter(|s| s.missed).count() as u64;
-    assert_eq!(flagged + 1, missed[1], "missed flags in agent 1's observations");
-    assert!(s0.iter().all(|s| !s.missed), "agent 0 was told it missed a step");
+    assert_eq!(
+        flagged + 1,
+        missed[1],
+        "missed flags in agent 1's observations"
+    );
+    assert!(
+        s0.iter().all(|s| !s.missed),
+        "agent 0 was told it missed a step"
+    );
     assert!(
         s1.iter().filter(|s| s.step > STOP_AT).all(|s| s.missed),
         "agent 1 should be told of every missed step after step {STOP_AT}"
@@ -500,7 +580,11 @@ fn a_vanished_agent_is_not_waited_for_and_is_back_when_it_returns() {
     let missed = json_u64s(&r, "/counters/missed_actions");
     let absent = json_u64s(&r, "/counters/absent_steps");
     eprintln!("[e2e] missed {missed:?}, absent {absent:?}");
-    assert_eq!((missed[0], absent[0]), (0, 0), "agent 0 answered every step: {r:#}");
+    assert_eq!(
+        (missed[0], absent[0]),
+        (0, 0),
+        "agent 0 answered every step: {r:#}"
+    );
     let gone_steps = RETURN_AT - VANISH_AT;
     assert!(
         absent[1].abs_diff(gone_steps) <= 1,
@@ -522,7 +606,11 @@ fn a_vanished_agent_is_not_waited_for_and_is_back_when_it_returns() {
     );
     // Once it answers again, its actions count: no miss is reported to it any more.
     let flagged: Vec<u64> = s1.iter().filter(|s| s.missed).map(|s| s.step).collect();
-    assert_eq!(flagged.len() as u64, missed[1], "missed flags in agent 1's observations: {flagged:?}");
+    assert_eq!(
+        flagged.len() as u64,
+        missed[1],
+        "missed flags in agent 1's observations: {flagged:?}"
+    );
     assert!(
         flagged
             .iter()
@@ -548,7 +636,9 @@ fn garbage_on_the_act_topic_is_counted_and_the_server_keeps_stepping() {
     let a0 = Scripted::spawn(&env.bus, &keys, 0, &info, true, |_, _| Reply::Answer);
     let a1 = Scripted::spawn(&env.bus, &keys, 1, &info, true, |_, _| Reply::Answer);
     assert!(
-        wait_until(RUN_TIMEOUT, || a0.last_step().is_some_and(|s| s >= GARBAGE_AT)),
+        wait_until(RUN_TIMEOUT, || a0
+            .last_step()
+            .is_some_and(|s| s >= GARBAGE_AT)),
         "the run did not reach step {GARBAGE_AT}\n{}",
         env.child.log_tail(20)
     );
@@ -567,16 +657,16 @@ fn garbage_on_the_act_topic_is_counted_and_the_server_keeps_stepping() {
     };
     let good = encode(&valid(step));
     let mut bad: Vec<Vec<u8>> = vec![
-        vec![],                              // empty
-        vec![b'C'],                          // shorter than a header
+        vec![],                                         // empty
+        vec![b'C'],                                     // shorter than a header
         b"CC\x09\x02\x00\x04\x00\x00\x00\x00".to_vec(), // unknown version
         b"XY\x01\x02\x00\x04\x00\x00\x00\x00".to_vec(), // bad magic
-        b"CC\x01\x63\x00".to_vec(),         // unknown kind
+        b"CC\x01\x63\x00".to_vec(),                     // unknown kind
         encode(&Msg {
             step,
             indices: vec![0; COPIES],
         }), // a valid payload of the wrong kind
-        good[..good.len() - 1].to_vec(),    // truncated
+        good[..good.len() - 1].to_vec(),                // truncated
         good[..good.len() / 2].to_vec(),
         good[..HEADER_LEN].to_vec(),
         good[..HEADER_LEN + 1].to_vec(),
@@ -612,7 +702,10 @@ fn garbage_on_the_act_topic_is_counted_and_the_server_keeps_stepping() {
         bad.push(g);
     }
     for g in &bad {
-        assert!(decode::<Act>(g, &server_expect).is_err(), "a garbage payload decodes: {g:?}");
+        assert!(
+            decode::<Act>(g, &server_expect).is_err(),
+            "a garbage payload decodes: {g:?}"
+        );
     }
     let act0 = bus::publisher(env.bus.session(), keys.act(0)).unwrap();
     for g in &bad {
@@ -643,7 +736,10 @@ fn garbage_on_the_act_topic_is_counted_and_the_server_keeps_stepping() {
 
     env.child.expect_success(RUN_TIMEOUT);
     let (s0, s1) = (a0.finish(), a1.finish());
-    assert!(sent_at + 50 < STEPS, "the garbage went out too late (step {sent_at}) to test anything");
+    assert!(
+        sent_at + 50 < STEPS,
+        "the garbage went out too late (step {sent_at}) to test anything"
+    );
     assert_every_step(&s0, STEPS, "agent 0");
     assert_every_step(&s1, STEPS, "agent 1");
     let r = read_report(&scratch, STEPS);
@@ -652,15 +748,27 @@ fn garbage_on_the_act_topic_is_counted_and_the_server_keeps_stepping() {
         sent_bad,
         "every bad payload is counted once (nothing else sent bad ones): {r:#}"
     );
-    assert!(json_u64(&r, "/counters/late_actions") >= 2, "stale actions are late: {r:#}");
+    assert!(
+        json_u64(&r, "/counters/late_actions") >= 2,
+        "stale actions are late: {r:#}"
+    );
     assert_eq!(
         json_u64s(&r, "/counters/missed_actions"),
         [0, 0],
         "garbage must not stall or replace the agents' answers: {r:#}"
     );
     // Logged, but rate-limited.
-    let lines = env.child.stderr().lines().filter(|l| l.contains("dropped a bad payload")).count();
-    assert!(lines >= 1, "bad payloads should be logged\n{}", env.child.log_tail(20));
+    let lines = env
+        .child
+        .stderr()
+        .lines()
+        .filter(|l| l.contains("dropped a bad payload"))
+        .count();
+    assert!(
+        lines >= 1,
+        "bad payloads should be logged\n{}",
+        env.child.log_tail(20)
+    );
     assert!(
         (lines as u64) < sent_bad / 4,
         "{lines} log lines for {sent_bad} bad payloads: the log is not rate-limited"
@@ -674,7 +782,11 @@ fn help_is_printed() {
     let top = run_cli(&bin, &["--help"], scratch.path(), "help");
     assert!(top.status.success(), "{top:?}");
     for sub in ["serve", "rollout", "render", "bench"] {
-        assert!(top.stdout.contains(sub), "`env-server --help` does not list {sub}:\n{}", top.stdout);
+        assert!(
+            top.stdout.contains(sub),
+            "`env-server --help` does not list {sub}:\n{}",
+            top.stdout
+        );
     }
     let serve = run_cli(&bin, &["serve", "--help"], scratch.path(), "serve-help");
     assert!(serve.status.success(), "{serve:?}");
@@ -690,7 +802,11 @@ fn help_is_printed() {
         "--connect",
         "--mode",
     ] {
-        assert!(serve.stdout.contains(flag), "`env-server serve --help` lacks {flag}:\n{}", serve.stdout);
+        assert!(
+            serve.stdout.contains(flag),
+            "`env-server serve --help` lacks {flag}:\n{}",
+            serve.stdout
+        );
     }
 }
 
@@ -700,17 +816,32 @@ fn bad_input_fails_clearly() {
     let bin = env_server_bin();
     let run = |name: &str, args: &[&str]| {
         let out = run_cli(&bin, args, scratch.path(), name);
-        assert!(!out.status.success(), "`env-server {}` should fail: {out:?}", args.join(" "));
+        assert!(
+            !out.status.success(),
+            "`env-server {}` should fail: {out:?}",
+            args.join(" ")
+        );
         out.stderr
     };
     let err = run("unknown-env", &["rollout", "--env", "nope"]);
     assert!(err.contains("nope"), "{err}");
     for name in ["bottleneck", "closedrooms", "redbluedoors", "lbf"] {
-        assert!(err.contains(name), "the error should name the valid env {name}:\n{err}");
+        assert!(
+            err.contains(name),
+            "the error should name the valid env {name}:\n{err}"
+        );
     }
     for args in [
         &["rollout", "--env", "bottleneck", "--agents", "5"][..],
-        &["serve", "--env", "bottleneck", "--agents", "5", "--run", "x"][..],
+        &[
+            "serve",
+            "--env",
+            "bottleneck",
+            "--agents",
+            "5",
+            "--run",
+            "x",
+        ][..],
     ] {
         let err = run("five-agents", args);
         assert!(
@@ -719,16 +850,32 @@ fn bad_input_fails_clearly() {
             args.join(" ")
         );
     }
-    let err = run("three-agents-closedrooms", &["rollout", "--env", "closedrooms", "--agents", "3"]);
+    let err = run(
+        "three-agents-closedrooms",
+        &["rollout", "--env", "closedrooms", "--agents", "3"],
+    );
     assert!(err.contains("closedrooms") && err.contains('3'), "{err}");
     for (name, args) in [
-        ("copies-serve", &["serve", "--env", "closedrooms", "--copies", "0"][..]),
-        ("copies-bench", &["bench", "--env", "closedrooms", "--copies", "0"][..]),
+        (
+            "copies-serve",
+            &["serve", "--env", "closedrooms", "--copies", "0"][..],
+        ),
+        (
+            "copies-bench",
+            &["bench", "--env", "closedrooms", "--copies", "0"][..],
+        ),
     ] {
         let err = run(name, args);
-        assert!(err.contains("--copies"), "`{}` should name --copies:\n{err}", args.join(" "));
+        assert!(
+            err.contains("--copies"),
+            "`{}` should name --copies:\n{err}",
+            args.join(" ")
+        );
     }
-    let err = run("bad-run-id", &["serve", "--env", "closedrooms", "--run", "a/b"]);
+    let err = run(
+        "bad-run-id",
+        &["serve", "--env", "closedrooms", "--run", "a/b"],
+    );
     assert!(err.contains("run id"), "{err}");
     let listen = loopback(free_port());
     let err = run(
@@ -746,9 +893,15 @@ fn bad_input_fails_clearly() {
         ],
     );
     assert!(err.contains("nothing to do"), "{err}");
-    let err = run("no-such-flag", &["serve", "--env", "closedrooms", "--bogus"]);
+    let err = run(
+        "no-such-flag",
+        &["serve", "--env", "closedrooms", "--bogus"],
+    );
     assert!(err.contains("--bogus"), "{err}");
-    let err = run("zero-episodes", &["rollout", "--env", "closedrooms", "--episodes", "0"]);
+    let err = run(
+        "zero-episodes",
+        &["rollout", "--env", "closedrooms", "--episodes", "0"],
+    );
     assert!(err.contains("--episodes"), "{err}");
 }
 
@@ -756,25 +909,58 @@ fn bad_input_fails_clearly() {
 fn rollout_prints_json() {
     let scratch = Scratch::new("rollout");
     let bin = env_server_bin();
-    let args = ["rollout", "--env", "closedrooms", "--episodes", "200", "--seed", "1", "--json"];
+    let args = [
+        "rollout",
+        "--env",
+        "closedrooms",
+        "--episodes",
+        "200",
+        "--seed",
+        "1",
+        "--json",
+    ];
     let out = run_cli(&bin, &args, scratch.path(), "rollout");
     assert!(out.status.success(), "{out:?}");
     let v: serde_json::Value = serde_json::from_str(out.stdout.trim())
         .unwrap_or_else(|e| panic!("stdout is not one JSON object ({e}):\n{}", out.stdout));
-    let keys: Vec<&str> = v.as_object().expect("a JSON object").keys().map(String::as_str).collect();
-    for k in ["env", "agents", "episodes", "mean_reward", "success_rate", "mean_steps"] {
+    let keys: Vec<&str> = v
+        .as_object()
+        .expect("a JSON object")
+        .keys()
+        .map(String::as_str)
+        .collect();
+    for k in [
+        "env",
+        "agents",
+        "episodes",
+        "mean_reward",
+        "success_rate",
+        "mean_steps",
+    ] {
         assert!(keys.contains(&k), "missing key {k} in {v}");
     }
     assert_eq!(v["env"], "closedrooms");
     assert_eq!(v["agents"], 2);
     assert_eq!(v["episodes"], 200);
-    let f = |k: &str| v[k].as_f64().unwrap_or_else(|| panic!("{k} is not a number: {v}"));
+    let f = |k: &str| {
+        v[k].as_f64()
+            .unwrap_or_else(|| panic!("{k} is not a number: {v}"))
+    };
     assert!((0.0..=1.0).contains(&f("success_rate")), "{v}");
-    assert!((0.0..=1.0).contains(&f("mean_reward")), "ClosedRooms rewards are in [0, 1]: {v}");
-    assert!((1.0..=16.0).contains(&f("mean_steps")), "ClosedRooms episodes last 1..=16 steps: {v}");
+    assert!(
+        (0.0..=1.0).contains(&f("mean_reward")),
+        "ClosedRooms rewards are in [0, 1]: {v}"
+    );
+    assert!(
+        (1.0..=16.0).contains(&f("mean_steps")),
+        "ClosedRooms episodes last 1..=16 steps: {v}"
+    );
     // A random policy does not solve ClosedRooms (the paper's Random row is far below 0.5).
     assert!(f("success_rate") < 0.5, "{v}");
     // Same seed, same result.
     let again = run_cli(&bin, &args, scratch.path(), "rollout-again");
-    assert_eq!(out.stdout, again.stdout, "the rollout is not reproducible with the same seed");
+    assert_eq!(
+        out.stdout, again.stdout,
+        "the rollout is not reproducible with the same seed"
+    );
 }

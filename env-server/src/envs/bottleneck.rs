@@ -228,8 +228,8 @@ mod tests {
             let mut r = rng(9);
             for _ in 0..20 {
                 e.reset(&mut r);
-                for k in 0..n {
-                    assert_eq!(e.grid.agent_pos(k), CORNERS[k]);
+                for (k, &corner) in CORNERS.iter().enumerate().take(n) {
+                    assert_eq!(e.grid.agent_pos(k), corner);
                 }
             }
         }
