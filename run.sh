@@ -30,7 +30,17 @@ case "$cmd" in
     test)
         # The end-to-end tests start the real binaries, so build them first.
         cargo build --workspace --bins
-        cargo test --workspace "$@"
+        log=$(mktemp)
+        trap 'rm -f "$log"' EXIT
+        set +e
+        cargo test --workspace --all-targets "$@" 2>&1 | tee "$log"
+        status=${PIPESTATUS[0]}
+        set -e
+        read -r passed failed < <(grep -E '^test result:' "$log" |
+            sed -E 's/.* ([0-9]+) passed; ([0-9]+) failed.*/\1 \2/' |
+            awk '{p += $1; f += $2} END {print p + 0, f + 0}')
+        echo "summary: $passed passed, $failed failed"
+        exit "$status"
         ;;
     bench-lbf)
         exec bash scripts/bench-lbf.sh "$@"
