@@ -6,12 +6,6 @@ use anyhow::Result;
 use clap::Parser;
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,zenoh=warn".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    bus::init_tracing("info,zenoh=warn");
     node::run(node::Args::parse())
 }

@@ -17,7 +17,6 @@ use agent::learner::{Learner, LearnerSpec, UpdateStats};
 use agent::metrics::MetricsWriter;
 use anyhow::{bail, Context, Result};
 use bus::zenoh::pubsub::{Publisher, Subscriber};
-use bus::zenoh::sample::SampleKind;
 use bus::zenoh::{Session, Wait};
 use bus::FaultLog;
 use protocol::{
@@ -159,120 +158,79 @@ fn subscribe(
     faults: &Arc<FaultLog>,
 ) -> Result<Vec<Subscriber<()>>> {
     let n = expect.agents.unwrap_or(0);
-    let mut subs = Vec::new();
-    let z = |e: bus::zenoh::Error| anyhow::anyhow!("zenoh: {e}");
-    let (t, f, e) = (tx.clone(), faults.clone(), expect.clone());
-    subs.push(
-        session
-            .declare_subscriber(keys.obs(me))
-            .callback(move |s| match decode::<Obs>(&s.payload().to_bytes(), &e) {
-                Ok(o) => {
-                    let _ = t.send(Event::Obs(o));
-                }
-                Err(err) => f.record(s.key_expr().as_str(), &err),
-            })
-            .wait()
-            .map_err(z)?,
-    );
-    let (t, f, e, k) = (tx.clone(), faults.clone(), expect.clone(), keys.clone());
-    subs.push(
-        session
-            .declare_subscriber(keys.all("msg"))
-            .callback(move |s| {
-                let key = s.key_expr().as_str();
-                let Some(from) = k.agent_of(key, n) else {
-                    f.record(key, &"key names no agent of this run");
-                    return;
-                };
-                if from == me {
-                    return;
-                }
-                match decode::<Msg>(&s.payload().to_bytes(), &e) {
-                    Ok(msg) => {
-                        let _ = t.send(Event::Msg { from, msg });
-                    }
-                    Err(err) => f.record(key, &err),
-                }
-            })
-            .wait()
-            .map_err(z)?,
-    );
-    let (t, f, e, k) = (tx.clone(), faults.clone(), expect.clone(), keys.clone());
-    subs.push(
-        session
-            .declare_subscriber(keys.all("latent"))
-            .callback(move |s| {
-                let key = s.key_expr().as_str();
-                let Some(from) = k.agent_of(key, n) else {
-                    f.record(key, &"key names no agent of this run");
-                    return;
-                };
-                if from == me {
-                    return;
-                }
-                match decode::<Latent>(&s.payload().to_bytes(), &e) {
-                    Ok(msg) => {
-                        let _ = t.send(Event::Latent { from, msg });
-                    }
-                    Err(err) => f.record(key, &err),
-                }
-            })
-            .wait()
-            .map_err(z)?,
-    );
-    let (t, f) = (tx.clone(), faults.clone());
-    let e = Expect {
+    let stats = Expect {
         agents: expect.agents,
         copies: expect.copies,
         ..Default::default()
     };
-    subs.push(
-        session
-            .declare_subscriber(keys.episodes())
-            .callback(
-                move |s| match decode::<EpisodeStats>(&s.payload().to_bytes(), &e) {
-                    Ok(st) => {
-                        let _ = t.send(Event::Episodes(st));
-                    }
-                    Err(err) => f.record(s.key_expr().as_str(), &err),
-                },
-            )
-            .wait()
-            .map_err(z)?,
-    );
-    let (t, f) = (tx.clone(), faults.clone());
-    subs.push(
-        session
-            .declare_subscriber(keys.control())
-            .callback(move |s| {
-                match decode::<Control>(&s.payload().to_bytes(), &Expect::default()) {
-                    Ok(Control::Shutdown { reason }) => {
-                        let _ = t.send(Event::Shutdown(reason));
-                    }
-                    Err(err) => f.record(s.key_expr().as_str(), &err),
+    let t = [
+        tx.clone(),
+        tx.clone(),
+        tx.clone(),
+        tx.clone(),
+        tx.clone(),
+        tx.clone(),
+    ];
+    let [t0, t1, t2, t3, t4, t5] = t;
+    Ok(vec![
+        bus::subscribe(
+            session,
+            keys.obs(me),
+            expect.clone(),
+            faults.clone(),
+            move |_, o: Obs| {
+                let _ = t0.send(Event::Obs(o));
+            },
+        )?,
+        bus::subscribe_agents(
+            session,
+            keys.all("msg"),
+            keys,
+            n,
+            expect.clone(),
+            faults.clone(),
+            move |from, msg: Msg| {
+                if from != me {
+                    let _ = t1.send(Event::Msg { from, msg });
                 }
-            })
-            .wait()
-            .map_err(z)?,
-    );
-    let (t, k) = (tx.clone(), keys.clone());
-    subs.push(
-        session
-            .liveliness()
-            .declare_subscriber(keys.alive_agents())
-            .history(true)
-            .callback(move |s| {
-                if let Some(agent) = k.agent_of(s.key_expr().as_str(), n) {
-                    let _ = t.send(Event::Peer {
-                        agent,
-                        alive: s.kind() == SampleKind::Put,
-                    });
+            },
+        )?,
+        bus::subscribe_agents(
+            session,
+            keys.all("latent"),
+            keys,
+            n,
+            expect.clone(),
+            faults.clone(),
+            move |from, msg: Latent| {
+                if from != me {
+                    let _ = t2.send(Event::Latent { from, msg });
                 }
-            })
-            .wait()
-            .map_err(z)?,
-    );
-    Ok(subs)
+            },
+        )?,
+        bus::subscribe(
+            session,
+            keys.episodes(),
+            stats,
+            faults.clone(),
+            move |_, st: EpisodeStats| {
+                let _ = t3.send(Event::Episodes(st));
+            },
+        )?,
+        bus::subscribe(
+            session,
+            keys.control(),
+            Expect::default(),
+            faults.clone(),
+            move |_, c: Control| {
+                let Control::Shutdown { reason } = c;
+                let _ = t4.send(Event::Shutdown(reason));
+            },
+        )?,
+        bus::watch_agents(session, keys, n, move |agent, alive| {
+            let _ = t5.send(Event::Peer { agent, alive });
+        })?,
+    ])
 }
 
 /// Runs one agent until the env server says the run is over or a signal arrives.
@@ -289,18 +247,12 @@ pub fn run(args: Args) -> Result<()> {
     let cancel = Arc::new(AtomicBool::new(false));
     let (tx, rx) = std::sync::mpsc::channel::<Event>();
     {
-        let mut signals = signal_hook::iterator::Signals::new([
-            signal_hook::consts::SIGINT,
-            signal_hook::consts::SIGTERM,
-        ])
-        .context("installing signal handlers")?;
         let (c, t) = (cancel.clone(), tx.clone());
-        std::thread::spawn(move || {
-            if signals.forever().next().is_some() {
-                c.store(true, Ordering::Relaxed);
-                let _ = t.send(Event::Signal);
-            }
-        });
+        bus::on_signals(move || {
+            c.store(true, Ordering::Relaxed);
+            let _ = t.send(Event::Signal);
+        })
+        .context("installing signal handlers")?;
     }
 
     let session = bus::open(&args.zenoh).context("opening the zenoh session")?;

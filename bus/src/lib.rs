@@ -13,6 +13,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
+use protocol::{decode, Expect, Keys, Payload};
+use zenoh::pubsub::Subscriber;
 use zenoh::qos::CongestionControl;
 use zenoh::{Session, Wait};
 
@@ -238,6 +240,112 @@ pub fn close(session: Session, timeout: Duration) {
         let _ = tx.send(());
     });
     let _ = rx.recv_timeout(timeout);
+}
+
+/// Subscribes to `key` and hands every payload that decodes and validates against
+/// `expect` to `handler` with its key; the others are counted and logged by `faults`.
+pub fn subscribe<T, F>(
+    session: &Session,
+    key: String,
+    expect: Expect,
+    faults: std::sync::Arc<FaultLog>,
+    handler: F,
+) -> Result<Subscriber<()>>
+where
+    T: Payload,
+    F: Fn(&str, T) + Send + Sync + 'static,
+{
+    session
+        .declare_subscriber(key)
+        .callback(move |sample| {
+            let key = sample.key_expr().as_str();
+            match decode::<T>(&sample.payload().to_bytes(), &expect) {
+                Ok(v) => handler(key, v),
+                Err(e) => faults.record(key, &e),
+            }
+        })
+        .wait()
+        .map_err(Error::zenoh)
+}
+
+/// Like [`subscribe`] on a per-agent key expression (`cc/<run>/<topic>/*`): hands over the
+/// sender's agent id, read from the key; a key that names no agent below `agents` is a
+/// fault.
+pub fn subscribe_agents<T, F>(
+    session: &Session,
+    key: String,
+    keys: &Keys,
+    agents: usize,
+    expect: Expect,
+    faults: std::sync::Arc<FaultLog>,
+    handler: F,
+) -> Result<Subscriber<()>>
+where
+    T: Payload,
+    F: Fn(usize, T) + Send + Sync + 'static,
+{
+    let keys = keys.clone();
+    let f = faults.clone();
+    subscribe(session, key, expect, faults, move |key, v: T| {
+        match keys.agent_of(key, agents) {
+            Some(k) => handler(k, v),
+            None => f.record(key, &"key names no agent of this run"),
+        }
+    })
+}
+
+/// Follows the agents' liveliness tokens (`cc/<run>/alive/agent/*`, history included):
+/// `handler(agent, alive)`.
+pub fn watch_agents<F>(
+    session: &Session,
+    keys: &Keys,
+    agents: usize,
+    handler: F,
+) -> Result<Subscriber<()>>
+where
+    F: Fn(usize, bool) + Send + Sync + 'static,
+{
+    let k = keys.clone();
+    session
+        .liveliness()
+        .declare_subscriber(keys.alive_agents())
+        .history(true)
+        .callback(move |sample| {
+            if let Some(agent) = k.agent_of(sample.key_expr().as_str(), agents) {
+                handler(agent, sample.kind() == zenoh::sample::SampleKind::Put);
+            }
+        })
+        .wait()
+        .map_err(Error::zenoh)
+}
+
+/// Installs the `tracing` subscriber of a binary: logs to stderr, filtered by `RUST_LOG`
+/// or else `default`.
+pub fn init_tracing(default: &str) {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| default.into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+/// Calls `on_signal` (on a thread of its own) at every SIGINT or SIGTERM.
+pub fn on_signals<F>(mut on_signal: F) -> std::io::Result<()>
+where
+    F: FnMut() + Send + 'static,
+{
+    let mut signals = signal_hook::iterator::Signals::new([
+        signal_hook::consts::SIGINT,
+        signal_hook::consts::SIGTERM,
+    ])?;
+    std::thread::spawn(move || {
+        for _ in signals.forever() {
+            on_signal();
+        }
+    });
+    Ok(())
 }
 
 /// A free TCP port on loopback (bound and released; racy by nature, fine for tests and

@@ -112,13 +112,7 @@ struct ServeArgs {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,zenoh=warn".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    bus::init_tracing("info,zenoh=warn");
     match Cli::parse().command {
         Command::Serve(a) => serve(a),
         Command::Rollout {
@@ -235,16 +229,8 @@ fn serve(a: ServeArgs) -> Result<()> {
     let cancel = Arc::new(AtomicBool::new(false));
     {
         let c = cancel.clone();
-        let mut signals = signal_hook::iterator::Signals::new([
-            signal_hook::consts::SIGINT,
-            signal_hook::consts::SIGTERM,
-        ])
-        .context("installing signal handlers")?;
-        std::thread::spawn(move || {
-            if signals.forever().next().is_some() {
-                c.store(true, Ordering::Relaxed);
-            }
-        });
+        bus::on_signals(move || c.store(true, Ordering::Relaxed))
+            .context("installing signal handlers")?;
     }
     let session = bus::open(&a.zenoh).context("opening the zenoh session")?;
     let (tx, rx) = std::sync::mpsc::channel();

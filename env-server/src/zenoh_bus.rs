@@ -6,10 +6,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use bus::zenoh::pubsub::{Publisher, Subscriber};
-use bus::zenoh::sample::SampleKind;
 use bus::zenoh::{Session, Wait};
 use bus::FaultLog;
-use protocol::{decode, encode, Act, Expect, Keys, Role, RunInfo, Status};
+use protocol::{encode, Act, Expect, Keys, Role, RunInfo, Status};
 
 use crate::server::{Event, ServerBus};
 use crate::{Error, Result};
@@ -46,73 +45,55 @@ impl ZenohServerBus {
             .map(|k| pubr(keys.obs(k)))
             .collect::<Result<Vec<_>>>()?;
         let faults = Arc::new(FaultLog::new("env-server", Duration::from_secs(2)));
-        let mut subs = Vec::new();
-
-        let (tx, f, k2, e2) = (events.clone(), faults.clone(), keys.clone(), expect.clone());
-        subs.push(
-            session
-                .declare_subscriber(keys.all("act"))
-                .callback(move |sample| {
-                    let key = sample.key_expr().as_str();
-                    let Some(agent) = k2.agent_of(key, agents) else {
-                        f.record(key, &"key names no agent of this run");
-                        return;
-                    };
-                    match decode::<Act>(&sample.payload().to_bytes(), &e2) {
-                        Ok(a) => {
-                            let _ = tx.send(Event::Act {
-                                agent,
-                                step: a.step,
-                                actions: a.actions,
-                            });
-                        }
-                        Err(err) => f.record(key, &err),
-                    }
-                })
-                .wait()
-                .map_err(z)?,
-        );
-        let (tx, f, k2, e2) = (events.clone(), faults.clone(), keys.clone(), expect.clone());
-        subs.push(
-            session
-                .declare_subscriber(keys.all("status"))
-                .callback(move |sample| {
-                    let key = sample.key_expr().as_str();
-                    let Some(agent) = k2.agent_of(key, agents) else {
-                        f.record(key, &"key names no agent of this run");
-                        return;
-                    };
-                    match decode::<Status>(&sample.payload().to_bytes(), &e2) {
-                        Ok(s) if s.agent as usize == agent => {
-                            let _ = tx.send(Event::Status {
+        let (t0, t1, t2) = (events.clone(), events.clone(), events);
+        let subs = vec![
+            bus::subscribe_agents(
+                session,
+                keys.all("act"),
+                keys,
+                agents,
+                expect.clone(),
+                faults.clone(),
+                move |agent, a: Act| {
+                    let _ = t0.send(Event::Act {
+                        agent,
+                        step: a.step,
+                        actions: a.actions,
+                    });
+                },
+            )
+            .map_err(z)?,
+            {
+                let f = faults.clone();
+                bus::subscribe_agents(
+                    session,
+                    keys.all("status"),
+                    keys,
+                    agents,
+                    expect,
+                    faults.clone(),
+                    move |agent, s: Status| {
+                        if s.agent as usize == agent {
+                            let _ = t1.send(Event::Status {
                                 agent,
                                 state: s.state,
                             });
+                        } else {
+                            let key = format!("status/{agent}");
+                            f.record(
+                                &key,
+                                &format!("status of agent {} on agent {agent}'s key", s.agent),
+                            );
                         }
-                        Ok(s) => f.record(
-                            key,
-                            &format!("status of agent {} on agent {agent}'s key", s.agent),
-                        ),
-                        Err(err) => f.record(key, &err),
-                    }
-                })
-                .wait()
-                .map_err(z)?,
-        );
-        let (tx, k2) = (events, keys.clone());
-        let live = session
-            .liveliness()
-            .declare_subscriber(keys.alive_agents())
-            .history(true)
-            .callback(move |sample| {
-                if let Some(agent) = k2.agent_of(sample.key_expr().as_str(), agents) {
-                    let alive = sample.kind() == SampleKind::Put;
-                    let _ = tx.send(Event::Presence { agent, alive });
-                }
+                    },
+                )
+                .map_err(z)?
+            },
+            bus::watch_agents(session, keys, agents, move |agent, alive| {
+                let _ = t2.send(Event::Presence { agent, alive });
             })
-            .wait()
-            .map_err(z)?;
-        subs.push(live);
+            .map_err(z)?,
+        ];
         let info_bytes = encode(info);
         let info = session
             .declare_queryable(keys.info())

@@ -118,27 +118,11 @@ fn default_copies(env: &str, agents: usize) -> usize {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "warn,zenoh=error".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    bus::init_tracing("warn,zenoh=error");
     let cancel = Arc::new(AtomicBool::new(false));
-    {
-        let mut signals = signal_hook::iterator::Signals::new([
-            signal_hook::consts::SIGINT,
-            signal_hook::consts::SIGTERM,
-        ])
+    let c = cancel.clone();
+    bus::on_signals(move || c.store(true, Ordering::Relaxed))
         .context("installing signal handlers")?;
-        let c = cancel.clone();
-        std::thread::spawn(move || {
-            for _ in signals.forever() {
-                c.store(true, Ordering::Relaxed);
-            }
-        });
-    }
     match Cli::parse().command {
         Command::Up(a) => up(*a, &cancel),
         Command::Eval(a) => eval(a, &cancel),

@@ -5,9 +5,9 @@ use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use bus::zenoh::{Session, Wait};
+use bus::zenoh::Session;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use protocol::{decode, EnvCounters, EpisodeStats, Expect, Keys, Phase};
+use protocol::{EnvCounters, EpisodeStats, Expect, Keys, Phase};
 
 #[derive(Default)]
 struct Shared {
@@ -43,51 +43,46 @@ impl Progress {
         let shared = Arc::new(Mutex::new(Shared::default()));
         let mut subs = Vec::new();
         if let Some(s) = session {
+            // The launcher only watches: a bad stats payload is dropped, counted here.
+            let faults = Arc::new(bus::FaultLog::new("launcher", Duration::from_secs(10)));
             let sh = shared.clone();
-            if let Ok(sub) = s
-                .declare_subscriber(keys.episodes())
-                .callback(move |sample| {
-                    if let Ok(st) =
-                        decode::<EpisodeStats>(&sample.payload().to_bytes(), &Expect::default())
-                    {
-                        if let Ok(mut g) = sh.lock() {
-                            for e in &st.episodes {
-                                match st.phase {
-                                    Phase::Train => {
-                                        let r = e.returns.iter().map(|&x| x as f64).sum::<f64>()
-                                            / e.returns.len().max(1) as f64;
-                                        g.episodes.push_back((r, e.success));
-                                        while g.episodes.len() > 200 {
-                                            g.episodes.pop_front();
-                                        }
-                                    }
-                                    Phase::Eval => g.eval_done += 1,
+            let episodes = bus::subscribe(
+                s,
+                keys.episodes(),
+                Expect::default(),
+                faults.clone(),
+                move |_, st: EpisodeStats| {
+                    let Ok(mut g) = sh.lock() else { return };
+                    for e in &st.episodes {
+                        match st.phase {
+                            Phase::Train => {
+                                let r = e.returns.iter().map(|&x| x as f64).sum::<f64>()
+                                    / e.returns.len().max(1) as f64;
+                                g.episodes.push_back((r, e.success));
+                                while g.episodes.len() > 200 {
+                                    g.episodes.pop_front();
                                 }
                             }
+                            Phase::Eval => g.eval_done += 1,
                         }
                     }
-                })
-                .wait()
-            {
-                subs.push(sub);
-            }
+                },
+            );
             let sh = shared.clone();
-            if let Ok(sub) = s
-                .declare_subscriber(keys.env_counters())
-                .callback(move |sample| {
-                    if let Ok(c) =
-                        decode::<EnvCounters>(&sample.payload().to_bytes(), &Expect::default())
-                    {
-                        if let Ok(mut g) = sh.lock() {
-                            g.env_steps = c.env_steps;
-                            g.missed = c.missed_actions.iter().sum();
-                        }
+            let counters = bus::subscribe(
+                s,
+                keys.env_counters(),
+                Expect::default(),
+                faults,
+                move |_, c: EnvCounters| {
+                    if let Ok(mut g) = sh.lock() {
+                        g.env_steps = c.env_steps;
+                        g.missed = c.missed_actions.iter().sum();
                     }
-                })
-                .wait()
-            {
-                subs.push(sub);
-            }
+                },
+            );
+            subs.extend(episodes.ok());
+            subs.extend(counters.ok());
         }
         Self {
             bar,
