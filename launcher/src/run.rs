@@ -160,11 +160,11 @@ pub fn launch(
     std::fs::create_dir_all(&logs)?;
 
     let mut env_args = vec!["serve".to_owned()];
-    env_args.extend(cfg.env.to_args());
+    let mut env = cfg.env.clone();
+    env.agents = Some(cfg.agents);
+    env_args.extend(env.to_args());
     env_args.extend(
         [
-            "--agents",
-            &cfg.agents.to_string(),
             "--run",
             &cfg.run_id,
             "--copies",
@@ -186,9 +186,6 @@ pub fn launch(
         ]
         .map(String::from),
     );
-    // `--agents` may also be in cfg.env.to_args(); the last one wins in clap only if
-    // repeated flags are allowed, so drop the env's copy.
-    dedup_flag(&mut env_args, "--agents");
     env_args.extend(cfg.env_args.iter().cloned());
 
     let mut procs = Vec::new();
@@ -235,19 +232,6 @@ pub fn launch(
     let result = supervise(&mut procs, cancel, progress);
     stop_all(&mut procs);
     result
-}
-
-fn dedup_flag(args: &mut Vec<String>, flag: &str) {
-    let positions: Vec<usize> = args
-        .iter()
-        .enumerate()
-        .filter(|(_, a)| *a == flag)
-        .map(|(i, _)| i)
-        .collect();
-    if positions.len() > 1 {
-        let i = positions[0];
-        args.drain(i..i + 2);
-    }
 }
 
 fn supervise(procs: &mut [Proc], cancel: &AtomicBool, progress: &mut Progress) -> Result<Outcome> {
