@@ -38,6 +38,7 @@ pub fn referential_game(
         copies,
         obs_dim: 3,
         actions: 2,
+        noop: 0,
         total_steps: total,
         seed: seed + agent as u64,
     };
@@ -95,7 +96,7 @@ pub fn referential_game(
         }
         let mut actions = [vec![], vec![]];
         for k in 0..2 {
-            agents[k].step(&frames[k], &rewards, &dones, &msg[k], train)?;
+            agents[k].step(&frames[k], &rewards, &dones, false, &msg[k], train)?;
             actions[k] = agents[k].actions().to_vec();
         }
         for k in 0..2 {

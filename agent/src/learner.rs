@@ -36,6 +36,9 @@ pub struct LearnerSpec {
     pub obs_dim: usize,
     /// Actions |A|.
     pub actions: usize,
+    /// The action the env applies when this agent's action misses the deadline.
+    #[serde(default)]
+    pub noop: u8,
     /// Training budget in env steps (for learning-rate annealing).
     pub total_steps: u64,
     /// Seed of this agent's randomness.
@@ -114,6 +117,8 @@ struct Rollout {
     msg: Vec<f32>,
     actions: Vec<i64>,
     logprobs: Vec<f32>,
+    /// log π(no-op), to rewrite a transition whose action the env replaced.
+    noop_logprobs: Vec<f32>,
     values: Vec<f32>,
     rewards: Vec<f32>,
     terminal: Vec<bool>,
@@ -127,6 +132,7 @@ impl Rollout {
         self.msg.clear();
         self.actions.clear();
         self.logprobs.clear();
+        self.noop_logprobs.clear();
         self.values.clear();
         self.rewards.clear();
         self.terminal.clear();
@@ -184,7 +190,12 @@ pub struct Learner {
 impl Learner {
     /// A fresh learner (libtorch on CPU, one thread: N agent processes share the cores).
     pub fn new(cfg: Resolved, spec: LearnerSpec) -> Result<Self> {
-        if spec.agent >= spec.agents || spec.copies == 0 || spec.actions == 0 || spec.obs_dim == 0 {
+        if spec.agent >= spec.agents
+            || spec.copies == 0
+            || spec.actions == 0
+            || spec.obs_dim == 0
+            || spec.noop as usize >= spec.actions
+        {
             return Err(Error::Config(format!("impossible learner spec {spec:?}")));
         }
         tch::set_num_threads(1);
@@ -291,6 +302,8 @@ impl Learner {
     }
 
     /// One lock-step. `frame`: B × obs_dim cells; `rewards`/`dones`: of the previous step;
+    /// `missed`: the env replaced this agent's previous actions by the no-op (they missed
+    /// the deadline), so the stored transition is rewritten to what really happened;
     /// `msg`: B × [`Learner::msg_in`] message input. Returns the update's statistics when
     /// one ran.
     pub fn step(
@@ -298,6 +311,7 @@ impl Learner {
         frame: &[u8],
         rewards: &[f32],
         dones: &[bool],
+        missed: bool,
         msg: &[f32],
         train: bool,
     ) -> Result<Option<UpdateStats>> {
@@ -320,6 +334,15 @@ impl Learner {
         }
         // 1. Finish the previous transition.
         if self.pending {
+            if missed {
+                let n = self.rollout.actions.len();
+                let noop = self.spec.noop as i64;
+                self.rollout.actions[n - b..]
+                    .iter_mut()
+                    .for_each(|a| *a = noop);
+                let (lp, nlp) = (&mut self.rollout.logprobs, &self.rollout.noop_logprobs);
+                lp[n - b..].copy_from_slice(&nlp[n - b..]);
+            }
             let base = self.rollout.rewards.len();
             self.rollout.rewards.extend_from_slice(rewards);
             self.rollout.terminal.extend_from_slice(dones);
@@ -423,6 +446,8 @@ impl Learner {
             if train {
                 self.rollout.actions.push(act as i64);
                 self.rollout.logprobs.push(p[act].max(1e-12).ln());
+                let noop = (self.spec.noop as usize).min(a - 1);
+                self.rollout.noop_logprobs.push(p[noop].max(1e-12).ln());
                 self.rollout.values.push(values[c]);
             }
         }
@@ -690,5 +715,70 @@ impl Learner {
     /// Number of parameters (for logs).
     pub fn parameter_count(&self) -> i64 {
         self.vs.variables().values().map(|t| t.numel() as i64).sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::AgentConfig;
+
+    fn learner(noop: u8) -> Learner {
+        let cfg = AgentConfig {
+            comm: CommMode::None,
+            ..AgentConfig::default()
+        }
+        .resolve("closedrooms", 2)
+        .unwrap();
+        let spec = LearnerSpec {
+            agent: 0,
+            agents: 2,
+            copies: 3,
+            obs_dim: 4,
+            actions: 5,
+            noop,
+            total_steps: 1000,
+            seed: 1,
+        };
+        Learner::new(cfg, spec).unwrap()
+    }
+
+    #[test]
+    fn a_missed_step_is_stored_as_the_noop_that_the_env_applied() {
+        let mut l = learner(2);
+        let frame = [1u8; 12];
+        l.step(&frame, &[0.0; 3], &[true; 3], false, &[], true)
+            .unwrap();
+        let sampled = l.rollout.actions.clone();
+        let noop_lp = l.rollout.noop_logprobs.clone();
+        assert_eq!(sampled.len(), 3);
+        // The next observation says those actions missed the deadline.
+        l.step(&frame, &[0.1; 3], &[false; 3], true, &[], true)
+            .unwrap();
+        assert_eq!(&l.rollout.actions[..3], &[2, 2, 2]);
+        assert_eq!(&l.rollout.logprobs[..3], &noop_lp[..]);
+        // A step that did not miss keeps what was sampled.
+        let second = l.rollout.actions[3..6].to_vec();
+        let lp = l.rollout.logprobs[3..6].to_vec();
+        l.step(&frame, &[0.1; 3], &[false; 3], false, &[], true)
+            .unwrap();
+        assert_eq!(&l.rollout.actions[3..6], &second[..]);
+        assert_eq!(&l.rollout.logprobs[3..6], &lp[..]);
+    }
+
+    #[test]
+    fn a_noop_outside_the_action_space_is_refused() {
+        let cfg = AgentConfig::default().resolve("closedrooms", 2).unwrap();
+        let spec = LearnerSpec {
+            agent: 0,
+            agents: 2,
+            copies: 1,
+            obs_dim: 4,
+            actions: 5,
+            noop: 5,
+            total_steps: 1,
+            seed: 0,
+        };
+        assert!(Learner::new(cfg, spec).is_err());
     }
 }

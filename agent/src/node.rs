@@ -271,6 +271,7 @@ pub fn run(args: Args) -> Result<()> {
         copies: info.copies as usize,
         obs_dim: info.obs_dim as usize,
         actions: info.actions as usize,
+        noop: info.noop_action,
         total_steps: info.train_steps,
         seed: args.seed.wrapping_mul(1000).wrapping_add(me as u64),
     };
@@ -596,9 +597,14 @@ impl Node {
         if updating {
             pubs.status(self.me, AgentState::Updating, t);
         }
-        let stats = self
-            .learner
-            .step(&obs.obs, &obs.rewards, &obs.dones, &self.msg_in, train)?;
+        let stats = self.learner.step(
+            &obs.obs,
+            &obs.rewards,
+            &obs.dones,
+            obs.missed,
+            &self.msg_in,
+            train,
+        )?;
         if updating {
             pubs.status(self.me, AgentState::Acting, t);
         }
