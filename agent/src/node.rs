@@ -363,6 +363,8 @@ struct Node {
     ckpt_dir: PathBuf,
     checkpoint_every: u64,
     msg_deadline: Duration,
+    /// The other agents' ids, in order (the message input's slots).
+    others: Vec<usize>,
     inbox: Vec<Inbox<Vec<u8>>>,
     latent_inbox: Vec<Inbox<Vec<f32>>>,
     alive: Vec<bool>,
@@ -421,6 +423,7 @@ impl Node {
             ckpt_dir,
             checkpoint_every: args.checkpoint_every.max(1),
             msg_deadline: Duration::from_millis(args.msg_deadline_ms),
+            others: (0..n).filter(|&j| j != args.id).collect(),
             inbox: (0..n).map(|_| Inbox::default()).collect(),
             latent_inbox: (0..n).map(|_| Inbox::default()).collect(),
             alive: vec![false; n],
@@ -566,10 +569,10 @@ impl Node {
         }
         // Message input from the others' messages of step t−1.
         let prev = t.checked_sub(1);
-        let others: Vec<usize> = (0..self.n).filter(|&j| j != self.me).collect();
         match self.mode {
             CommMode::Cluster | CommMode::ClusterSpherical => {
-                let rec: Vec<Option<&[u8]>> = others
+                let rec: Vec<Option<&[u8]>> = self
+                    .others
                     .iter()
                     .map(|&j| {
                         prev.and_then(|p| self.inbox[j].get(p))
@@ -580,7 +583,8 @@ impl Node {
                 discrete_input(&mut self.msg_in, &rec, &obs.dones, b, self.k);
             }
             CommMode::Latent | CommMode::Centroid => {
-                let rec: Vec<Option<&[f32]>> = others
+                let rec: Vec<Option<&[f32]>> = self
+                    .others
                     .iter()
                     .map(|&j| {
                         prev.and_then(|p| self.latent_inbox[j].get(p))
