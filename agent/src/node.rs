@@ -98,6 +98,10 @@ struct Pubs {
     status: Publisher<'static>,
     train: Publisher<'static>,
     buf: Vec<u8>,
+    // Outgoing payloads, refilled each step so that their buffers are reused.
+    msg_out: Msg,
+    latent_out: Latent,
+    act_out: Act,
     msgs_sent: u64,
     bytes_msg: u64,
     bytes_latent: u64,
@@ -330,6 +334,19 @@ pub fn run(args: Args) -> Result<()> {
         status: pubr(keys.status(me))?,
         train: pubr(keys.train_stats(me))?,
         buf: Vec::with_capacity(4096),
+        msg_out: Msg {
+            step: 0,
+            indices: Vec::with_capacity(spec.copies),
+        },
+        latent_out: Latent {
+            step: 0,
+            dim: cfg.base.hidden as u16,
+            values: Vec::with_capacity(spec.copies * cfg.base.hidden),
+        },
+        act_out: Act {
+            step: 0,
+            actions: Vec::with_capacity(spec.copies),
+        },
         msgs_sent: 0,
         bytes_msg: 0,
         bytes_latent: 0,
@@ -624,39 +641,35 @@ impl Node {
         // Speak, then act.
         match self.mode {
             CommMode::Cluster | CommMode::ClusterSpherical => {
-                encode_into(
-                    &Msg {
-                        step: t,
-                        indices: self.learner.indices().to_vec(),
-                    },
-                    &mut pubs.buf,
-                );
+                pubs.msg_out.step = t;
+                pubs.msg_out.indices.clear();
+                pubs.msg_out
+                    .indices
+                    .extend_from_slice(self.learner.indices());
+                encode_into(&pubs.msg_out, &mut pubs.buf);
                 bus::put(&pubs.msg, &pubs.buf);
                 pubs.msgs_sent += 1;
                 pubs.bytes_msg += pubs.buf.len() as u64;
             }
             CommMode::Latent | CommMode::Centroid => {
-                encode_into(
-                    &Latent {
-                        step: t,
-                        dim: self.hidden as u16,
-                        values: self.learner.latent().to_vec(),
-                    },
-                    &mut pubs.buf,
-                );
+                pubs.latent_out.step = t;
+                pubs.latent_out.values.clear();
+                pubs.latent_out
+                    .values
+                    .extend_from_slice(self.learner.latent());
+                encode_into(&pubs.latent_out, &mut pubs.buf);
                 bus::put(&pubs.latent, &pubs.buf);
                 pubs.msgs_sent += 1;
                 pubs.bytes_latent += pubs.buf.len() as u64;
             }
             CommMode::None | CommMode::Random => {}
         }
-        encode_into(
-            &Act {
-                step: t,
-                actions: self.learner.actions().to_vec(),
-            },
-            &mut pubs.buf,
-        );
+        pubs.act_out.step = t;
+        pubs.act_out.actions.clear();
+        pubs.act_out
+            .actions
+            .extend_from_slice(self.learner.actions());
+        encode_into(&pubs.act_out, &mut pubs.buf);
         bus::put(&pubs.act, &pubs.buf);
         if let Some(s) = stats {
             self.after_update(&s, pubs, faults)?;

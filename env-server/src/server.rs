@@ -521,21 +521,23 @@ fn wait_for_agents(
 ) -> Result<()> {
     let start = Instant::now();
     let mut last_log = Instant::now();
+    let missing = |peers: &[Peer]| -> Vec<usize> {
+        (0..peers.len()).filter(|&k| !peers[k].present).collect()
+    };
     while !peers.iter().all(|p| p.present) {
         if cancel.load(Ordering::Relaxed) {
             return Ok(());
         }
         if let Some(t) = cfg.join_timeout {
             if start.elapsed() > t {
-                let missing: Vec<usize> = (0..peers.len()).filter(|&k| !peers[k].present).collect();
                 return Err(Error::InvalidConfig(format!(
-                    "agents {missing:?} did not join within {t:?}"
+                    "agents {:?} did not join within {t:?}",
+                    missing(peers)
                 )));
             }
         }
         if last_log.elapsed() > Duration::from_secs(5) {
-            let missing: Vec<usize> = (0..peers.len()).filter(|&k| !peers[k].present).collect();
-            tracing::info!(?missing, "waiting for agents to join");
+            tracing::info!(missing = ?missing(peers), "waiting for agents to join");
             last_log = Instant::now();
         }
         match events.recv_timeout(Duration::from_millis(100)) {

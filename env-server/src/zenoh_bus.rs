@@ -64,7 +64,7 @@ impl ZenohServerBus {
             )
             .map_err(z)?,
             {
-                let f = faults.clone();
+                let (f, k) = (faults.clone(), keys.clone());
                 bus::subscribe_agents(
                     session,
                     keys.all("status"),
@@ -79,7 +79,7 @@ impl ZenohServerBus {
                                 state: s.state,
                             });
                         } else {
-                            let key = format!("status/{agent}");
+                            let key = k.status(agent);
                             f.record(
                                 &key,
                                 &format!("status of agent {} on agent {agent}'s key", s.agent),
