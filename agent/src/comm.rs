@@ -44,11 +44,28 @@ pub fn discrete_input(
     }
 }
 
+/// What arrived from one other agent on a vector channel.
+#[derive(Clone, Copy, Debug)]
+pub enum Heard<'a> {
+    /// B × dim vectors (LatentComm, and CentroidComm while training).
+    Vectors(&'a [f32]),
+    /// One index per copy into the sender's frozen centres (K × dim): CentroidComm at
+    /// evaluation, after the centres were exchanged once. An index without a centre
+    /// ([`SILENCE`] or out of range) reads as silence for that copy.
+    Indices {
+        /// One index per copy.
+        indices: &'a [u8],
+        /// The sender's centres, row-major.
+        centres: &'a [f32],
+    },
+}
+
 /// Writes the vector message input into `out` (copies × others·(dim+1)); the last entry of
-/// each agent's slot is 1 for silence.
+/// each agent's slot is 1 for silence. Indices are looked up in the sender's centres, so a
+/// CentroidComm receiver gets exactly the vector the sender would otherwise have sent.
 pub fn latent_input(
     out: &mut [f32],
-    received: &[Option<&[f32]>],
+    received: &[Option<Heard<'_>>],
     fresh: &[bool],
     copies: usize,
     dim: usize,
@@ -57,14 +74,20 @@ pub fn latent_input(
     let row = received.len() * width;
     debug_assert_eq!(out.len(), copies * row);
     out.iter_mut().for_each(|x| *x = 0.0);
-    for b in 0..copies {
+    for (b, &new_episode) in fresh.iter().enumerate().take(copies) {
         for (j, msg) in received.iter().enumerate() {
             let base = b * row + j * width;
-            match msg {
-                Some(v) if !fresh[b] && v.len() >= (b + 1) * dim => {
-                    out[base..base + dim].copy_from_slice(&v[b * dim..(b + 1) * dim]);
-                }
-                _ => out[base + dim] = 1.0,
+            let src = match msg {
+                _ if new_episode => None,
+                Some(Heard::Vectors(v)) => v.get(b * dim..(b + 1) * dim),
+                Some(Heard::Indices { indices, centres }) => indices
+                    .get(b)
+                    .and_then(|&i| centres.get(i as usize * dim..(i as usize + 1) * dim)),
+                None => None,
+            };
+            match src {
+                Some(v) => out[base..base + dim].copy_from_slice(v),
+                None => out[base + dim] = 1.0,
             }
         }
     }
@@ -108,7 +131,32 @@ mod tests {
     fn vectors_with_silence_flag() {
         let mut out = vec![9.0; 2 * 3];
         let v: &[f32] = &[0.5, -0.5, 1.0, 2.0];
-        latent_input(&mut out, &[Some(v)], &[false, true], 2, 2);
+        latent_input(&mut out, &[Some(Heard::Vectors(v))], &[false, true], 2, 2);
         assert_eq!(out, vec![0.5, -0.5, 0.0, 0.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn indices_into_centres_read_exactly_as_the_vectors() {
+        // Three centres of dim 2; the sender's vectors are its centres 2, 0 and 1.
+        let centres: &[f32] = &[0.1, 0.2, -1.5, 3.25, 7.0, -0.125];
+        let vectors: &[f32] = &[7.0, -0.125, 0.1, 0.2, -1.5, 3.25];
+        let indices: &[u8] = &[2, 0, 1];
+        let fresh = [false, false, true];
+        let mut a = vec![9.0; 3 * 3];
+        let mut b = vec![9.0; 3 * 3];
+        latent_input(&mut a, &[Some(Heard::Vectors(vectors))], &fresh, 3, 2);
+        latent_input(&mut b, &[Some(Heard::Indices { indices, centres })], &fresh, 3, 2);
+        assert_eq!(a, b);
+        assert_eq!(&a[..3], &[7.0, -0.125, 0.0]);
+        assert_eq!(&a[6..], &[0.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn an_index_without_a_centre_is_silence() {
+        let centres: &[f32] = &[1.0, 2.0];
+        let mut out = vec![9.0; 2 * 3];
+        let indices: &[u8] = &[SILENCE, 5];
+        latent_input(&mut out, &[Some(Heard::Indices { indices, centres })], &[false, false], 2, 2);
+        assert_eq!(out, vec![0.0, 0.0, 1.0, 0.0, 0.0, 1.0]);
     }
 }

@@ -8,7 +8,7 @@
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
-use crate::comm::{discrete_input, latent_input};
+use crate::comm::{discrete_input, latent_input, Heard};
 use crate::config::{AgentConfig, CommMode};
 use crate::learner::{Learner, LearnerSpec};
 use crate::Result;
@@ -89,7 +89,13 @@ pub fn referential_game(
                     cfg.k,
                 ),
                 CommMode::Latent | CommMode::Centroid => {
-                    latent_input(&mut msg[k], &[Some(&last_vec[other])], &dones, copies, 32)
+                    latent_input(
+                        &mut msg[k],
+                        &[Some(Heard::Vectors(&last_vec[other]))],
+                        &dones,
+                        copies,
+                        32,
+                    )
                 }
                 CommMode::None | CommMode::Random => {}
             }

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use agent::checkpoint::{self, CheckpointState};
-use agent::comm::{discrete_input, latent_input};
+use agent::comm::{discrete_input, latent_input, Heard};
 use agent::config::{AgentConfig, CommMode};
 use agent::learner::{Learner, LearnerSpec, UpdateStats};
 use agent::metrics::MetricsWriter;
@@ -19,10 +19,23 @@ use anyhow::{bail, Context, Result};
 use bus::zenoh::pubsub::{Publisher, Subscriber};
 use bus::zenoh::{Session, Wait};
 use bus::FaultLog;
+use bus::StepWindow;
 use protocol::{
-    decode, encode_into, Act, AgentState, Control, EpisodeStats, Expect, Keys, Latent, Msg, Obs,
-    Phase, Role, RunInfo, Status, TrainStats,
+    decode, encode_into, Act, AgentState, Centroids, Control, EpisodeStats, Expect, Keys, Latent,
+    Msg, Obs, Phase, Role, RunInfo, Status, TrainStats,
 };
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+
+/// How a CentroidComm agent talks at evaluation.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CentroidEval {
+    /// Send the frozen centres once, then only indices on the discrete topic (the paper).
+    Indices,
+    /// Keep sending the centroid vectors on the latent topic, as in training.
+    Vectors,
+}
 
 /// Flags of the agent binary.
 #[derive(clap::Parser, Debug)]
@@ -53,6 +66,24 @@ pub struct Args {
     /// Write a checkpoint every N updates.
     #[arg(long, default_value_t = 10)]
     pub checkpoint_every: u64,
+    /// CentroidComm at evaluation: `indices` sends the frozen centres once and then only
+    /// indices on the discrete topic (the paper); `vectors` keeps sending vectors.
+    #[arg(long, value_enum, default_value = "indices")]
+    pub centroid_eval: CentroidEval,
+    /// Fault injection: hold this agent's outgoing messages and actions back by this many
+    /// milliseconds at every step inside --fault-delay-window.
+    #[arg(long, default_value_t = 0)]
+    pub fault_delay_ms: u64,
+    /// Training env steps FROM..TO (k/M suffixes; either side open) of --fault-delay-ms.
+    #[arg(long, default_value = "..")]
+    pub fault_delay_window: StepWindow,
+    /// Fault injection: lose this share (0..1) of this agent's messages (discrete topic, or
+    /// the latent topic for the vector modes) inside --fault-drop-window.
+    #[arg(long, default_value_t = 0.0)]
+    pub fault_drop: f64,
+    /// Training env steps FROM..TO of --fault-drop.
+    #[arg(long, default_value = "..")]
+    pub fault_drop_window: StepWindow,
     #[command(flatten)]
     pub cfg: AgentConfig,
     #[command(flatten)]
@@ -63,6 +94,7 @@ enum Event {
     Obs(Obs),
     Msg { from: usize, msg: Msg },
     Latent { from: usize, msg: Latent },
+    Centroids { from: usize, c: Centroids },
     Peer { agent: usize, alive: bool },
     Episodes(EpisodeStats),
     Shutdown(String),
@@ -97,6 +129,7 @@ struct Pubs {
     latent: Publisher<'static>,
     status: Publisher<'static>,
     train: Publisher<'static>,
+    centroids: Publisher<'static>,
     buf: Vec<u8>,
     // Outgoing payloads, refilled each step so that their buffers are reused.
     msg_out: Msg,
@@ -105,6 +138,44 @@ struct Pubs {
     msgs_sent: u64,
     bytes_msg: u64,
     bytes_latent: u64,
+    /// What went out, per phase (`counters.json`).
+    counters: [PhaseCounters; 2],
+}
+
+/// What one agent sent and heard in one phase, for `counters.json`.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+struct PhaseCounters {
+    /// Lock-steps acted.
+    steps: u64,
+    /// Env steps acted (lock-steps × copies).
+    env_steps: u64,
+    /// Payloads on the discrete topic and their bytes (header included).
+    msg_payloads: u64,
+    msg_bytes: u64,
+    /// Payloads on the latent topic and their bytes.
+    latent_payloads: u64,
+    latent_bytes: u64,
+    /// Centroid exchanges (CentroidComm evaluation) and their bytes.
+    centroid_payloads: u64,
+    centroid_bytes: u64,
+    /// Action payloads and their bytes.
+    act_payloads: u64,
+    act_bytes: u64,
+    /// Messages lost on purpose (--fault-drop).
+    dropped: u64,
+    /// Steps held back on purpose (--fault-delay-ms).
+    delayed: u64,
+    /// Other agents' messages that did not arrive in time (heard as silence).
+    silences_received: u64,
+    /// Own actions that missed the env server's deadline.
+    missed_actions: u64,
+}
+
+fn phase_ix(p: Phase) -> usize {
+    match p {
+        Phase::Train => 0,
+        Phase::Eval => 1,
+    }
 }
 
 impl Pubs {
@@ -174,8 +245,9 @@ fn subscribe(
         tx.clone(),
         tx.clone(),
         tx.clone(),
+        tx.clone(),
     ];
-    let [t0, t1, t2, t3, t4, t5] = t;
+    let [t0, t1, t2, t3, t4, t5, t6] = t;
     Ok(vec![
         bus::subscribe(
             session,
@@ -209,6 +281,19 @@ fn subscribe(
             move |from, msg: Latent| {
                 if from != me {
                     let _ = t2.send(Event::Latent { from, msg });
+                }
+            },
+        )?,
+        bus::subscribe_agents(
+            session,
+            keys.all("centroids"),
+            keys,
+            n,
+            expect.clone(),
+            faults.clone(),
+            move |from, c: Centroids| {
+                if from != me {
+                    let _ = t6.send(Event::Centroids { from, c });
                 }
             },
         )?,
@@ -333,6 +418,7 @@ pub fn run(args: Args) -> Result<()> {
         latent: pubr(keys.latent(me))?,
         status: pubr(keys.status(me))?,
         train: pubr(keys.train_stats(me))?,
+        centroids: pubr(keys.centroids(me))?,
         buf: Vec::with_capacity(4096),
         msg_out: Msg {
             step: 0,
@@ -350,6 +436,7 @@ pub fn run(args: Args) -> Result<()> {
         msgs_sent: 0,
         bytes_msg: 0,
         bytes_latent: 0,
+        counters: [PhaseCounters::default(); 2],
     };
     let token = bus::alive(&session, keys.alive(Role::Agent(me)))?;
     tracing::info!(agent = me, run = %args.run, env = %info.env, comm = cfg.base.comm.as_str(), k = cfg.k, copies = spec.copies, "joined");
@@ -361,12 +448,31 @@ pub fn run(args: Args) -> Result<()> {
         tracing::error!(agent = me, error = %e, "final checkpoint failed");
     }
     node.metrics.sync().ok();
+    if let Err(e) = node.write_counters(&pubs, faults.as_ref()) {
+        tracing::error!(agent = me, error = %e, "writing counters.json failed");
+    }
     pubs.status(me, AgentState::Leaving, node.last_step);
     drop(token);
     drop(_subs);
     bus::close(session, Duration::from_secs(2));
     tracing::info!(agent = me, updates = node.learner.updates(), "left");
     result
+}
+
+/// Faults injected into this agent on purpose (robustness experiments).
+struct FaultPlan {
+    delay: Duration,
+    delay_window: StepWindow,
+    drop: f64,
+    drop_window: StepWindow,
+}
+
+/// Peak resident memory of this process (VmHWM), MiB; `None` where /proc is missing.
+fn peak_rss_mb() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
 }
 
 struct Node {
@@ -384,9 +490,21 @@ struct Node {
     others: Vec<usize>,
     inbox: Vec<Inbox<Vec<u8>>>,
     latent_inbox: Vec<Inbox<Vec<f32>>>,
+    /// The other agents' frozen centres (CentroidComm evaluation).
+    peer_centres: Vec<Option<Vec<f32>>>,
+    centroid_eval: CentroidEval,
+    /// CentroidComm evaluation: this agent sends indices (its centres went out).
+    send_indices: bool,
+    /// Send the centres again at the next step (a peer (re)joined).
+    announce_centres: bool,
+    faults: FaultPlan,
+    fault_rng: rand_pcg::Pcg64,
+    run_dir: PathBuf,
     alive: Vec<bool>,
     msg_in: Vec<f32>,
     in_eval: bool,
+    /// Whether this process has run training steps (so there is something to save).
+    trained: bool,
     last_step: u64,
     // Counters for the metrics rows.
     silences: u64,
@@ -443,8 +561,23 @@ impl Node {
             others: (0..n).filter(|&j| j != args.id).collect(),
             inbox: (0..n).map(|_| Inbox::default()).collect(),
             latent_inbox: (0..n).map(|_| Inbox::default()).collect(),
+            peer_centres: vec![None; n],
+            centroid_eval: args.centroid_eval,
+            send_indices: false,
+            announce_centres: false,
+            faults: FaultPlan {
+                delay: Duration::from_millis(args.fault_delay_ms),
+                delay_window: args.fault_delay_window,
+                drop: args.fault_drop.clamp(0.0, 1.0),
+                drop_window: args.fault_drop_window,
+            },
+            fault_rng: rand_pcg::Pcg64::seed_from_u64(
+                args.seed.wrapping_mul(7919).wrapping_add(args.id as u64),
+            ),
+            run_dir: run_dir.clone(),
             alive: vec![false; n],
             in_eval: false,
+            trained: false,
             last_step: 0,
             silences: 0,
             missed: 0,
@@ -455,7 +588,13 @@ impl Node {
         })
     }
 
+    /// Saves the learner, if this process has trained it: an evaluation of a trained run
+    /// leaves its checkpoints untouched (sampling advances the rng, and a second
+    /// evaluation must start from the same state as the first).
     fn checkpoint(&self) -> Result<()> {
+        if !self.trained {
+            return Ok(());
+        }
         let (tensors, state) = self.learner.snapshot();
         let st = CheckpointState {
             version: 1,
@@ -477,7 +616,16 @@ impl Node {
             }
             Event::Msg { from, msg } => self.inbox[from].put(msg.step, msg.indices),
             Event::Latent { from, msg } => self.latent_inbox[from].put(msg.step, msg.values),
-            Event::Peer { agent, alive } => self.alive[agent] = alive,
+            Event::Centroids { from, c } => {
+                tracing::info!(agent = self.me, from, k = c.k, "received centres");
+                self.peer_centres[from] = Some(c.centres);
+            }
+            Event::Peer { agent, alive } => {
+                if alive && !self.alive[agent] && self.send_indices {
+                    self.announce_centres = true;
+                }
+                self.alive[agent] = alive;
+            }
             Event::Episodes(st) => {
                 if st.phase == Phase::Train {
                     for e in &st.episodes {
@@ -497,7 +645,11 @@ impl Node {
             .filter(|&j| j != self.me && self.alive[j])
             .all(|j| match self.mode {
                 CommMode::Cluster | CommMode::ClusterSpherical => self.inbox[j].get(step).is_some(),
-                CommMode::Latent | CommMode::Centroid => self.latent_inbox[j].get(step).is_some(),
+                CommMode::Latent => self.latent_inbox[j].get(step).is_some(),
+                CommMode::Centroid => {
+                    self.latent_inbox[j].get(step).is_some()
+                        || (self.inbox[j].get(step).is_some() && self.peer_centres[j].is_some())
+                }
                 CommMode::None | CommMode::Random => true,
             })
     }
@@ -580,12 +732,28 @@ impl Node {
             self.learner.discard_rollout();
             self.checkpoint()?;
             tracing::info!(agent = self.me, step = t, "evaluating (no learning)");
+            if self.mode == CommMode::Centroid && self.centroid_eval == CentroidEval::Indices {
+                if self.learner.codebook().is_some_and(|cb| cb.is_ready()) {
+                    self.send_indices = true;
+                    self.announce_centres = true;
+                } else {
+                    tracing::warn!(
+                        agent = self.me,
+                        "no fitted codebook to share; sending centroid vectors at evaluation"
+                    );
+                }
+            }
         }
+        let ph = phase_ix(obs.phase);
+        pubs.counters[ph].steps += 1;
+        pubs.counters[ph].env_steps += b as u64;
         if obs.missed {
             self.missed += 1;
+            pubs.counters[ph].missed_actions += 1;
         }
         // Message input from the others' messages of step t−1.
         let prev = t.checked_sub(1);
+        let mut silent = 0;
         match self.mode {
             CommMode::Cluster | CommMode::ClusterSpherical => {
                 let rec: Vec<Option<&[u8]>> = self
@@ -596,24 +764,37 @@ impl Node {
                             .map(|v| v.as_slice())
                     })
                     .collect();
-                self.silences += rec.iter().filter(|r| r.is_none()).count() as u64 * (t > 0) as u64;
+                silent = rec.iter().filter(|r| r.is_none()).count();
                 discrete_input(&mut self.msg_in, &rec, &obs.dones, b, self.k);
             }
             CommMode::Latent | CommMode::Centroid => {
-                let rec: Vec<Option<&[f32]>> = self
+                let rec: Vec<Option<Heard<'_>>> = self
                     .others
                     .iter()
                     .map(|&j| {
-                        prev.and_then(|p| self.latent_inbox[j].get(p))
-                            .map(|v| v.as_slice())
+                        let p = prev?;
+                        if let Some(v) = self.latent_inbox[j].get(p) {
+                            return Some(Heard::Vectors(v));
+                        }
+                        match (self.inbox[j].get(p), &self.peer_centres[j]) {
+                            (Some(indices), Some(centres)) if self.mode == CommMode::Centroid => {
+                                Some(Heard::Indices { indices, centres })
+                            }
+                            _ => None,
+                        }
                     })
                     .collect();
-                self.silences += rec.iter().filter(|r| r.is_none()).count() as u64 * (t > 0) as u64;
+                silent = rec.iter().filter(|r| r.is_none()).count();
                 latent_input(&mut self.msg_in, &rec, &obs.dones, b, self.hidden);
             }
             CommMode::None | CommMode::Random => {}
         }
+        if t > 0 {
+            self.silences += silent as u64;
+            pubs.counters[ph].silences_received += silent as u64;
+        }
         let train = obs.phase == Phase::Train;
+        self.trained |= train;
         let updating = self.learner.will_update(train);
         if updating {
             pubs.status(self.me, AgentState::Updating, t);
@@ -638,31 +819,67 @@ impl Node {
             heard0 = ?self.msg_in.iter().take(self.k + 1).position(|&x| x > 0.5),
             "copy 0"
         );
+        // Injected faults act on training env steps only: evaluation measures the policy.
+        let env_step = t * b as u64;
+        let delay = train && !self.faults.delay.is_zero() && self.faults.delay_window.contains(env_step);
+        let dropped = train
+            && self.faults.drop > 0.0
+            && self.faults.drop_window.contains(env_step)
+            && self.fault_rng.random_bool(self.faults.drop);
+        if delay {
+            pubs.counters[ph].delayed += 1;
+            std::thread::sleep(self.faults.delay);
+        }
+        if self.announce_centres {
+            self.announce_centres = false;
+            if let Some(cb) = self.learner.codebook() {
+                encode_into(
+                    &Centroids {
+                        k: cb.k as u16,
+                        dim: cb.dim as u16,
+                        centres: cb.centres.clone(),
+                    },
+                    &mut pubs.buf,
+                );
+                bus::put(&pubs.centroids, &pubs.buf);
+                pubs.counters[ph].centroid_payloads += 1;
+                pubs.counters[ph].centroid_bytes += pubs.buf.len() as u64;
+                tracing::info!(agent = self.me, bytes = pubs.buf.len(), "sent centres");
+            }
+        }
         // Speak, then act.
-        match self.mode {
-            CommMode::Cluster | CommMode::ClusterSpherical => {
-                pubs.msg_out.step = t;
-                pubs.msg_out.indices.clear();
-                pubs.msg_out
-                    .indices
-                    .extend_from_slice(self.learner.indices());
-                encode_into(&pubs.msg_out, &mut pubs.buf);
-                bus::put(&pubs.msg, &pubs.buf);
-                pubs.msgs_sent += 1;
-                pubs.bytes_msg += pubs.buf.len() as u64;
-            }
-            CommMode::Latent | CommMode::Centroid => {
-                pubs.latent_out.step = t;
-                pubs.latent_out.values.clear();
-                pubs.latent_out
-                    .values
-                    .extend_from_slice(self.learner.latent());
-                encode_into(&pubs.latent_out, &mut pubs.buf);
-                bus::put(&pubs.latent, &pubs.buf);
-                pubs.msgs_sent += 1;
-                pubs.bytes_latent += pubs.buf.len() as u64;
-            }
-            CommMode::None | CommMode::Random => {}
+        let discrete = match self.mode {
+            CommMode::Cluster | CommMode::ClusterSpherical => Some(true),
+            CommMode::Centroid if self.send_indices => Some(true),
+            CommMode::Latent | CommMode::Centroid => Some(false),
+            CommMode::None | CommMode::Random => None,
+        };
+        if dropped && discrete.is_some() {
+            pubs.counters[ph].dropped += 1;
+        } else if discrete == Some(true) {
+            pubs.msg_out.step = t;
+            pubs.msg_out.indices.clear();
+            pubs.msg_out
+                .indices
+                .extend_from_slice(self.learner.indices());
+            encode_into(&pubs.msg_out, &mut pubs.buf);
+            bus::put(&pubs.msg, &pubs.buf);
+            pubs.msgs_sent += 1;
+            pubs.bytes_msg += pubs.buf.len() as u64;
+            pubs.counters[ph].msg_payloads += 1;
+            pubs.counters[ph].msg_bytes += pubs.buf.len() as u64;
+        } else if discrete == Some(false) {
+            pubs.latent_out.step = t;
+            pubs.latent_out.values.clear();
+            pubs.latent_out
+                .values
+                .extend_from_slice(self.learner.latent());
+            encode_into(&pubs.latent_out, &mut pubs.buf);
+            bus::put(&pubs.latent, &pubs.buf);
+            pubs.msgs_sent += 1;
+            pubs.bytes_latent += pubs.buf.len() as u64;
+            pubs.counters[ph].latent_payloads += 1;
+            pubs.counters[ph].latent_bytes += pubs.buf.len() as u64;
         }
         pubs.act_out.step = t;
         pubs.act_out.actions.clear();
@@ -671,9 +888,48 @@ impl Node {
             .extend_from_slice(self.learner.actions());
         encode_into(&pubs.act_out, &mut pubs.buf);
         bus::put(&pubs.act, &pubs.buf);
+        pubs.counters[ph].act_payloads += 1;
+        pubs.counters[ph].act_bytes += pubs.buf.len() as u64;
         if let Some(s) = stats {
             self.after_update(&s, pubs, faults)?;
         }
+        Ok(())
+    }
+
+    /// `counters.json`: what this agent sent and heard, per phase, and its peak memory.
+    fn write_counters(&self, pubs: &Pubs, faults: &FaultLog) -> Result<()> {
+        let v = serde_json::json!({
+            "agent": self.me,
+            "comm": self.mode.as_str(),
+            "copies": self.learner.spec().copies,
+            "k": self.k,
+            "train": pubs.counters[0],
+            "eval": pubs.counters[1],
+            "centroid_eval": if self.mode == CommMode::Centroid {
+                serde_json::to_value(self.centroid_eval)?
+            } else {
+                serde_json::Value::Null
+            },
+            "sent_indices_at_eval": self.send_indices,
+            "malformed_received": faults.count(),
+            "faults": {
+                "delay_ms": self.faults.delay.as_millis() as u64,
+                "delay_window": self.faults.delay_window.to_string(),
+                "drop": self.faults.drop,
+                "drop_window": self.faults.drop_window.to_string(),
+            },
+            "peak_rss_mb": peak_rss_mb(),
+        });
+        // An evaluation of a trained run (no training steps) keeps the training counters.
+        let name = if pubs.counters[0].steps == 0 && pubs.counters[1].steps > 0 {
+            "counters-eval.json"
+        } else {
+            "counters.json"
+        };
+        let path = self.run_dir.join(name);
+        let tmp = self.run_dir.join(format!("{name}.tmp"));
+        std::fs::write(&tmp, serde_json::to_vec_pretty(&v)?)?;
+        std::fs::rename(&tmp, &path)?;
         Ok(())
     }
 

@@ -20,6 +20,9 @@ use zenoh::{Session, Wait};
 
 pub use zenoh;
 
+pub mod window;
+pub use window::{parse_steps, StepWindow};
+
 /// Errors of the bus crate.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {

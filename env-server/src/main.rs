@@ -94,6 +94,10 @@ struct ServeArgs {
     /// Evaluation episodes after training; 0 skips evaluation.
     #[arg(long, default_value_t = 0)]
     eval_episodes: u64,
+    /// End the evaluation after this many seconds even when episodes remain (acting-only
+    /// benchmarks; env-stats.json gets `eval_seconds` and `eval_lock_steps`).
+    #[arg(long, value_name = "SECONDS")]
+    eval_seconds: Option<f64>,
     /// Milliseconds an acting agent has to answer an observation before its action
     /// becomes the no-op.
     #[arg(long, default_value_t = 500)]
@@ -211,6 +215,13 @@ fn render(env: &EnvArgs, seed: u64, steps: usize) -> Result<()> {
 
 fn serve(a: ServeArgs) -> Result<()> {
     check_copies(a.copies)?;
+    let eval_time_limit = match a.eval_seconds {
+        None => None,
+        Some(s) => match Duration::try_from_secs_f64(s) {
+            Ok(d) if !d.is_zero() => Some(d),
+            _ => bail!("--eval-seconds must be a positive number of seconds, got {s}"),
+        },
+    };
     let env = a.env.to_config()?;
     let spec = env.spec();
     let keys = Keys::new(&a.run)?;
@@ -224,7 +235,8 @@ fn serve(a: ServeArgs) -> Result<()> {
         update_timeout: Duration::from_secs(a.update_timeout_s),
         join_timeout: a.join_timeout_s.map(Duration::from_secs),
         run_dir: a.run_dir.clone(),
-        counters_every: Duration::from_secs(1),
+        counters_every: Duration::from_millis(250),
+        eval_time_limit,
     };
     let cancel = Arc::new(AtomicBool::new(false));
     {

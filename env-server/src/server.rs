@@ -45,6 +45,10 @@ pub struct ServeConfig {
     pub run_dir: Option<PathBuf>,
     /// How often to publish [`EnvCounters`].
     pub counters_every: Duration,
+    /// End the evaluation after this much wall time (counted from the end of its first
+    /// lock-step) even when episodes remain: `launcher bench` runs acting-only phases of a
+    /// fixed length this way. `None`: only the episode count ends it.
+    pub eval_time_limit: Option<Duration>,
 }
 
 /// What the receive path hands to the step loop.
@@ -166,6 +170,17 @@ pub struct ServeReport {
     pub lockstep: Latency,
     /// Whether the run was interrupted before its end.
     pub interrupted: bool,
+    /// Wall time of the evaluation phase from the end of its first lock-step (which carries
+    /// the agents' switch to evaluation) to its end, seconds.
+    #[serde(default)]
+    pub eval_seconds: f64,
+    /// Lock-steps done within `eval_seconds`: acting-only env steps per second are
+    /// `eval_lock_steps × copies / eval_seconds`.
+    #[serde(default)]
+    pub eval_lock_steps: u64,
+    /// Peak resident memory of the env-server process (`VmHWM`), KiB; 0 where unknown.
+    #[serde(default)]
+    pub peak_rss_kb: u64,
 }
 
 /// Per-agent bookkeeping of the step loop.
@@ -247,6 +262,8 @@ pub fn run(
     let mut eval_started = 0u64;
     let mut latencies: Vec<u32> = Vec::new();
     let train_start = Instant::now();
+    // Set at the end of the first evaluation lock-step; the steps after it are counted.
+    let mut eval_clock: Option<Instant> = None;
     let mut last_counters = Instant::now();
     let mut step: u64 = 0;
     let mut closing_rounds: u64 = 0;
@@ -417,13 +434,26 @@ pub fn run(
             episodes_out.flush()?;
         }
         // 4. The end of the evaluation.
-        if phase == Phase::Eval && eval_acc.n >= cfg.eval_episodes {
-            break;
+        if phase == Phase::Eval {
+            match eval_clock {
+                None => eval_clock = Some(Instant::now()),
+                Some(_) => report.eval_lock_steps += 1,
+            }
+            let out_of_time = cfg
+                .eval_time_limit
+                .zip(eval_clock)
+                .is_some_and(|(limit, t)| t.elapsed() >= limit);
+            if eval_acc.n >= cfg.eval_episodes || out_of_time {
+                break;
+            }
         }
     }
     if phase == Phase::Train && report.train_seconds == 0.0 {
         report.train_seconds = train_start.elapsed().as_secs_f64();
         report.train_env_steps = counters.env_steps;
+    }
+    if let Some(t) = eval_clock {
+        report.eval_seconds = t.elapsed().as_secs_f64();
     }
     report.steps = step - closing_rounds;
     report.train = train_acc.summary();
@@ -434,6 +464,7 @@ pub fn run(
     counters.malformed = bus.malformed();
     report.counters = counters.clone();
     report.lockstep = latency(&mut latencies);
+    report.peak_rss_kb = peak_rss_kb();
     bus.counters(&encode(&counters));
     let reason = if report.interrupted {
         "interrupted"
@@ -581,6 +612,19 @@ fn latency(samples: &mut [u32]) -> Latency {
         p50_us: q(0.5),
         p99_us: q(0.99),
     }
+}
+
+/// Peak resident memory of this process (`VmHWM` in `/proc/self/status`), KiB; 0 where
+/// the kernel does not say (not Linux).
+fn peak_rss_kb() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        })
+        .unwrap_or(0)
 }
 
 /// Writes `value` as pretty JSON to `path` atomically (temp file, fsync, rename).

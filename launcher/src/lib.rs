@@ -6,6 +6,10 @@
 //! the tail of its log, and writes the run folder ([`summary`]). The launcher never takes
 //! a shortcut around the bus: the children talk only over zenoh.
 
+pub mod bench;
+pub mod experiment;
+pub mod faults;
 pub mod progress;
+pub mod report;
 pub mod run;
 pub mod summary;

@@ -8,6 +8,8 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use env_server::cli::EnvArgs;
+use launcher::experiment::{self, check_comm, default_copies, default_steps, EnvSpec};
+use launcher::faults::{Fault, FaultPlan};
 use launcher::progress::Progress;
 use launcher::run::{self, Outcome, RunConfig};
 use launcher::summary;
@@ -30,6 +32,17 @@ enum Command {
     Up(Box<UpArgs>),
     /// Evaluate the trained agents of a run folder (each in its own process, no learning).
     Eval(EvalArgs),
+    /// Run a grid of environments × communication modes × seeds (each cell a real
+    /// multi-process run), resumably, and write results.md/.csv/.json and the curves.
+    Experiment(Box<ExperimentArgs>),
+    // --- launcher bench (launcher/src/bench.rs) ---
+    /// Measure this machine: raw zenoh round trip, lock-step latency and acting throughput,
+    /// training throughput, PPO update time, peak memory, against the targets.
+    Bench(launcher::bench::BenchArgs),
+    /// The far end of the bench's raw zenoh round trip (started by `launcher bench`).
+    #[command(hide = true)]
+    ZenohEcho(launcher::bench::EchoArgs),
+    // --- end launcher bench ---
 }
 
 #[derive(clap::Args)]
@@ -69,6 +82,109 @@ struct UpArgs {
     /// Extra argument for the env server, e.g. --env-arg=--step-deadline-ms=1000 (repeatable).
     #[arg(long = "env-arg", allow_hyphen_values = true)]
     env_args: Vec<String>,
+    #[command(flatten)]
+    faults: FaultArgs,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// Fault injection flags (times in training env steps, `k`/`M` suffixes).
+#[derive(clap::Args, Clone, Default)]
+struct FaultArgs {
+    /// SIGKILL agent AGENT at env step T, e.g. --kill 1@20k (it stays away; repeatable).
+    #[arg(long, value_name = "AGENT@T")]
+    kill: Vec<String>,
+    /// At env step T, kill agent AGENT if it runs and start it again from its newest
+    /// checkpoint, e.g. --restart 1@30k (repeatable).
+    #[arg(long, value_name = "AGENT@T")]
+    restart: Vec<String>,
+    /// Freeze agent AGENT (SIGSTOP) from env step FROM to TO, then let it go on (SIGCONT),
+    /// e.g. --pause 0@20k..25k (repeatable).
+    #[arg(long, value_name = "AGENT@FROM..TO")]
+    pause: Vec<String>,
+    /// Hold agent AGENT's outgoing messages and actions back by MS milliseconds, for the
+    /// whole run or from FROM to TO, e.g. --delay 1=50@10k..20k.
+    #[arg(long, value_name = "AGENT=MS[@FROM..TO]")]
+    delay: Vec<String>,
+    /// Lose a share P of agent AGENT's messages, e.g. --drop 0=0.5@10k..20k.
+    #[arg(long, value_name = "AGENT=P[@FROM..TO]")]
+    drop: Vec<String>,
+}
+
+impl FaultArgs {
+    fn plan(&self, agents: usize) -> Result<FaultPlan> {
+        let mut v = Vec::new();
+        for (flag, list) in [("kill", &self.kill), ("restart", &self.restart), ("pause", &self.pause)] {
+            for x in list {
+                v.push(Fault::parse_at(flag, x)?);
+            }
+        }
+        for (flag, list) in [("delay", &self.delay), ("drop", &self.drop)] {
+            for x in list {
+                v.push(Fault::parse_rate(flag, x)?);
+            }
+        }
+        FaultPlan::new(v, agents)
+    }
+
+    /// The same flags for a child `launcher up`.
+    fn to_args(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        for (flag, list) in [
+            ("kill", &self.kill),
+            ("restart", &self.restart),
+            ("pause", &self.pause),
+            ("delay", &self.delay),
+            ("drop", &self.drop),
+        ] {
+            for x in list {
+                out.push(format!("--{flag}={x}"));
+            }
+        }
+        out
+    }
+}
+
+#[derive(clap::Args)]
+struct ExperimentArgs {
+    /// Environments, comma-separated, with the team size after ':' where it varies:
+    /// e.g. closedrooms,bottleneck:3.
+    #[arg(long, value_delimiter = ',', required = true)]
+    env: Vec<String>,
+    /// Communication modes, comma-separated (none, latent, cluster, cluster-spherical,
+    /// centroid, random); rows follow the paper's order.
+    #[arg(long, value_delimiter = ',', default_value = "none,latent,cluster")]
+    comm: Vec<String>,
+    /// Seeds per cell (0..N).
+    #[arg(long, default_value_t = 3)]
+    seeds: u64,
+    /// Output folder (runs/, results.md, results.csv, results.json, curves-*.png/svg).
+    #[arg(long)]
+    out: PathBuf,
+    /// Runs at a time [default: one per two cores, at least 1].
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Training budget in env steps for every cell [default: per env, as `up`].
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Parallel env copies for every cell [default: per env, as `up`].
+    #[arg(long)]
+    copies: Option<usize>,
+    /// Evaluation episodes per cell.
+    #[arg(long, default_value_t = 1000)]
+    eval_episodes: u64,
+    /// Extra argument for every agent (repeatable), as in `up`.
+    #[arg(long = "agent-arg", allow_hyphen_values = true)]
+    agent_args: Vec<String>,
+    /// Extra argument for every env server (repeatable), as in `up`.
+    #[arg(long = "env-arg", allow_hyphen_values = true)]
+    env_args: Vec<String>,
+    #[command(flatten)]
+    faults: FaultArgs,
+    /// Folder of the env-server and agent binaries [default: the launcher's own folder].
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -84,37 +200,16 @@ struct EvalArgs {
     /// Print one JSON object {episodes, mean_reward, success_rate, mean_steps}.
     #[arg(long)]
     json: bool,
+    /// Extra argument for every agent, after the run's own (repeatable), e.g.
+    /// --agent-arg=--centroid-eval=vectors.
+    #[arg(long = "agent-arg", allow_hyphen_values = true)]
+    agent_args: Vec<String>,
     /// Folder of the env-server and agent binaries [default: the launcher's own folder].
     #[arg(long)]
     bin_dir: Option<PathBuf>,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
-}
-
-const COMM_MODES: [&str; 6] = [
-    "none",
-    "latent",
-    "cluster",
-    "cluster-spherical",
-    "centroid",
-    "random",
-];
-
-fn default_steps(env: &str, agents: usize) -> u64 {
-    match (env, agents) {
-        ("closedrooms", _) => 50_000,
-        ("bottleneck", 2) => 400_000,
-        ("bottleneck", _) => 1_500_000,
-        _ => 3_000_000,
-    }
-}
-
-fn default_copies(env: &str, agents: usize) -> usize {
-    match (env, agents) {
-        ("closedrooms", _) | ("bottleneck", 2) => 16,
-        _ => 64,
-    }
 }
 
 fn main() -> Result<()> {
@@ -126,6 +221,11 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Up(a) => up(*a, &cancel),
         Command::Eval(a) => eval(a, &cancel),
+        Command::Experiment(a) => experiment(*a, &cancel),
+        // --- launcher bench ---
+        Command::Bench(a) => launcher::bench::run(&a, &cancel),
+        Command::ZenohEcho(a) => launcher::bench::echo(&a, &cancel),
+        // --- end launcher bench ---
     }
 }
 
@@ -157,13 +257,8 @@ fn run_id(dir: &std::path::Path) -> String {
 fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     let env_cfg = a.env.to_config()?;
     let spec = env_cfg.spec();
-    if !COMM_MODES.contains(&a.comm.as_str()) {
-        bail!(
-            "unknown --comm {:?}: expected one of {}",
-            a.comm,
-            COMM_MODES.join(", ")
-        );
-    }
+    check_comm(&a.comm)?;
+    let faults = a.faults.plan(spec.agents)?;
     let copies = a
         .copies
         .unwrap_or_else(|| default_copies(spec.name.as_str(), spec.agents));
@@ -217,6 +312,7 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
             None => run::default_bin_dir()?,
         },
         env_out: None,
+        faults,
     };
     summary::write_json(&run_dir.join("config.json"), &cfg)?;
     eprintln!(
@@ -247,6 +343,69 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         s.env_steps_per_sec,
         run_dir.join("summary.json").display()
     );
+    Ok(())
+}
+
+fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
+    let envs = a
+        .env
+        .iter()
+        .map(|e| EnvSpec::parse(e))
+        .collect::<Result<Vec<_>>>()?;
+    for c in &a.comm {
+        check_comm(c)?;
+    }
+    // Fault flags are checked against every env's team size before anything runs.
+    for e in &envs {
+        a.faults.plan(e.agents)?;
+    }
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let mut up_args = Vec::new();
+    for x in &a.agent_args {
+        up_args.push(format!("--agent-arg={x}"));
+    }
+    for x in &a.env_args {
+        up_args.push(format!("--env-arg={x}"));
+    }
+    up_args.extend(a.faults.to_args());
+    let cfg = experiment::ExperimentConfig {
+        envs,
+        comms: a.comm.clone(),
+        seeds: a.seeds,
+        out: a.out.clone(),
+        jobs: a.jobs.unwrap_or((cores / 2).max(1)),
+        steps: a.steps,
+        copies: a.copies,
+        eval_episodes: a.eval_episodes,
+        up_args,
+        launcher: std::env::current_exe().context("locating the launcher binary")?,
+        bin_dir: a.bin_dir.clone(),
+        quiet: a.quiet,
+    };
+    let r = experiment::run(&cfg, cancel)?;
+    if r.interrupted {
+        eprintln!(
+            "interrupted; finished cells are kept in {} and skipped next time",
+            a.out.display()
+        );
+        std::process::exit(130);
+    }
+    if let Ok(md) = std::fs::read_to_string(a.out.join("results.md")) {
+        println!("{md}");
+    }
+    for f in &r.files {
+        eprintln!("wrote {}", f.display());
+    }
+    if !r.failed.is_empty() {
+        for (cell, why) in &r.failed {
+            eprintln!("FAILED {cell}: {why}");
+        }
+        bail!(
+            "{} of {} cells failed; rerun the same command to retry them (finished cells are skipped)",
+            r.failed.len(),
+            r.records.len() + r.failed.len()
+        );
+    }
     Ok(())
 }
 
@@ -289,6 +448,9 @@ fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     cfg.steps = 0;
     cfg.eval_episodes = a.episodes;
     cfg.resume = true;
+    cfg.agent_args.extend(a.agent_args.iter().cloned());
+    // Faults belong to the training run, not to its evaluation.
+    cfg.faults = Default::default();
     cfg.listen = endpoint()?;
     cfg.agent_listen = (0..cfg.agents).map(|_| endpoint()).collect::<Result<_>>()?;
     if let Some(d) = a.bin_dir {
@@ -306,7 +468,12 @@ fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     }
     let mut report_cfg = cfg.clone();
     report_cfg.run_dir = eval_dir.clone();
-    let s = summary::write(&report_cfg, start.elapsed().as_secs_f64())?;
+    let mut s = summary::write(&report_cfg, start.elapsed().as_secs_f64())?;
+    // The agents wrote their evaluation counters into their own (trained) folders.
+    if let Some(bw) = summary::bandwidth(&cfg) {
+        s.bandwidth = Some(bw);
+        summary::write_json(&eval_dir.join("summary.json"), &s)?;
+    }
     let e = s
         .eval
         .clone()

@@ -92,6 +92,11 @@ impl Progress {
         }
     }
 
+    /// Training env steps the env server has reported so far.
+    pub fn env_steps(&self) -> u64 {
+        self.shared.lock().map(|g| g.env_steps).unwrap_or(0)
+    }
+
     /// Redraws from what the bus said.
     pub fn tick(&mut self) {
         let Ok(g) = self.shared.lock() else { return };

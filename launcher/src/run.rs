@@ -12,6 +12,7 @@ use anyhow::{bail, Context, Result};
 use env_server::cli::EnvArgs;
 use serde::{Deserialize, Serialize};
 
+use crate::faults::{ActionKind, FaultPlan};
 use crate::progress::Progress;
 
 /// Everything that defines a run; saved as `config.json` in the run folder.
@@ -51,6 +52,22 @@ pub struct RunConfig {
     /// (an evaluation writes into its own subfolder).
     #[serde(default)]
     pub env_out: Option<PathBuf>,
+    /// Faults to inject (robustness experiments).
+    #[serde(default)]
+    pub faults: FaultPlan,
+}
+
+/// What the launcher did to the agents while the run went on (`summary.json` "faults").
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct FaultLog {
+    /// `(env step, agent, what)` for every kill, restart, stop and continue done.
+    pub events: Vec<(u64, usize, String)>,
+    /// Kills per agent (restarts included).
+    pub kills: Vec<u64>,
+    /// Restarts per agent.
+    pub restarts: Vec<u64>,
+    /// Pauses per agent.
+    pub pauses: Vec<u64>,
 }
 
 /// A child process with its log file.
@@ -59,11 +76,19 @@ struct Proc {
     child: Child,
     log: PathBuf,
     status: Option<ExitStatus>,
+    bin: PathBuf,
+    args: Vec<String>,
+    /// Stopped by a fault on purpose: its exit is not a failure.
+    killed_on_purpose: bool,
 }
 
 impl Proc {
     fn spawn(name: &str, bin: &Path, args: &[String], log: &Path) -> Result<Self> {
-        let out = File::create(log).with_context(|| format!("creating {}", log.display()))?;
+        let out = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+            .with_context(|| format!("creating {}", log.display()))?;
         let err = out.try_clone()?;
         let child = Command::new(bin)
             .args(args)
@@ -82,7 +107,21 @@ impl Proc {
             child,
             log: log.to_owned(),
             status: None,
+            bin: bin.to_owned(),
+            args: args.to_vec(),
+            killed_on_purpose: false,
         })
+    }
+
+    /// A new process in place of this one, resuming from its checkpoint.
+    fn respawn_resumed(&mut self) -> Result<()> {
+        let mut args = self.args.clone();
+        if !args.iter().any(|a| a == "--resume") {
+            args.push("--resume".into());
+        }
+        let next = Proc::spawn(&self.name, &self.bin, &args, &self.log)?;
+        *self = next;
+        Ok(())
     }
 
     fn poll(&mut self) -> Option<ExitStatus> {
@@ -188,6 +227,10 @@ pub fn launch(
     );
     env_args.extend(cfg.env_args.iter().cloned());
 
+    // Fresh logs (a restarted agent appends to its own).
+    for name in std::iter::once("env-server".to_owned()).chain((0..cfg.agents).map(|k| format!("agent-{k}"))) {
+        File::create(logs.join(format!("{name}.log")))?;
+    }
     let mut procs = Vec::new();
     procs.push(Proc::spawn(
         "env-server",
@@ -216,6 +259,7 @@ pub fn launch(
             a.push("--resume".into());
         }
         a.extend(cfg.agent_args.iter().cloned());
+        a.extend(cfg.faults.agent_args(k));
         match Proc::spawn(
             &format!("agent-{k}"),
             &agent_bin,
@@ -229,20 +273,105 @@ pub fn launch(
             }
         }
     }
-    let result = supervise(&mut procs, cancel, progress);
+    let result = supervise(&mut procs, cfg, cancel, progress);
     stop_all(&mut procs);
     result
 }
 
-fn supervise(procs: &mut [Proc], cancel: &AtomicBool, progress: &mut Progress) -> Result<Outcome> {
+/// Does the due fault actions; returns how many were done.
+fn inject(procs: &mut [Proc], plan: &[crate::faults::Action], next: &mut usize, env_steps: u64, log: &mut FaultLog) -> Result<()> {
+    while let Some(a) = plan.get(*next) {
+        if a.at > env_steps {
+            break;
+        }
+        *next += 1;
+        let p = &mut procs[1 + a.agent];
+        let what = match a.what {
+            ActionKind::Kill => {
+                p.killed_on_purpose = true;
+                p.signal(libc::SIGKILL);
+                log.kills[a.agent] += 1;
+                "kill"
+            }
+            ActionKind::Restart => {
+                if p.poll().is_none() {
+                    p.killed_on_purpose = true;
+                    p.signal(libc::SIGCONT);
+                    p.signal(libc::SIGKILL);
+                    let _ = p.child.wait();
+                    log.kills[a.agent] += 1;
+                }
+                p.respawn_resumed()?;
+                log.restarts[a.agent] += 1;
+                "restart"
+            }
+            ActionKind::Stop => {
+                p.signal(libc::SIGSTOP);
+                log.pauses[a.agent] += 1;
+                "stop"
+            }
+            ActionKind::Cont => {
+                p.signal(libc::SIGCONT);
+                "continue"
+            }
+        };
+        tracing::warn!(agent = a.agent, env_steps, what, "fault injected");
+        progress_note(&p.name, what, env_steps);
+        log.events.push((env_steps, a.agent, what.to_owned()));
+    }
+    Ok(())
+}
+
+fn progress_note(name: &str, what: &str, env_steps: u64) {
+    eprintln!("fault: {what} {name} at {env_steps} env steps");
+}
+
+fn supervise(
+    procs: &mut [Proc],
+    cfg: &RunConfig,
+    cancel: &AtomicBool,
+    progress: &mut Progress,
+) -> Result<Outcome> {
+    let plan = cfg.faults.actions();
+    let mut next = 0;
+    let mut flog = FaultLog {
+        kills: vec![0; cfg.agents],
+        restarts: vec![0; cfg.agents],
+        pauses: vec![0; cfg.agents],
+        ..Default::default()
+    };
+    let out_dir = cfg.env_out.as_ref().unwrap_or(&cfg.run_dir).clone();
+    let result = supervise_inner(procs, cancel, progress, &plan, &mut next, &mut flog);
+    if !cfg.faults.is_empty() {
+        if let Err(e) = crate::summary::write_json(&out_dir.join("faults.json"), &flog) {
+            tracing::error!(error = %e, "writing faults.json");
+        }
+    }
+    result
+}
+
+fn supervise_inner(
+    procs: &mut [Proc],
+    cancel: &AtomicBool,
+    progress: &mut Progress,
+    plan: &[crate::faults::Action],
+    next: &mut usize,
+    flog: &mut FaultLog,
+) -> Result<Outcome> {
     let mut env_done_at: Option<Instant> = None;
     // An agent leaves cleanly right after the env server's shutdown message, which can
     // be a moment before the env server process itself has exited.
     let mut agent_left_at: Option<Instant> = None;
     loop {
         progress.tick();
+        if env_done_at.is_none() {
+            inject(procs, plan, next, progress.env_steps(), flog)?;
+        }
         if cancel.load(Ordering::Relaxed) {
             progress.finish("interrupted");
+            for p in procs.iter() {
+                p.signal(libc::SIGCONT);
+            }
             // The env server first: it tells the agents to checkpoint and leave.
             procs[0].signal(libc::SIGTERM);
             wait_all(procs, Duration::from_secs(5));
@@ -252,6 +381,7 @@ fn supervise(procs: &mut [Proc], cancel: &AtomicBool, progress: &mut Progress) -
             wait_all(procs, Duration::from_secs(15));
             return Ok(Outcome::Interrupted);
         }
+        let mut release = false;
         for (i, p) in procs.iter_mut().enumerate() {
             if let Some(status) = p.poll() {
                 let env_finished_ok = i == 0 && status.success();
@@ -259,10 +389,11 @@ fn supervise(procs: &mut [Proc], cancel: &AtomicBool, progress: &mut Progress) -
                 if env_finished_ok {
                     if env_done_at.is_none() {
                         env_done_at = Some(Instant::now());
+                        release = true;
                     }
                     continue;
                 }
-                if agent_after_env {
+                if agent_after_env || (i > 0 && p.killed_on_purpose) {
                     continue;
                 }
                 if i > 0 && status.success() {
@@ -278,6 +409,12 @@ fn supervise(procs: &mut [Proc], cancel: &AtomicBool, progress: &mut Progress) -
                     p.log.display(),
                     tail(&p.log, 25)
                 );
+            }
+        }
+        if release {
+            // A pause that outlasts the run ends with it.
+            for p in procs.iter() {
+                p.signal(libc::SIGCONT);
             }
         }
         if let Some(t) = env_done_at {
@@ -310,6 +447,7 @@ fn wait_all(procs: &mut [Proc], timeout: Duration) {
 
 fn stop_all(procs: &mut [Proc]) {
     for p in procs.iter() {
+        p.signal(libc::SIGCONT);
         p.signal(libc::SIGTERM);
     }
     wait_all(procs, Duration::from_secs(10));

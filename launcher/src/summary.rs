@@ -37,6 +37,193 @@ pub struct Summary {
     pub lockstep_us_p50: f64,
     /// 99th percentile of the same.
     pub lockstep_us_p99: f64,
+    /// What was sent on each topic, per agent (from each agent's `counters.json`).
+    #[serde(default)]
+    pub bandwidth: Option<Bandwidth>,
+    /// Injected faults and what they cost (only when faults were given).
+    #[serde(default)]
+    pub faults: Option<FaultsSummary>,
+}
+
+/// Bytes and payloads per agent per lock-step and per env step, by topic (payload bytes,
+/// our 4-byte header included; zenoh's own framing is not in these numbers).
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct Bandwidth {
+    /// Phase the numbers are from (`train` or `eval`).
+    pub phase: String,
+    /// Copies B (env steps per lock-step).
+    pub copies: usize,
+    /// Per agent.
+    pub agents: Vec<AgentBandwidth>,
+}
+
+/// One agent's traffic in one phase.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct AgentBandwidth {
+    /// Agent id.
+    pub agent: usize,
+    /// Lock-steps acted.
+    pub steps: u64,
+    /// Discrete topic: payloads and bytes per lock-step, bits per env step.
+    pub msg_payloads_per_step: f64,
+    /// Bytes per lock-step on the discrete topic.
+    pub msg_bytes_per_step: f64,
+    /// Bits per env copy per step on the discrete topic (⌈log2 K⌉ bits of content + framing).
+    pub msg_bits_per_env_step: f64,
+    /// Latent topic: payloads per lock-step.
+    pub latent_payloads_per_step: f64,
+    /// Bytes per lock-step on the latent topic.
+    pub latent_bytes_per_step: f64,
+    /// Bits per env copy per step on the latent topic.
+    pub latent_bits_per_env_step: f64,
+    /// Centroid exchanges (CentroidComm evaluation) and their bytes.
+    pub centroid_payloads: u64,
+    /// Bytes of the centroid exchanges.
+    pub centroid_bytes: u64,
+    /// Action bytes per lock-step.
+    pub act_bytes_per_step: f64,
+    /// Messages lost on purpose.
+    pub dropped: u64,
+    /// Steps held back on purpose.
+    pub delayed: u64,
+    /// Other agents' messages heard as silence.
+    pub silences_received: u64,
+    /// Peak resident memory of the agent process, MiB.
+    pub peak_rss_mb: Option<f64>,
+}
+
+/// `summary.json` "faults".
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct FaultsSummary {
+    /// The faults asked for.
+    pub plan: Vec<crate::faults::Fault>,
+    /// What the launcher did (env step, agent, action).
+    pub events: Vec<(u64, usize, String)>,
+    /// Kills per agent (restarts included).
+    pub kills: Vec<u64>,
+    /// Restarts per agent.
+    pub restarts: Vec<u64>,
+    /// Pauses per agent.
+    pub pauses: Vec<u64>,
+    /// Actions that missed the env server's deadline, per agent.
+    pub missed_actions: Vec<u64>,
+    /// Lock-steps each agent was absent for (no liveliness token).
+    pub absent_steps: Vec<u64>,
+    /// Messages heard as silence, per agent (training and evaluation).
+    pub silences_received: Vec<u64>,
+    /// Messages lost on purpose, per agent.
+    pub dropped_messages: Vec<u64>,
+    /// Steps held back on purpose, per agent.
+    pub delayed_steps: Vec<u64>,
+    /// Training success before, during and after each fault.
+    pub cost: Vec<crate::faults::FaultCost>,
+}
+
+/// The counters an agent writes at exit.
+#[derive(Clone, Debug, Default, Deserialize)]
+struct AgentCounters {
+    #[serde(default)]
+    train: PhaseCounters,
+    #[serde(default)]
+    eval: PhaseCounters,
+    #[serde(default)]
+    peak_rss_mb: Option<f64>,
+}
+
+#[derive(Clone, Debug, Default, Deserialize)]
+#[serde(default)]
+struct PhaseCounters {
+    steps: u64,
+    msg_payloads: u64,
+    msg_bytes: u64,
+    latent_payloads: u64,
+    latent_bytes: u64,
+    centroid_payloads: u64,
+    centroid_bytes: u64,
+    act_bytes: u64,
+    dropped: u64,
+    delayed: u64,
+    silences_received: u64,
+}
+
+fn read_counters(dir: &Path, eval_only: bool) -> Option<AgentCounters> {
+    let name = if eval_only {
+        "counters-eval.json"
+    } else {
+        "counters.json"
+    };
+    let text = std::fs::read_to_string(dir.join(name)).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+/// Bandwidth of a run from its agents' counters (`None` if an agent wrote none).
+pub fn bandwidth(cfg: &RunConfig) -> Option<Bandwidth> {
+    let eval_only = cfg.steps == 0;
+    let mut agents = Vec::new();
+    for k in 0..cfg.agents {
+        let c = read_counters(&cfg.run_dir.join(format!("agent-{k}")), eval_only)?;
+        let p = if eval_only { &c.eval } else { &c.train };
+        let per = |x: u64| {
+            if p.steps == 0 {
+                0.0
+            } else {
+                x as f64 / p.steps as f64
+            }
+        };
+        let bits = |x: u64| per(x) * 8.0 / cfg.copies.max(1) as f64;
+        agents.push(AgentBandwidth {
+            agent: k,
+            steps: p.steps,
+            msg_payloads_per_step: per(p.msg_payloads),
+            msg_bytes_per_step: per(p.msg_bytes),
+            msg_bits_per_env_step: bits(p.msg_bytes),
+            latent_payloads_per_step: per(p.latent_payloads),
+            latent_bytes_per_step: per(p.latent_bytes),
+            latent_bits_per_env_step: bits(p.latent_bytes),
+            centroid_payloads: c.train.centroid_payloads + c.eval.centroid_payloads,
+            centroid_bytes: c.train.centroid_bytes + c.eval.centroid_bytes,
+            act_bytes_per_step: per(p.act_bytes),
+            dropped: c.train.dropped + c.eval.dropped,
+            delayed: c.train.delayed + c.eval.delayed,
+            silences_received: c.train.silences_received + c.eval.silences_received,
+            peak_rss_mb: c.peak_rss_mb,
+        });
+    }
+    Some(Bandwidth {
+        phase: if eval_only { "eval" } else { "train" }.into(),
+        copies: cfg.copies,
+        agents,
+    })
+}
+
+fn faults_summary(cfg: &RunConfig, r: &ServeReport, bw: Option<&Bandwidth>) -> Option<FaultsSummary> {
+    if cfg.faults.is_empty() {
+        return None;
+    }
+    let log: crate::run::FaultLog = std::fs::read_to_string(cfg.run_dir.join("faults.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default();
+    let episodes = crate::faults::training_episodes(&cfg.run_dir.join("episodes.csv"), cfg.copies)
+        .unwrap_or_default();
+    let pick = |f: fn(&AgentBandwidth) -> u64| -> Vec<u64> {
+        (0..cfg.agents)
+            .map(|k| bw.and_then(|b| b.agents.get(k)).map_or(0, f))
+            .collect()
+    };
+    Some(FaultsSummary {
+        plan: cfg.faults.faults.clone(),
+        events: log.events,
+        kills: log.kills,
+        restarts: log.restarts,
+        pauses: log.pauses,
+        missed_actions: r.counters.missed_actions.clone(),
+        absent_steps: r.counters.absent_steps.clone(),
+        silences_received: pick(|a| a.silences_received),
+        dropped_messages: pick(|a| a.dropped),
+        delayed_steps: pick(|a| a.delayed),
+        cost: crate::faults::costs(&cfg.faults, &episodes, r.train_env_steps),
+    })
 }
 
 /// Builds `summary.json` from the env server's report and writes it.
@@ -64,7 +251,12 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
         malformed: r.counters.malformed,
         lockstep_us_p50: r.lockstep.p50_us,
         lockstep_us_p99: r.lockstep.p99_us,
+        bandwidth: None,
+        faults: None,
     };
+    let mut s = s;
+    s.bandwidth = bandwidth(cfg);
+    s.faults = faults_summary(cfg, &r, s.bandwidth.as_ref());
     write_json(&cfg.run_dir.join("summary.json"), &s)?;
     Ok(s)
 }
@@ -118,6 +310,8 @@ mod tests {
             malformed: 0,
             lockstep_us_p50: 0.0,
             lockstep_us_p99: 0.0,
+            bandwidth: None,
+            faults: None,
         };
         assert_eq!(
             table(&s),

@@ -29,6 +29,8 @@ pub enum Kind {
     Control = 9,
     /// [`crate::RunInfo`]: env → agent, the reply of the info queryable.
     RunInfo = 10,
+    /// [`crate::Centroids`]: agent → agents, a frozen codebook (CentroidComm evaluation).
+    Centroids = 11,
 }
 
 impl Kind {
@@ -44,6 +46,7 @@ impl Kind {
             8 => Kind::TrainStats,
             9 => Kind::Control,
             10 => Kind::RunInfo,
+            11 => Kind::Centroids,
             _ => return None,
         })
     }

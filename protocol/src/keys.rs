@@ -62,6 +62,10 @@ impl Keys {
     pub fn latent(&self, k: usize) -> String {
         format!("{}/latent/{k}", self.root)
     }
+    /// `cc/<run>/centroids/<k>`.
+    pub fn centroids(&self, k: usize) -> String {
+        format!("{}/centroids/{k}", self.root)
+    }
     /// `cc/<run>/status/<k>`.
     pub fn status(&self, k: usize) -> String {
         format!("{}/status/{k}", self.root)

@@ -135,6 +135,39 @@ impl Payload for Latent {
     }
 }
 
+/// `cc/<run>/centroids/<k>`: agent k's K-Means centres, frozen for evaluation. A
+/// CentroidComm agent sends them once when evaluation starts (and again when a peer
+/// (re)joins) and from then on sends only indices on the discrete topic; a receiver looks
+/// the vector up in the sender's centres, which is exactly the vector it would have sent.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Centroids {
+    /// Number of centres K.
+    pub k: u16,
+    /// Vector length.
+    pub dim: u16,
+    /// K × dim values, row-major.
+    pub centres: Vec<f32>,
+}
+
+impl Payload for Centroids {
+    const KIND: Kind = Kind::Centroids;
+    fn validate(&self, e: &Expect) -> Result<(), DecodeError> {
+        check_bounded("centres", self.centres.len(), MAX_K * 1024)?;
+        if let Some(k) = e.k {
+            check_len("k", k, self.k as usize)?;
+        }
+        if let Some(d) = e.latent_dim {
+            check_len("dim", d, self.dim as usize)?;
+        }
+        check_len(
+            "centres",
+            self.k as usize * self.dim as usize,
+            self.centres.len(),
+        )?;
+        check_finite("centres", &self.centres)
+    }
+}
+
 /// What an agent is doing, so that the env server knows whom to wait for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum AgentState {

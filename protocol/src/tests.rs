@@ -92,6 +92,42 @@ fn every_type_roundtrips() {
     roundtrip(&Control::Shutdown {
         reason: "done".into(),
     });
+    roundtrip(&Centroids {
+        k: 2,
+        dim: 2,
+        centres: vec![0.5, -0.5, 1.0, 2.0],
+    });
+}
+
+#[test]
+fn centroids_must_match_k_and_dim() {
+    let e = Expect {
+        k: Some(2),
+        latent_dim: Some(2),
+        ..Default::default()
+    };
+    let good = Centroids {
+        k: 2,
+        dim: 2,
+        centres: vec![0.0; 4],
+    };
+    assert_eq!(decode::<Centroids>(&encode(&good), &e), Ok(good.clone()));
+    let short = Centroids {
+        centres: vec![0.0; 3],
+        ..good.clone()
+    };
+    assert!(decode::<Centroids>(&encode(&short), &e).is_err());
+    let wrong_k = Centroids {
+        k: 3,
+        centres: vec![0.0; 6],
+        ..good.clone()
+    };
+    assert!(decode::<Centroids>(&encode(&wrong_k), &e).is_err());
+    let nan = Centroids {
+        centres: vec![0.0, f32::NAN, 0.0, 0.0],
+        ..good
+    };
+    assert!(decode::<Centroids>(&encode(&nan), &e).is_err());
 }
 
 #[test]
@@ -171,6 +207,7 @@ fn each_invalid_field_is_rejected() {
             Kind::TrainStats => decode::<TrainStats>(&bytes, &e).unwrap_err(),
             Kind::Control => decode::<Control>(&bytes, &e).unwrap_err(),
             Kind::RunInfo => decode::<RunInfo>(&bytes, &e).unwrap_err(),
+            Kind::Centroids => decode::<Centroids>(&bytes, &e).unwrap_err(),
         }
     };
     // Batch lengths.
@@ -364,6 +401,7 @@ fn decode_any(bytes: &[u8], e: &Expect) {
     let _ = decode::<TrainStats>(bytes, e);
     let _ = decode::<Control>(bytes, e);
     let _ = decode::<RunInfo>(bytes, e);
+    let _ = decode::<Centroids>(bytes, e);
 }
 
 proptest! {
@@ -418,4 +456,324 @@ proptest! {
         b[i] = val;
         decode_any(&b, &expect());
     }
+}
+
+// ---------------------------------------------------------------------------------------
+// Fuzzing every decoder. `cargo fuzz` needs a nightly toolchain and the network; these
+// properties are the offline equivalent: for every payload type, structured random values
+// (valid and invalid), mutations of their encodings (flips, truncations, insertions,
+// deletions) and random bodies behind the type's own header. Set CLUSTERCOMM_FUZZ_CASES
+// (e.g. 1000000) for a long run; the default keeps `cargo test` fast.
+
+/// Cases per fuzz property: `CLUSTERCOMM_FUZZ_CASES`, else 256.
+fn fuzz_cases() -> u32 {
+    std::env::var("CLUSTERCOMM_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(256)
+}
+
+fn fuzz_config() -> ProptestConfig {
+    ProptestConfig {
+        cases: fuzz_cases(),
+        ..ProptestConfig::default()
+    }
+}
+
+/// One edit of an encoded payload: (what, where, byte).
+type Mutation = (u8, usize, u8);
+
+fn mutations() -> impl Strategy<Value = Vec<Mutation>> {
+    proptest::collection::vec((0u8..4, any::<usize>(), any::<u8>()), 1..5)
+}
+
+fn mutate(bytes: &mut Vec<u8>, muts: &[Mutation]) {
+    for &(what, pos, byte) in muts {
+        match what {
+            0 if !bytes.is_empty() => {
+                let i = pos % bytes.len();
+                bytes[i] = byte;
+            }
+            1 => bytes.truncate(pos % (bytes.len() + 1)),
+            2 => bytes.insert(pos % (bytes.len() + 1), byte),
+            3 if !bytes.is_empty() => {
+                bytes.remove(pos % bytes.len());
+            }
+            _ => {}
+        }
+    }
+}
+
+/// A length: mostly the valid one, sometimes anything nearby.
+fn len_near(valid: usize) -> impl Strategy<Value = usize> {
+    prop_oneof![3 => Just(valid), 1 => 0..valid * 2 + 2]
+}
+
+/// A step: mostly within `expect().max_step`, sometimes anything.
+fn any_step() -> BoxedStrategy<u64> {
+    prop_oneof![4 => 0u64..=1000, 1 => any::<u64>()].boxed()
+}
+
+fn any_f32() -> BoxedStrategy<f32> {
+    prop_oneof![
+        8 => -10.0f32..10.0,
+        1 => Just(f32::NAN),
+        1 => Just(f32::INFINITY),
+        1 => any::<f32>(),
+    ]
+    .boxed()
+}
+
+fn vec_of<T: std::fmt::Debug>(
+    item: impl Strategy<Value = T> + Clone,
+    valid: usize,
+) -> impl Strategy<Value = Vec<T>> {
+    len_near(valid).prop_flat_map(move |n| proptest::collection::vec(item.clone(), n))
+}
+
+fn any_phase() -> impl Strategy<Value = Phase> {
+    prop_oneof![Just(Phase::Train), Just(Phase::Eval)]
+}
+
+fn any_obs() -> impl Strategy<Value = Obs> {
+    (
+        any_step(),
+        any_phase(),
+        vec_of(prop_oneof![0u8..2, any::<u8>()], 12),
+        vec_of(any_f32(), 3),
+        vec_of(any::<bool>(), 3),
+        any::<bool>(),
+    )
+        .prop_map(|(step, phase, obs, rewards, dones, missed)| Obs {
+            step,
+            phase,
+            obs,
+            rewards,
+            dones,
+            missed,
+        })
+}
+
+fn any_act() -> impl Strategy<Value = Act> {
+    (
+        any_step(),
+        vec_of(prop_oneof![4 => 0u8..5, 1 => any::<u8>()], 3),
+    )
+        .prop_map(|(step, actions)| Act { step, actions })
+}
+
+fn any_msg() -> impl Strategy<Value = Msg> {
+    (
+        any_step(),
+        vec_of(
+            prop_oneof![4 => 0u8..8, 1 => Just(SILENCE), 1 => any::<u8>()],
+            3,
+        ),
+    )
+        .prop_map(|(step, indices)| Msg { step, indices })
+}
+
+fn any_latent() -> impl Strategy<Value = Latent> {
+    (any_step(), prop_oneof![3 => Just(2u16), 1 => 0u16..5]).prop_flat_map(|(step, dim)| {
+        vec_of(any_f32(), 3 * dim as usize).prop_map(move |values| Latent { step, dim, values })
+    })
+}
+
+fn any_status() -> impl Strategy<Value = Status> {
+    (
+        prop_oneof![3 => 0u16..2, 1 => any::<u16>()],
+        prop_oneof![
+            Just(AgentState::Acting),
+            Just(AgentState::Updating),
+            Just(AgentState::Leaving)
+        ],
+        any_step(),
+    )
+        .prop_map(|(agent, state, step)| Status { agent, state, step })
+}
+
+fn any_episodes() -> impl Strategy<Value = EpisodeStats> {
+    let episode = (
+        prop_oneof![3 => 0u32..3, 1 => any::<u32>()],
+        vec_of(any_f32(), 2),
+        any::<bool>(),
+        any::<u32>(),
+    )
+        .prop_map(|(copy, returns, success, steps)| Episode {
+            copy,
+            returns,
+            success,
+            steps,
+        });
+    (
+        any_step(),
+        any_phase(),
+        proptest::collection::vec(episode, 0..4),
+    )
+        .prop_map(|(step, phase, episodes)| EpisodeStats {
+            step,
+            phase,
+            episodes,
+        })
+}
+
+fn any_counters() -> impl Strategy<Value = EnvCounters> {
+    (
+        any::<[u64; 5]>(),
+        vec_of(any::<u64>(), 2),
+        vec_of(any::<u64>(), 2),
+    )
+        .prop_map(
+            |(
+                [step, env_steps, episodes, malformed, late_actions],
+                missed_actions,
+                absent_steps,
+            )| {
+                EnvCounters {
+                    step,
+                    env_steps,
+                    episodes,
+                    missed_actions,
+                    absent_steps,
+                    malformed,
+                    late_actions,
+                }
+            },
+        )
+}
+
+fn any_train_stats() -> impl Strategy<Value = TrainStats> {
+    let value = ("[a-z/_]{0,70}", any::<f64>());
+    (
+        prop_oneof![3 => 0u16..2, 1 => any::<u16>()],
+        any::<u64>(),
+        any::<u64>(),
+        prop_oneof![
+            4 => proptest::collection::vec(value.clone(), 0..6),
+            1 => proptest::collection::vec(value, 60..70),
+        ],
+    )
+        .prop_map(|(agent, update, global_step, values)| TrainStats {
+            agent,
+            update,
+            global_step,
+            values,
+        })
+}
+
+fn any_run_info() -> impl Strategy<Value = RunInfo> {
+    (
+        "[a-z]{0,70}",
+        prop_oneof![3 => 0u16..70, 1 => any::<u16>()],
+        prop_oneof![3 => 0u32..20, 1 => any::<u32>()],
+        prop_oneof![3 => 0u32..5000, 1 => any::<u32>()],
+        0u16..10,
+        0u8..10,
+        any::<u32>(),
+        any::<u64>(),
+    )
+        .prop_map(
+            |(env, agents, copies, obs_dim, actions, noop_action, max_steps, train_steps)| {
+                RunInfo {
+                    env,
+                    agents,
+                    copies,
+                    obs_dim,
+                    actions,
+                    noop_action,
+                    max_steps,
+                    train_steps,
+                }
+            },
+        )
+}
+
+fn any_control() -> impl Strategy<Value = Control> {
+    prop_oneof![4 => ".{0,20}", 1 => "x{1020,1030}"].prop_map(|reason| Control::Shutdown { reason })
+}
+
+fn any_centroids() -> impl Strategy<Value = Centroids> {
+    (
+        prop_oneof![3 => Just(8u16), 1 => 0u16..12],
+        prop_oneof![3 => Just(2u16), 1 => 0u16..5],
+    )
+        .prop_flat_map(|(k, dim)| {
+            vec_of(any_f32(), k as usize * dim as usize).prop_map(move |centres| Centroids {
+                k,
+                dim,
+                centres,
+            })
+        })
+}
+
+/// The decoder of `T` is exactly "the inverse of encode, then validate": a random value
+/// decodes back (bit for bit) iff it is valid, and fails with validate's own error
+/// otherwise; a mutated encoding or a random body behind `T`'s header never panics, and
+/// whatever it accepts is valid and survives a round trip.
+fn check_decoder<T: Payload + std::fmt::Debug>(
+    v: &T,
+    muts: &[Mutation],
+    body: &[u8],
+    kind_byte: Option<u8>,
+) -> Result<(), TestCaseError> {
+    let e = expect();
+    let bytes = encode(v);
+    match (v.validate(&e), decode::<T>(&bytes, &e)) {
+        (Ok(()), Ok(back)) => prop_assert_eq!(encode(&back), bytes.clone()),
+        (Err(want), Err(got)) => prop_assert_eq!(want, got),
+        (want, got) => prop_assert!(
+            false,
+            "validate says {:?}, decode says {:?}",
+            want,
+            got.map(|_| ())
+        ),
+    }
+    let accepted = |b: &[u8]| -> Result<(), TestCaseError> {
+        let _ = decode::<T>(b, &Expect::default());
+        if let Ok(got) = decode::<T>(b, &e) {
+            prop_assert!(got.validate(&e).is_ok(), "accepted an invalid {:?}", got);
+            let again = encode(&got);
+            prop_assert_eq!(encode(&decode::<T>(&again, &e).expect("re-decodes")), again);
+        }
+        Ok(())
+    };
+    let mut m = bytes;
+    mutate(&mut m, muts);
+    accepted(&m)?;
+    let mut g = vec![b'C', b'C', VERSION, kind_byte.unwrap_or(T::KIND as u8)];
+    g.extend_from_slice(body);
+    accepted(&g)
+}
+
+macro_rules! fuzz_decoder {
+    ($($name:ident: $t:ty = $strategy:expr;)*) => {
+        proptest! {
+            #![proptest_config(fuzz_config())]
+            $(
+                #[test]
+                fn $name(
+                    v in $strategy,
+                    muts in mutations(),
+                    body in proptest::collection::vec(any::<u8>(), 0..160),
+                    kind in proptest::option::weighted(0.1, any::<u8>()),
+                ) {
+                    check_decoder::<$t>(&v, &muts, &body, kind)?;
+                }
+            )*
+        }
+    };
+}
+
+fuzz_decoder! {
+    fuzz_decode_obs: Obs = any_obs();
+    fuzz_decode_act: Act = any_act();
+    fuzz_decode_msg: Msg = any_msg();
+    fuzz_decode_latent: Latent = any_latent();
+    fuzz_decode_status: Status = any_status();
+    fuzz_decode_episode_stats: EpisodeStats = any_episodes();
+    fuzz_decode_env_counters: EnvCounters = any_counters();
+    fuzz_decode_train_stats: TrainStats = any_train_stats();
+    fuzz_decode_run_info: RunInfo = any_run_info();
+    fuzz_decode_control: Control = any_control();
+    fuzz_decode_centroids: Centroids = any_centroids();
 }

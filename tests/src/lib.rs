@@ -554,3 +554,165 @@ pub fn median(xs: &[Duration]) -> Duration {
     v.sort();
     v[v.len() / 2]
 }
+
+/// The run info from the env server's queryable (what a real agent asks first), retried
+/// until [`START_TIMEOUT`].
+pub fn query_run_info(bus: &Bus, keys: &Keys) -> protocol::RunInfo {
+    let end = Instant::now() + START_TIMEOUT;
+    loop {
+        if let Ok(replies) = bus
+            .session()
+            .get(keys.info())
+            .timeout(Duration::from_millis(500))
+            .wait()
+        {
+            while let Ok(reply) = replies.recv() {
+                if let Ok(sample) = reply.result() {
+                    if let Ok(info) = protocol::decode::<protocol::RunInfo>(
+                        &sample.payload().to_bytes(),
+                        &protocol::Expect::default(),
+                    ) {
+                        return info;
+                    }
+                }
+            }
+        }
+        assert!(
+            Instant::now() < end,
+            "no run info on {} within {START_TIMEOUT:?}",
+            keys.info()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// A `metrics.csv` read strictly: a header, then rows that each have the header's number
+/// of cells, every cell a number or empty (NaN); the file ends with a newline.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MetricsCsv {
+    /// Column names.
+    pub header: Vec<String>,
+    /// One entry per row, in column order (`None`: an empty cell).
+    pub rows: Vec<Vec<Option<f64>>>,
+}
+
+impl MetricsCsv {
+    /// Reads `path`; `Err` says which line is not whole (or why the file is unreadable).
+    pub fn read(path: &Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+        Self::parse(&text).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// Parses the text of a metrics file (see [`MetricsCsv::read`]).
+    pub fn parse(text: &str) -> Result<Self, String> {
+        if !text.ends_with('\n') {
+            return Err(format!(
+                "does not end with a newline (a torn last row?): {:?}",
+                text.lines().last().unwrap_or_default()
+            ));
+        }
+        let mut lines = text.lines();
+        let header: Vec<String> = lines
+            .next()
+            .filter(|h| !h.is_empty())
+            .ok_or("no header line")?
+            .split(',')
+            .map(String::from)
+            .collect();
+        let mut rows = Vec::new();
+        for (i, line) in lines.enumerate() {
+            let cells: Vec<&str> = line.split(',').collect();
+            if cells.len() != header.len() {
+                return Err(format!(
+                    "row {} has {} cells, the header has {}: {line:?}",
+                    i + 1,
+                    cells.len(),
+                    header.len()
+                ));
+            }
+            let row = cells
+                .iter()
+                .map(|c| {
+                    if c.is_empty() {
+                        Ok(None)
+                    } else {
+                        c.parse::<f64>()
+                            .map(Some)
+                            .map_err(|e| format!("row {}: {c:?} is no number ({e})", i + 1))
+                    }
+                })
+                .collect::<Result<Vec<_>, String>>()?;
+            rows.push(row);
+        }
+        Ok(Self { header, rows })
+    }
+
+    /// The index of column `name`.
+    pub fn col(&self, name: &str) -> Option<usize> {
+        self.header.iter().position(|h| h == name)
+    }
+
+    /// The values of column `name` (panics when there is no such column).
+    pub fn column(&self, name: &str) -> Vec<Option<f64>> {
+        let c = self
+            .col(name)
+            .unwrap_or_else(|| panic!("metrics.csv has no column {name}: {:?}", self.header));
+        self.rows.iter().map(|r| r[c]).collect()
+    }
+
+    /// The last value of column `name`, if any row has it.
+    pub fn last(&self, name: &str) -> Option<f64> {
+        self.column(name).into_iter().next_back().flatten()
+    }
+}
+
+/// Lines of `log` that contain `needle`.
+pub fn count_lines(log: &str, needle: &str) -> usize {
+    log.lines().filter(|l| l.contains(needle)).count()
+}
+
+impl Bus {
+    /// A peer session that listens on a free loopback port (multicast scouting off), so
+    /// that processes can connect to the test; returns it with its endpoint.
+    pub fn listen() -> (Self, String) {
+        let mut last = String::new();
+        for _ in 0..3 {
+            let endpoint = loopback(free_port());
+            let args = bus::ZenohArgs {
+                listen: vec![endpoint.clone()],
+                ..Default::default()
+            };
+            match bus::open(&args) {
+                Ok(session) => {
+                    return (
+                        Self {
+                            session: Some(session),
+                        },
+                        endpoint,
+                    )
+                }
+                Err(e) => last = e.to_string(),
+            }
+        }
+        panic!("the test's zenoh session could not listen on a free port: {last}");
+    }
+}
+
+/// The repository's `deploy/` folder (scripts and configurations the tests exercise).
+pub fn deploy_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ lives in the workspace root")
+        .join("deploy")
+}
+
+impl Bus {
+    /// A session opened from `args` (e.g. a `--zenoh-config` file with credentials), or
+    /// zenoh's error when it cannot open (a client whose router refuses it, for one).
+    pub fn open(args: &bus::ZenohArgs) -> Result<Self, bus::Error> {
+        Ok(Self {
+            session: Some(bus::open(args)?),
+        })
+    }
+}

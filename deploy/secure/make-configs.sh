@@ -1,0 +1,221 @@
+#!/usr/bin/env bash
+# Makes everything a secured ClusterComm deployment needs, in one folder:
+#
+#   ca.pem ca.key         a throw-away certificate authority (keep ca.key off the hosts)
+#   server.pem server.key the env server's TLS certificate, for every --host given
+#   passwords.txt         the env server's user/password dictionary (agent-<k>, observer)
+#   env-server.json5      zenoh config of the env server: a router that listens on TLS
+#                         only, checks the dictionary, and applies the access control list
+#   agent-<k>.json5       zenoh config of agent k: a client that connects over TLS with its
+#                         own user/password
+#   observer.json5        a client that may subscribe and query but never publish (for
+#                         monitoring and for the tests)
+#
+#   deploy/secure/make-configs.sh --agents N --host HOST [--host HOST2 ...]
+#                                 [--run RUN] [--port 7447] [--listen-ip 0.0.0.0]
+#                                 [--out DIR] [--days 30]
+#
+#   --agents N   agents 0 … N-1 get a user each
+#   --host HOST  a name or IP address the agents use to reach the env server (it goes
+#                into the certificate; the first one into the agents' connect endpoint)
+#   --run RUN    the run id the access rules name (default "*": any run)
+#   --port       TLS port of the env server (default 7447)
+#   --listen-ip  the address the env server listens on (default 0.0.0.0)
+#   --out DIR    output folder (default ./cc-secure); an existing CA and existing
+#                passwords in it are reused, so re-running adds agents without
+#                invalidating the others
+#
+# The access control list (default deny) lets agent k publish only on its own keys
+# (cc/<run>/{act,msg,latent,centroids,status}/k and cc/<run>/stats/train/k), declare
+# only its own liveliness token (cc/<run>/alive/agent/k), subscribe only to its own
+# observations and to the shared topics, and query only the run info. A session that
+# does not authenticate cannot open a session at all. Needs openssl.
+#
+# Start the run with
+#   env-server serve --zenoh-config DIR/env-server.json5 --run RUN ...
+#   agent --zenoh-config DIR/agent-<k>.json5 --run RUN --id <k> ...
+# (the files carry mode, endpoints, TLS and credentials; no --connect/--listen needed).
+
+set -euo pipefail
+
+die() { printf 'make-configs.sh: %s\n' "$*" >&2; exit 2; }
+
+agents="" run="*" port=7447 listen_ip=0.0.0.0 out=./cc-secure days=30
+hosts=()
+while [ $# -gt 0 ]; do
+    case $1 in
+    --agents) agents=$2; shift 2 ;;
+    --host) hosts+=("$2"); shift 2 ;;
+    --run) run=$2; shift 2 ;;
+    --port) port=$2; shift 2 ;;
+    --listen-ip) listen_ip=$2; shift 2 ;;
+    --out) out=$2; shift 2 ;;
+    --days) days=$2; shift 2 ;;
+    -h | --help) sed -n '2,/^$/{s/^# \{0,1\}//;p}' "$0"; exit 0 ;;
+    *) die "unknown option $1 (--help)" ;;
+    esac
+done
+command -v openssl >/dev/null || die "needs the openssl command"
+[[ $agents =~ ^[0-9]+$ ]] && ((agents >= 1 && agents <= 1000)) || die "--agents N, 1 ≤ N ≤ 1000"
+[ ${#hosts[@]} -ge 1 ] || die "--host HOST: how the agents reach the env server"
+[[ $run == "*" || $run =~ ^[A-Za-z0-9_-]{1,64}$ ]] || die "--run: 1-64 characters from A-Z a-z 0-9 _ -, or *"
+[[ $port =~ ^[0-9]+$ ]] && ((port >= 1 && port <= 65535)) || die "--port: 1-65535"
+[[ $days =~ ^[0-9]+$ ]] && ((days >= 1)) || die "--days: at least 1"
+
+is_ip() { [[ $1 =~ ^[0-9]+\.[0-9]+\.[0-9]+\.[0-9]+$ || $1 == *:* ]]; }
+for h in "${hosts[@]}" "$listen_ip"; do
+    [[ $h =~ ^[A-Za-z0-9.:_-]+$ ]] || die "bad host or address '$h'"
+done
+
+mkdir -p "$out"
+out=$(cd "$out" && pwd)
+umask 077
+
+# --- certificates ---------------------------------------------------------------
+if [ ! -f "$out/ca.pem" ] || [ ! -f "$out/ca.key" ]; then
+    openssl req -x509 -newkey ec -pkeyopt ec_paramgen_curve:P-256 -nodes \
+        -keyout "$out/ca.key" -out "$out/ca.pem" -days "$days" \
+        -subj "/CN=ClusterComm CA" \
+        -addext "basicConstraints=critical,CA:TRUE" \
+        -addext "keyUsage=critical,keyCertSign,cRLSign" 2>/dev/null
+fi
+san=""
+for h in "${hosts[@]}"; do
+    if is_ip "$h"; then san+="IP:$h,"; else san+="DNS:$h,"; fi
+done
+san=${san%,}
+openssl req -newkey ec -pkeyopt ec_paramgen_curve:P-256 -nodes \
+    -keyout "$out/server.key" -out "$out/server.csr" -subj "/CN=${hosts[0]}" 2>/dev/null
+printf '%s\n' "basicConstraints=critical,CA:FALSE" \
+    "keyUsage=critical,digitalSignature,keyEncipherment" \
+    "extendedKeyUsage=serverAuth" "subjectAltName=$san" >"$out/server.ext"
+openssl x509 -req -in "$out/server.csr" -CA "$out/ca.pem" -CAkey "$out/ca.key" \
+    -CAcreateserial -out "$out/server.pem" -days "$days" -extfile "$out/server.ext" 2>/dev/null
+rm -f "$out/server.csr" "$out/server.ext" "$out/ca.srl"
+
+# --- users ----------------------------------------------------------------------
+declare -A pw=()
+if [ -f "$out/passwords.txt" ]; then
+    while IFS=: read -r u p; do
+        [ -n "$u" ] && pw[$u]=$p
+    done <"$out/passwords.txt"
+fi
+users=(observer)
+for ((k = 0; k < agents; k++)); do users+=("agent-$k"); done
+: >"$out/passwords.txt"
+for u in "${users[@]}"; do
+    [ -n "${pw[$u]:-}" ] || pw[$u]=$(openssl rand -hex 16)
+    printf '%s:%s\n' "$u" "${pw[$u]}" >>"$out/passwords.txt"
+done
+
+# --- zenoh configurations ---------------------------------------------------------
+r="cc/$run"
+q() { printf '"%s"' "$1"; }
+connect_host=${hosts[0]}
+is_ip "$connect_host" && [[ $connect_host == *:* ]] && connect_host="[$connect_host]"
+listen_host=$listen_ip
+[[ $listen_host == *:* ]] && listen_host="[$listen_host]"
+
+{
+    cat <<EOF
+// The env server of a secured ClusterComm deployment (made by deploy/secure/make-configs.sh).
+// A router: every agent is a client of it, so all traffic passes its access control.
+{
+  mode: "router",
+  listen: { endpoints: ["tls/$listen_host:$port"] },
+  connect: { endpoints: [] },
+  scouting: { multicast: { enabled: false }, gossip: { enabled: false } },
+  transport: {
+    link: {
+      protocols: ["tls"],
+      tls: {
+        listen_certificate: $(q "$out/server.pem"),
+        listen_private_key: $(q "$out/server.key"),
+      },
+    },
+    auth: { usrpwd: { dictionary_file: $(q "$out/passwords.txt") } },
+  },
+  access_control: {
+    enabled: true,
+    default_permission: "deny",
+    rules: [
+      { id: "to-clients", permission: "allow", flows: ["egress"],
+        messages: ["put", "delete", "declare_subscriber", "query", "declare_queryable",
+                   "reply", "liveliness_token", "declare_liveliness_subscriber",
+                   "liveliness_query"],
+        key_exprs: ["$r/**"] },
+      { id: "observe", permission: "allow", flows: ["ingress"],
+        messages: ["declare_subscriber", "query", "declare_liveliness_subscriber",
+                   "liveliness_query"],
+        key_exprs: ["$r/**"] },
+EOF
+    for ((k = 0; k < agents; k++)); do
+        cat <<EOF
+      { id: "agent-$k-publish", permission: "allow", flows: ["ingress"], messages: ["put"],
+        key_exprs: ["$r/act/$k", "$r/msg/$k", "$r/latent/$k", "$r/centroids/$k",
+                    "$r/status/$k", "$r/stats/train/$k"] },
+      { id: "agent-$k-listen", permission: "allow", flows: ["ingress"],
+        messages: ["declare_subscriber"],
+        key_exprs: ["$r/obs/$k", "$r/msg/*", "$r/latent/*", "$r/centroids/*",
+                    "$r/stats/episodes", "$r/control"] },
+      { id: "agent-$k-alive", permission: "allow", flows: ["ingress"],
+        messages: ["liveliness_token"], key_exprs: ["$r/alive/agent/$k"] },
+EOF
+    done
+    cat <<EOF
+      { id: "agent-common", permission: "allow", flows: ["ingress"],
+        messages: ["query", "declare_liveliness_subscriber", "liveliness_query"],
+        key_exprs: ["$r/info", "$r/alive/**"] },
+    ],
+    subjects: [
+      { id: "observer", usernames: ["observer"] },
+EOF
+    for ((k = 0; k < agents; k++)); do
+        printf '      { id: "agent-%d", usernames: ["agent-%d"] },\n' "$k" "$k"
+    done
+    cat <<EOF
+    ],
+    policies: [
+      { id: "observer", subjects: ["observer"], rules: ["to-clients", "observe"] },
+EOF
+    for ((k = 0; k < agents; k++)); do
+        printf '      { id: "agent-%d", subjects: ["agent-%d"],\n        rules: ["to-clients", "agent-%d-publish", "agent-%d-listen", "agent-%d-alive", "agent-common"] },\n' \
+            "$k" "$k" "$k" "$k" "$k"
+    done
+    cat <<EOF
+    ],
+  },
+}
+EOF
+} >"$out/env-server.json5"
+
+client_config() {
+    local user=$1
+    cat <<EOF
+// $user of a secured ClusterComm deployment (made by deploy/secure/make-configs.sh).
+{
+  mode: "client",
+  connect: { endpoints: ["tls/$connect_host:$port"] },
+  listen: { endpoints: [] },
+  scouting: { multicast: { enabled: false }, gossip: { enabled: false } },
+  transport: {
+    link: {
+      protocols: ["tls"],
+      tls: { root_ca_certificate: $(q "$out/ca.pem") },
+    },
+    auth: { usrpwd: { user: $(q "$user"), password: $(q "${pw[$user]}") } },
+  },
+}
+EOF
+}
+client_config observer >"$out/observer.json5"
+for ((k = 0; k < agents; k++)); do
+    client_config "agent-$k" >"$out/agent-$k.json5"
+done
+chmod 644 "$out/ca.pem" "$out/server.pem"
+
+printf 'made in %s:\n' "$out" >&2
+printf '  env server: env-server serve --zenoh-config %s/env-server.json5 --run %s ...\n' "$out" "${run/\*/<run>}" >&2
+printf '  agent k:    agent --zenoh-config %s/agent-<k>.json5 --run %s --id <k> ...\n' "$out" "${run/\*/<run>}" >&2
+printf '  copy to the env server host: ca.pem? no: server.pem server.key passwords.txt env-server.json5\n' >&2
+printf '  copy to agent k'"'"'s host:      ca.pem agent-<k>.json5 (and nothing else)\n' >&2

@@ -1,0 +1,563 @@
+//! `launcher experiment`: a grid of environments × communication modes × seeds, each cell
+//! a real multi-process run (`launcher up` in a child process, its own run id on the bus),
+//! resumable, followed by one progress bar, and reported as tables, CSV, JSON and curves.
+//!
+//! Layout: `OUT/runs/<env-dir>/<comm>/seed-<s>/` is the run folder of one cell (with its
+//! `up.log`); a cell whose `summary.json` holds an evaluation is finished and is skipped
+//! on the next call; anything else in its folder is cleared and the cell runs again.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use env_server::cli::EnvArgs;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use crate::report::{self, RunRecord};
+use crate::run::RunConfig;
+use crate::summary::Summary;
+
+/// The communication modes, in the paper's row order.
+pub const COMM_MODES: [&str; 6] = [
+    "none",
+    "latent",
+    "cluster",
+    "cluster-spherical",
+    "centroid",
+    "random",
+];
+
+/// Default training budget in env steps for an environment and team size.
+pub fn default_steps(env: &str, agents: usize) -> u64 {
+    match (env, agents) {
+        ("closedrooms", _) => 50_000,
+        ("bottleneck", 2) => 400_000,
+        ("bottleneck", _) => 1_500_000,
+        _ => 3_000_000,
+    }
+}
+
+/// Default number of parallel env copies for an environment and team size.
+pub fn default_copies(env: &str, agents: usize) -> usize {
+    match (env, agents) {
+        ("closedrooms", _) | ("bottleneck", 2) => 16,
+        _ => 64,
+    }
+}
+
+/// Checks a communication mode name.
+pub fn check_comm(comm: &str) -> Result<()> {
+    if COMM_MODES.contains(&comm) {
+        Ok(())
+    } else {
+        bail!(
+            "unknown communication mode {comm:?}: expected one of {}",
+            COMM_MODES.join(", ")
+        )
+    }
+}
+
+/// One environment of the grid: `closedrooms`, `bottleneck:3`, ...
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct EnvSpec {
+    /// Environment name.
+    pub name: String,
+    /// Team size.
+    pub agents: usize,
+    /// Whether the env has several team sizes (then the label carries `:N`).
+    pub sized: bool,
+}
+
+impl EnvSpec {
+    /// Parses `name` or `name:agents` and validates it against the env server's rules.
+    pub fn parse(s: &str) -> Result<Self> {
+        let (name, agents) = match s.trim().split_once(':') {
+            Some((n, a)) => {
+                let a: usize = a
+                    .parse()
+                    .with_context(|| format!("{s:?}: the number after ':' is a team size, e.g. bottleneck:3"))?;
+                (n.trim().to_owned(), Some(a))
+            }
+            None => (s.trim().to_owned(), None),
+        };
+        let cfg = EnvArgs::named(&name, agents)
+            .to_config()
+            .with_context(|| format!("--env {s:?}"))?;
+        let spec = cfg.spec();
+        Ok(Self {
+            name: spec.name.as_str().to_owned(),
+            agents: spec.agents,
+            sized: spec.name.as_str() == "bottleneck",
+        })
+    }
+
+    /// The label in tables and records: `closedrooms`, `bottleneck:3`.
+    pub fn label(&self) -> String {
+        if self.sized {
+            format!("{}:{}", self.name, self.agents)
+        } else {
+            self.name.clone()
+        }
+    }
+
+    /// The folder name: `closedrooms`, `bottleneck-3`.
+    pub fn dir(&self) -> String {
+        self.label().replace(':', "-")
+    }
+}
+
+/// What an experiment runs.
+#[derive(Clone, Debug)]
+pub struct ExperimentConfig {
+    /// Environments.
+    pub envs: Vec<EnvSpec>,
+    /// Communication modes.
+    pub comms: Vec<String>,
+    /// Seeds 0..seeds.
+    pub seeds: u64,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Runs at a time.
+    pub jobs: usize,
+    /// Budget override (env steps) for every cell.
+    pub steps: Option<u64>,
+    /// Copies override for every cell.
+    pub copies: Option<usize>,
+    /// Evaluation episodes per cell.
+    pub eval_episodes: u64,
+    /// Extra flags for every `launcher up` (agent args, env args, faults).
+    pub up_args: Vec<String>,
+    /// The launcher binary to start cells with.
+    pub launcher: PathBuf,
+    /// Folder of the env-server and agent binaries.
+    pub bin_dir: Option<PathBuf>,
+    /// No progress bar.
+    pub quiet: bool,
+}
+
+/// One cell of the grid.
+#[derive(Clone, Debug)]
+pub struct Cell {
+    /// Environment.
+    pub env: EnvSpec,
+    /// Communication mode.
+    pub comm: String,
+    /// Seed.
+    pub seed: u64,
+    /// Training budget (env steps).
+    pub steps: u64,
+    /// Copies.
+    pub copies: usize,
+    /// Run folder.
+    pub dir: PathBuf,
+}
+
+impl Cell {
+    fn name(&self) -> String {
+        format!("{}/{}/seed-{}", self.env.dir(), self.comm, self.seed)
+    }
+
+    /// Whether the cell has a finished run that matches this experiment.
+    fn finished(&self) -> Result<bool> {
+        let Some(s) = read_summary(&self.dir) else {
+            return Ok(false);
+        };
+        if s.eval.is_none() {
+            return Ok(false);
+        }
+        let cfg = read_config(&self.dir)?;
+        if cfg.steps != self.steps || cfg.copies != self.copies || cfg.comm != self.comm {
+            bail!(
+                "{} holds a finished run with {} env steps, {} copies and comm {}, but this experiment asks for {} env steps, {} copies and comm {}: use another --out, or delete that folder to run it again",
+                self.dir.display(),
+                cfg.steps,
+                cfg.copies,
+                cfg.comm,
+                self.steps,
+                self.copies,
+                self.comm
+            );
+        }
+        Ok(true)
+    }
+
+    fn record(&self) -> Result<RunRecord> {
+        let s = read_summary(&self.dir).with_context(|| {
+            format!("{}: no summary.json", self.dir.display())
+        })?;
+        let eval = s
+            .eval
+            .clone()
+            .with_context(|| format!("{}: summary.json has no evaluation", self.dir.display()))?;
+        Ok(RunRecord {
+            env: self.env.label(),
+            comm: self.comm.clone(),
+            seed: self.seed,
+            run_dir: self.dir.clone(),
+            env_steps: s.env_steps,
+            wall_seconds: s.wall_seconds,
+            env_steps_per_sec: s.env_steps_per_sec,
+            eval,
+        })
+    }
+
+    /// Env steps done so far (from agent 0's last metrics row).
+    fn progress(&self) -> u64 {
+        last_global_step(&self.dir.join("agent-0").join("metrics.csv")).unwrap_or(0)
+    }
+}
+
+fn read_summary(dir: &Path) -> Option<Summary> {
+    let text = std::fs::read_to_string(dir.join("summary.json")).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+fn read_config(dir: &Path) -> Result<RunConfig> {
+    let path = dir.join("config.json");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+fn last_global_step(metrics: &Path) -> Option<u64> {
+    let text = std::fs::read_to_string(metrics).ok()?;
+    let last = text.lines().rev().find(|l| !l.is_empty())?;
+    last.split(',').next()?.parse().ok()
+}
+
+/// Every cell of the grid, environments first, then methods in the paper's order, then seeds.
+pub fn cells(cfg: &ExperimentConfig) -> Vec<Cell> {
+    let mut comms: Vec<&String> = cfg.comms.iter().collect();
+    comms.sort_by_key(|c| COMM_MODES.iter().position(|m| m == c).unwrap_or(usize::MAX));
+    comms.dedup();
+    let mut out = Vec::new();
+    for env in &cfg.envs {
+        for comm in &comms {
+            for seed in 0..cfg.seeds {
+                out.push(Cell {
+                    env: env.clone(),
+                    comm: (*comm).clone(),
+                    seed,
+                    steps: cfg
+                        .steps
+                        .unwrap_or_else(|| default_steps(&env.name, env.agents)),
+                    copies: cfg
+                        .copies
+                        .unwrap_or_else(|| default_copies(&env.name, env.agents)),
+                    dir: cfg
+                        .out
+                        .join("runs")
+                        .join(env.dir())
+                        .join(comm.as_str())
+                        .join(format!("seed-{seed}")),
+                });
+            }
+        }
+    }
+    out
+}
+
+/// How an experiment ended.
+#[derive(Debug)]
+pub struct ExperimentReport {
+    /// Records of every finished cell.
+    pub records: Vec<RunRecord>,
+    /// Cells that failed, with the reason.
+    pub failed: Vec<(String, String)>,
+    /// Cells that were already finished and skipped.
+    pub skipped: usize,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+    /// Whether the user interrupted it.
+    pub interrupted: bool,
+}
+
+struct Running {
+    cell: Cell,
+    child: Child,
+    started: Instant,
+}
+
+/// Runs the experiment: every unfinished cell, `jobs` at a time; then the reports.
+pub fn run(cfg: &ExperimentConfig, cancel: &AtomicBool) -> Result<ExperimentReport> {
+    if cfg.envs.is_empty() || cfg.comms.is_empty() || cfg.seeds == 0 {
+        bail!("nothing to run: give at least one --env, one --comm and --seeds ≥ 1");
+    }
+    for c in &cfg.comms {
+        check_comm(c)?;
+    }
+    std::fs::create_dir_all(&cfg.out)
+        .with_context(|| format!("creating {}", cfg.out.display()))?;
+    let all = cells(cfg);
+    let mut todo = VecDeque::new();
+    let mut skipped = 0;
+    for c in &all {
+        if c.finished()? {
+            skipped += 1;
+        } else {
+            todo.push_back(c.clone());
+        }
+    }
+    let total_steps: u64 = todo.iter().map(|c| c.steps).sum();
+    let bar = ProgressBar::new(total_steps.max(1));
+    if cfg.quiet {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {human_pos}/{human_len} env steps, ETA {eta} | {msg}",
+        )
+        .expect("valid template"),
+    );
+    bar.enable_steady_tick(Duration::from_millis(500));
+    tracing::info!(
+        cells = all.len(),
+        skipped,
+        to_run = todo.len(),
+        jobs = cfg.jobs,
+        "experiment"
+    );
+    eprintln!(
+        "experiment: {} cells ({} finished before, {} to run, {} at a time) in {}",
+        all.len(),
+        skipped,
+        todo.len(),
+        cfg.jobs,
+        cfg.out.display()
+    );
+    let n_todo = todo.len();
+    let mut running: Vec<Running> = Vec::new();
+    let mut done_steps = 0u64;
+    let mut done = 0usize;
+    let mut failed = Vec::new();
+    let mut interrupted = false;
+    while !todo.is_empty() || !running.is_empty() {
+        if cancel.load(Ordering::Relaxed) && !interrupted {
+            interrupted = true;
+            todo.clear();
+            for r in &running {
+                // SAFETY: kill(2) on our own child; the child stops its own processes.
+                unsafe {
+                    libc::kill(r.child.id() as i32, libc::SIGTERM);
+                }
+            }
+        }
+        while running.len() < cfg.jobs.max(1) {
+            let Some(cell) = todo.pop_front() else { break };
+            match start(cfg, &cell) {
+                Ok(child) => running.push(Running {
+                    cell,
+                    child,
+                    started: Instant::now(),
+                }),
+                Err(e) => failed.push((cell.name(), format!("{e:#}"))),
+            }
+        }
+        let mut i = 0;
+        while i < running.len() {
+            match running[i].child.try_wait() {
+                Ok(Some(status)) => {
+                    let r = running.swap_remove(i);
+                    done += 1;
+                    done_steps += r.cell.steps;
+                    let secs = r.started.elapsed().as_secs_f64();
+                    if status.success() {
+                        let line = match r.cell.record() {
+                            Ok(rec) => format!(
+                                "{}: success {:.3}, reward {:.3}, {:.2} steps ({secs:.0} s)",
+                                r.cell.name(),
+                                rec.eval.success_rate,
+                                rec.eval.mean_reward,
+                                rec.eval.mean_steps
+                            ),
+                            Err(e) => format!("{}: {e:#}", r.cell.name()),
+                        };
+                        bar.println(line);
+                    } else if !interrupted {
+                        let log = r.cell.dir.join("up.log");
+                        let why = format!(
+                            "{status}; last lines of {}:\n{}",
+                            log.display(),
+                            crate::run::tail(&log, 12)
+                        );
+                        bar.println(format!("{} FAILED: {why}", r.cell.name()));
+                        failed.push((r.cell.name(), why));
+                    }
+                }
+                Ok(None) => i += 1,
+                Err(e) => {
+                    let r = running.swap_remove(i);
+                    failed.push((r.cell.name(), format!("waiting for it: {e}")));
+                }
+            }
+        }
+        let partial: u64 = running
+            .iter()
+            .map(|r| r.cell.progress().min(r.cell.steps))
+            .sum();
+        bar.set_position(done_steps + partial);
+        let names: Vec<String> = running.iter().map(|r| r.cell.name()).collect();
+        bar.set_message(format!(
+            "cells {done}/{n_todo} | running {}",
+            names.join(", ")
+        ));
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    bar.finish_and_clear();
+    let mut records = Vec::new();
+    for c in &all {
+        if let Ok(r) = c.record() {
+            records.push(r);
+        }
+    }
+    let files = if records.is_empty() {
+        Vec::new()
+    } else {
+        report::write_all(&cfg.out, &records)?
+    };
+    Ok(ExperimentReport {
+        records,
+        failed,
+        skipped,
+        files,
+        interrupted,
+    })
+}
+
+fn start(cfg: &ExperimentConfig, cell: &Cell) -> Result<Child> {
+    if cell.dir.exists() {
+        // An unfinished cell starts over: a half-trained run cannot be told apart from a
+        // finished one by its metrics, and the env server does not resume.
+        std::fs::remove_dir_all(&cell.dir)
+            .with_context(|| format!("clearing the unfinished run {}", cell.dir.display()))?;
+    }
+    std::fs::create_dir_all(&cell.dir)
+        .with_context(|| format!("creating {}", cell.dir.display()))?;
+    let mut args: Vec<String> = vec!["up".into(), "--env".into(), cell.env.name.clone()];
+    args.extend(["--agents".into(), cell.env.agents.to_string()]);
+    args.extend(["--comm".into(), cell.comm.clone()]);
+    args.extend(["--seed".into(), cell.seed.to_string()]);
+    args.extend(["--steps".into(), cell.steps.to_string()]);
+    args.extend(["--copies".into(), cell.copies.to_string()]);
+    args.extend(["--eval-episodes".into(), cfg.eval_episodes.to_string()]);
+    args.extend(["--run-dir".into(), cell.dir.display().to_string()]);
+    args.push("--quiet".into());
+    if let Some(b) = &cfg.bin_dir {
+        args.extend(["--bin-dir".into(), b.display().to_string()]);
+    }
+    args.extend(cfg.up_args.iter().cloned());
+    let log = std::fs::File::create(cell.dir.join("up.log"))?;
+    let err = log.try_clone()?;
+    Command::new(&cfg.launcher)
+        .args(&args)
+        .stdin(Stdio::null())
+        .stdout(log)
+        .stderr(err)
+        .spawn()
+        .with_context(|| format!("starting {} for {}", cfg.launcher.display(), cell.name()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(out: &Path) -> ExperimentConfig {
+        ExperimentConfig {
+            envs: vec![
+                EnvSpec::parse("closedrooms").unwrap(),
+                EnvSpec::parse("bottleneck:3").unwrap(),
+            ],
+            comms: vec!["cluster".into(), "none".into(), "cluster".into()],
+            seeds: 2,
+            out: out.to_path_buf(),
+            jobs: 1,
+            steps: None,
+            copies: None,
+            eval_episodes: 10,
+            up_args: vec![],
+            launcher: PathBuf::from("launcher"),
+            bin_dir: None,
+            quiet: true,
+        }
+    }
+
+    #[test]
+    fn env_specs_parse_and_validate() {
+        let b = EnvSpec::parse("bottleneck:4").unwrap();
+        assert_eq!((b.label(), b.dir()), ("bottleneck:4".into(), "bottleneck-4".into()));
+        let c = EnvSpec::parse(" closedrooms ").unwrap();
+        assert_eq!((c.label(), c.agents), ("closedrooms".into(), 2));
+        assert!(EnvSpec::parse("bottleneck:9").is_err());
+        assert!(EnvSpec::parse("closedrooms:3").is_err());
+        assert!(EnvSpec::parse("nowhere").is_err());
+        assert!(EnvSpec::parse("bottleneck:x").is_err());
+    }
+
+    #[test]
+    fn cells_are_in_paper_order_with_per_env_defaults() {
+        let dir = tempfile::tempdir().unwrap();
+        let cs = cells(&cfg(dir.path()));
+        let names: Vec<String> = cs.iter().map(|c| c.name()).collect();
+        assert_eq!(
+            names,
+            [
+                "closedrooms/none/seed-0",
+                "closedrooms/none/seed-1",
+                "closedrooms/cluster/seed-0",
+                "closedrooms/cluster/seed-1",
+                "bottleneck-3/none/seed-0",
+                "bottleneck-3/none/seed-1",
+                "bottleneck-3/cluster/seed-0",
+                "bottleneck-3/cluster/seed-1",
+            ]
+        );
+        assert_eq!((cs[0].steps, cs[0].copies), (50_000, 16));
+        assert_eq!((cs[4].steps, cs[4].copies), (1_500_000, 64));
+        assert_eq!(
+            cs[5].dir,
+            dir.path().join("runs/bottleneck-3/none/seed-1")
+        );
+    }
+
+    #[test]
+    fn unknown_comm_is_refused_before_anything_runs() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = cfg(dir.path());
+        c.comms = vec!["telepathy".into()];
+        let err = run(&c, &AtomicBool::new(false)).unwrap_err().to_string();
+        assert!(err.contains("telepathy") && err.contains("cluster-spherical"), "{err}");
+        assert!(!dir.path().join("runs").exists());
+    }
+
+    #[test]
+    fn a_finished_cell_with_another_budget_is_an_error_not_a_silent_skip() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = &cells(&cfg(dir.path()))[0];
+        std::fs::create_dir_all(&c.dir).unwrap();
+        assert!(!c.finished().unwrap());
+        let mut rc: serde_json::Value = serde_json::json!({
+            "run_id": "x", "env": EnvArgs::named("closedrooms", Some(2)), "agents": 2,
+            "comm": "none", "steps": 999, "copies": 16, "seed": 0, "eval_episodes": 10,
+            "listen": "tcp/127.0.0.1:1", "agent_listen": [], "run_dir": c.dir,
+            "agent_args": [], "env_args": [], "resume": false, "bin_dir": "/"
+        });
+        std::fs::write(c.dir.join("config.json"), rc.to_string()).unwrap();
+        let summary = serde_json::json!({
+            "env": "closedrooms", "agents": 2, "comm": "none", "seed": 0, "env_steps": 999,
+            "wall_seconds": 1.0, "env_steps_per_sec": 1.0,
+            "eval": {"episodes": 10, "mean_reward": 0.4, "success_rate": 0.5, "mean_steps": 2.0},
+            "train_last": {"episodes": 0, "mean_reward": 0.0, "success_rate": 0.0, "mean_steps": 0.0},
+            "missed_actions": [0, 0], "malformed": 0, "lockstep_us_p50": 0.0, "lockstep_us_p99": 0.0
+        });
+        std::fs::write(c.dir.join("summary.json"), summary.to_string()).unwrap();
+        let err = c.finished().unwrap_err().to_string();
+        assert!(err.contains("999 env steps") && err.contains("50000 env steps"), "{err}");
+        rc["steps"] = 50_000.into();
+        std::fs::write(c.dir.join("config.json"), rc.to_string()).unwrap();
+        assert!(c.finished().unwrap());
+        assert_eq!(c.record().unwrap().eval.success_rate, 0.5);
+    }
+}

@@ -1,0 +1,163 @@
+//! `launcher bench --quick --json` end to end: the real launcher pings a real echo process,
+//! runs the real env-server and agent binaries acting and training, and prints one JSON
+//! object in which every figure is present, finite and positive.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use e2e::*;
+use serde_json::Value;
+
+/// How long the quick bench may take (it takes about 20 s on 2 busy cores, debug build).
+const BENCH_TIMEOUT: Duration = Duration::from_secs(150);
+
+fn launcher_bin() -> PathBuf {
+    binary("launcher", "CC_LAUNCHER_BIN")
+}
+
+/// The folder holding env-server and agent (the bench's `--bin-dir`).
+fn bin_dir() -> PathBuf {
+    let env = env_server_bin();
+    let dir = env
+        .parent()
+        .expect("the env-server binary lives in a folder")
+        .to_path_buf();
+    assert!(
+        dir.join("agent").is_file(),
+        "the agent binary is not beside {}: build both with `cargo build --workspace --bins`",
+        env.display()
+    );
+    dir
+}
+
+/// The number at JSON pointer `ptr`, which must be finite and positive.
+fn positive(v: &Value, ptr: &str) -> f64 {
+    let x = v
+        .pointer(ptr)
+        .and_then(Value::as_f64)
+        .unwrap_or_else(|| panic!("no number at {ptr} in {v:#}"));
+    assert!(
+        x.is_finite() && x > 0.0,
+        "{ptr} = {x}, expected finite and > 0"
+    );
+    x
+}
+
+fn array<'a>(v: &'a Value, ptr: &str) -> &'a Vec<Value> {
+    v.pointer(ptr)
+        .and_then(Value::as_array)
+        .unwrap_or_else(|| panic!("no array at {ptr} in {v:#}"))
+}
+
+#[test]
+fn quick_bench_reports_every_figure() {
+    let _heavy = heavy_lock();
+    let scratch = Scratch::new("bench");
+    let mut cmd = command(&launcher_bin());
+    cmd.args(["bench", "--quick", "--json", "--dir"])
+        .arg(scratch.join("runs"))
+        .arg("--bin-dir")
+        .arg(bin_dir())
+        .env("RUST_BACKTRACE", "0");
+    let mut child = Child::spawn(cmd, scratch.path(), "bench");
+    child.expect_success(BENCH_TIMEOUT);
+    let out = child.stdout();
+    let v: Value = serde_json::from_str(&out)
+        .unwrap_or_else(|e| panic!("stdout is not one JSON object ({e}):\n{out}"));
+    // Progress went to stderr, one line per stage.
+    let err = child.stderr();
+    assert!(
+        err.contains("bench [1/4]") && err.contains("bench [4/4]"),
+        "{err}"
+    );
+
+    assert!(json_u64(&v, "/machine/nproc") >= 1);
+    assert_eq!(v["quick"], Value::Bool(true));
+    let rtt50 = positive(&v, "/zenoh_rtt_us_p50");
+    let rtt99 = positive(&v, "/zenoh_rtt_us_p99");
+    assert!(rtt99 >= rtt50, "p99 {rtt99} < p50 {rtt50}");
+    assert_eq!(json_u64(&v, "/zenoh_rtt/samples"), 1000);
+    assert!(json_u64(&v, "/zenoh_rtt/ping_bytes") > json_u64(&v, "/zenoh_rtt/pong_bytes"));
+
+    let acting = array(&v, "/acting");
+    let grid: Vec<(u64, u64)> = acting
+        .iter()
+        .map(|f| (json_u64(f, "/agents"), json_u64(f, "/copies")))
+        .collect();
+    assert_eq!(grid, vec![(2, 16), (2, 64)]);
+    for f in acting {
+        let p50 = positive(f, "/lockstep_us_p50");
+        let p99 = positive(f, "/lockstep_us_p99");
+        assert!(p99 >= p50, "{f:#}");
+        let sps = positive(f, "/acting_env_steps_per_sec");
+        // The rate is the lock-steps × copies timed over the seconds timed.
+        let steps = json_u64(f, "/lock_steps") * json_u64(f, "/copies");
+        let secs = positive(f, "/seconds");
+        assert!((steps as f64 / secs - sps).abs() <= 1e-6 * sps, "{f:#}");
+        assert!(
+            (1.0..10.0).contains(&secs),
+            "acting phase of {secs} s: {f:#}"
+        );
+        positive(f, "/peak_rss_mb/env_server");
+        positive(f, "/cpu_us_per_lock_step/env_server");
+        for k in 0..2 {
+            positive(f, &format!("/cpu_us_per_lock_step/agents/{k}"));
+        }
+        let rss = array(f, "/peak_rss_mb/agents");
+        assert_eq!(rss.len(), 2, "{f:#}");
+        for k in 0..2 {
+            positive(f, &format!("/peak_rss_mb/agents/{k}"));
+        }
+    }
+
+    let training = array(&v, "/training");
+    assert_eq!(training.len(), 1);
+    let t = &training[0];
+    assert_eq!(json_u64(t, "/agents"), 2);
+    assert!(json_u64(t, "/env_steps") >= 20_000, "{t:#}");
+    positive(t, "/training_env_steps_per_sec");
+    positive(t, "/ppo_update_ms");
+    for k in 0..2 {
+        positive(t, &format!("/ppo_update_ms_per_agent/{k}"));
+        positive(t, &format!("/peak_rss_mb/agents/{k}"));
+        assert!(
+            json_u64(t, &format!("/updates_per_agent/{k}")) >= 1,
+            "{t:#}"
+        );
+    }
+    let share = positive(t, "/update_share");
+    assert!(share < 1.0, "{t:#}");
+
+    for p in ["launcher", "env_server", "agent"] {
+        positive(&v, &format!("/peak_rss_mb/{p}"));
+    }
+    let targets = array(&v, "/targets");
+    assert_eq!(targets.len(), 3, "{v:#}");
+    for t in targets {
+        positive(t, "/measured");
+        positive(t, "/goal");
+        assert!(t["pass"].is_boolean(), "{t:#}");
+    }
+    positive(&v, "/wall_seconds");
+    // Given --dir, the run folders and the report stay there.
+    let kept = read_json(&scratch.join("runs").join("bench.json"));
+    assert_eq!(kept["zenoh_rtt_us_p50"], v["zenoh_rtt_us_p50"]);
+    assert!(scratch.join("runs/train-2a-64c/summary.json").is_file());
+}
+
+#[test]
+fn bench_refuses_an_empty_measurement() {
+    let scratch = Scratch::new("bench-flags");
+    let out = run_cli(
+        &launcher_bin(),
+        &["bench", "--pings", "0"],
+        scratch.path(),
+        "bench",
+    );
+    assert!(!out.status.success());
+    assert!(
+        out.stderr.contains("--pings must be at least 1"),
+        "{}",
+        out.stderr
+    );
+}

@@ -1,0 +1,318 @@
+//! The launcher end to end, as a user runs it: `launcher experiment` of two tiny cells
+//! (real env-server and agent processes per cell), `launcher eval` of a CentroidComm run
+//! with indices and with vectors, and `launcher up` with every kind of injected fault.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use e2e::*;
+
+fn launcher_bin() -> PathBuf {
+    binary("launcher", "CC_LAUNCHER_BIN")
+}
+
+/// Runs the launcher to completion (at most `timeout`) and returns its output.
+fn launcher(args: &[&str], dir: &Path, name: &str, timeout: Duration) -> CliOutput {
+    let mut cmd = command(&launcher_bin());
+    cmd.args(args).env("RUST_BACKTRACE", "0");
+    let mut child = Child::spawn(cmd, dir, name);
+    let Some(status) = child.wait_timeout(timeout) else {
+        panic!(
+            "`launcher {}` did not finish within {timeout:?}\n{}",
+            args.join(" "),
+            child.log_tail(30)
+        );
+    };
+    CliOutput {
+        status,
+        stdout: child.stdout(),
+        stderr: child.stderr(),
+    }
+}
+
+fn png_size(path: &Path) -> (u32, u32) {
+    let file = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut reader = png::Decoder::new(file)
+        .read_info()
+        .unwrap_or_else(|e| panic!("{} is not a PNG: {e}", path.display()));
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader
+        .next_frame(&mut buf)
+        .unwrap_or_else(|e| panic!("{} does not decode: {e}", path.display()));
+    assert!(
+        buf.iter().any(|&b| b != buf[0]),
+        "{} is a blank image",
+        path.display()
+    );
+    (info.width, info.height)
+}
+
+#[test]
+fn an_experiment_of_two_tiny_runs_writes_every_file_and_resumes() {
+    let _heavy = heavy_lock();
+    let scratch = Scratch::new("experiment");
+    let out = scratch.join("exp");
+    let out_s = out.display().to_string();
+    let args = [
+        "experiment",
+        "--env",
+        "closedrooms",
+        "--comm",
+        "cluster,none",
+        "--seeds",
+        "1",
+        "--steps",
+        "6000",
+        "--eval-episodes",
+        "50",
+        "--out",
+        &out_s,
+        "--quiet",
+    ];
+    let r = launcher(&args, scratch.path(), "exp-1", Duration::from_secs(240));
+    assert!(r.status.success(), "experiment failed\n{}", r.stderr);
+    for f in [
+        "results.md",
+        "results.csv",
+        "results.json",
+        "curves-closedrooms.png",
+        "curves-closedrooms.svg",
+        "metrics-closedrooms.png",
+        "metrics-closedrooms.svg",
+        "runs/closedrooms/none/seed-0/summary.json",
+        "runs/closedrooms/cluster/seed-0/summary.json",
+        "runs/closedrooms/cluster/seed-0/agent-1/metrics.csv",
+    ] {
+        assert!(out.join(f).is_file(), "{f} is missing\n{}", r.stderr);
+    }
+    let (w, h) = png_size(&out.join("curves-closedrooms.png"));
+    assert!(w >= 800 && h >= 500, "curves PNG is {w}×{h}");
+    png_size(&out.join("metrics-closedrooms.png"));
+    let svg = std::fs::read_to_string(out.join("curves-closedrooms.svg")).unwrap();
+    assert!(svg.contains("ClusterComm") && svg.contains("NoComm"), "legend missing");
+
+    // The table: NoComm before ClusterComm (the paper's order), one seed each.
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    let none = md.find("| NoComm").expect("NoComm row");
+    let cluster = md.find("| ClusterComm").expect("ClusterComm row");
+    assert!(none < cluster, "{md}");
+    assert!(r.stdout.contains("| ClusterComm"), "results.md is printed");
+
+    // Every run's numbers, the same in JSON and in each run's summary.json.
+    let json = read_json(&out.join("results.json"));
+    let runs = json["runs"].as_array().expect("runs array");
+    assert_eq!(runs.len(), 2, "{json}");
+    for run in runs {
+        let dir = PathBuf::from(run["run_dir"].as_str().unwrap());
+        let s = read_json(&dir.join("summary.json"));
+        assert_eq!(run["eval"]["success_rate"], s["eval"]["success_rate"]);
+        assert_eq!(json_u64(&s, "/eval/episodes"), 50);
+        assert_eq!(json_u64(&s, "/env_steps"), 6000);
+    }
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 3, "{csv}");
+    // Each cell had its own run id on the bus.
+    let id = |c: &str| {
+        read_json(&out.join(format!("runs/closedrooms/{c}/seed-0/config.json")))["run_id"]
+            .as_str()
+            .unwrap()
+            .to_owned()
+    };
+    assert_ne!(id("none"), id("cluster"));
+
+    // Again: both cells are finished and skipped; the reports are written again.
+    let before = std::fs::metadata(out.join("runs/closedrooms/none/seed-0/summary.json"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    std::fs::remove_file(out.join("results.md")).unwrap();
+    let r2 = launcher(&args, scratch.path(), "exp-2", Duration::from_secs(60));
+    assert!(r2.status.success(), "{}", r2.stderr);
+    assert!(r2.stderr.contains("2 finished before, 0 to run"), "{}", r2.stderr);
+    assert!(out.join("results.md").is_file());
+    let after = std::fs::metadata(out.join("runs/closedrooms/none/seed-0/summary.json"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    assert_eq!(before, after, "a finished cell was run again");
+
+    // A different budget for the same folder is refused, not silently mixed.
+    let mut other = args.to_vec();
+    other[8] = "7000";
+    let r3 = launcher(&other, scratch.path(), "exp-3", Duration::from_secs(60));
+    assert!(!r3.status.success());
+    assert!(r3.stderr.contains("6000 env steps"), "{}", r3.stderr);
+}
+
+#[test]
+fn experiment_rejects_bad_grids_before_running() {
+    let scratch = Scratch::new("experiment-bad");
+    let out = scratch.join("exp").display().to_string();
+    for (args, needle) in [
+        (vec!["--env", "closedrooms:3"], "closedrooms"),
+        (vec!["--env", "mars"], "mars"),
+        (vec!["--env", "closedrooms", "--comm", "telepathy"], "telepathy"),
+        (vec!["--env", "bottleneck:2", "--kill", "5@1k"], "agent 5"),
+    ] {
+        let mut a = vec!["experiment", "--out", &out, "--quiet"];
+        a.extend(args);
+        let r = launcher(&a, scratch.path(), "bad", CLI_TIMEOUT);
+        assert!(!r.status.success(), "{a:?} was accepted");
+        assert!(r.stderr.contains(needle), "{a:?}: {}", r.stderr);
+    }
+    assert!(!scratch.join("exp/runs").exists());
+}
+
+/// CentroidComm evaluates by exchanging the centres once and sending indices; the
+/// receivers look the vectors up, so the behaviour is exactly that of sending vectors.
+#[test]
+fn centroid_evaluation_with_indices_behaves_exactly_as_with_vectors() {
+    let _heavy = heavy_lock();
+    let scratch = Scratch::new("centroid-eval");
+    let run = scratch.join("run");
+    let run_s = run.display().to_string();
+    let r = launcher(
+        &[
+            "up",
+            "--env",
+            "closedrooms",
+            "--comm",
+            "centroid",
+            "--steps",
+            "8000",
+            "--eval-episodes",
+            "0",
+            "--run-dir",
+            &run_s,
+            "--quiet",
+        ],
+        scratch.path(),
+        "train",
+        Duration::from_secs(180),
+    );
+    assert!(r.status.success(), "training failed\n{}", r.stderr);
+    let eval = |mode: &str| -> (serde_json::Value, serde_json::Value) {
+        let r = launcher(
+            &[
+                "eval",
+                &run_s,
+                "--episodes",
+                "300",
+                "--json",
+                &format!("--agent-arg=--centroid-eval={mode}"),
+            ],
+            scratch.path(),
+            &format!("eval-{mode}"),
+            Duration::from_secs(180),
+        );
+        assert!(r.status.success(), "eval {mode} failed\n{}", r.stderr);
+        let v: serde_json::Value = serde_json::from_str(r.stdout.trim())
+            .unwrap_or_else(|e| panic!("eval --json printed {:?}: {e}", r.stdout));
+        let c = read_json(&run.join("agent-0/counters-eval.json"));
+        (v, c)
+    };
+    let (by_index, ci) = eval("indices");
+    let (by_vector, cv) = eval("vectors");
+    assert_eq!(json_u64(&by_index, "/episodes"), 300);
+    assert_eq!(
+        by_index, by_vector,
+        "evaluation differs between indices and vectors"
+    );
+    // With indices: the centres once (per peer join at most), then only the discrete topic.
+    assert!(ci["sent_indices_at_eval"].as_bool().unwrap(), "{ci}");
+    let cent = json_u64(&ci, "/eval/centroid_payloads");
+    assert!((1..=3).contains(&cent), "{ci}");
+    assert_eq!(json_u64(&ci, "/eval/latent_payloads"), 0, "{ci}");
+    assert!(json_u64(&ci, "/eval/msg_payloads") > 0, "{ci}");
+    assert_eq!(json_u64(&ci, "/eval/silences_received"), 0, "{ci}");
+    // With vectors: the latent topic, as in training.
+    assert_eq!(json_u64(&cv, "/eval/msg_payloads"), 0, "{cv}");
+    assert!(json_u64(&cv, "/eval/latent_payloads") > 0, "{cv}");
+    // The discrete channel costs a small fraction of the vectors.
+    let per = |c: &serde_json::Value, k: &str| {
+        json_u64(c, &format!("/eval/{k}_bytes")) as f64
+            / json_u64(c, &format!("/eval/{k}_payloads")).max(1) as f64
+    };
+    assert!(per(&ci, "msg") * 20.0 < per(&cv, "latent"), "{ci} {cv}");
+}
+
+/// Every fault kind in one short run: the run completes, the faults are counted in
+/// summary.json, and the killed agent comes back from its checkpoint.
+#[test]
+fn a_run_survives_kill_restart_pause_delay_and_drop() {
+    let _heavy = heavy_lock();
+    let scratch = Scratch::new("faults");
+    let run = scratch.join("run");
+    let run_s = run.display().to_string();
+    let r = launcher(
+        &[
+            "up",
+            "--env",
+            "closedrooms",
+            "--comm",
+            "cluster",
+            "--steps",
+            "40000",
+            "--eval-episodes",
+            "100",
+            "--run-dir",
+            &run_s,
+            "--agent-arg=--checkpoint-every=2",
+            "--kill",
+            "1@8k",
+            "--restart",
+            "1@14k",
+            "--pause",
+            "0@20k..21k",
+            "--delay",
+            "1=3@26k..30k",
+            "--drop",
+            "0=0.5@30k..32k",
+            "--quiet",
+        ],
+        scratch.path(),
+        "up",
+        Duration::from_secs(300),
+    );
+    assert!(r.status.success(), "the run failed\n{}", r.stderr);
+    let s = read_json(&run.join("summary.json"));
+    assert!(json_u64(&s, "/env_steps") >= 40_000, "{s}");
+    assert_eq!(json_u64(&s, "/eval/episodes"), 100);
+    let f = &s["faults"];
+    assert_eq!(json_u64s(f, "/kills"), [0, 1], "{f}");
+    assert_eq!(json_u64s(f, "/restarts"), [0, 1], "{f}");
+    assert_eq!(json_u64s(f, "/pauses"), [1, 0], "{f}");
+    let events: Vec<String> = f["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| format!("{}:{}", e[1], e[2].as_str().unwrap()))
+        .collect();
+    assert_eq!(events, ["1:kill", "1:restart", "0:stop", "0:continue"], "{f}");
+    // While agent 1 was dead the env server stepped without it.
+    assert!(json_u64s(f, "/absent_steps")[1] > 0, "{f}");
+    // Drops and delays happened inside the agents, counted there.
+    let dropped = json_u64s(f, "/dropped_messages");
+    assert!(dropped[0] > 0 && dropped[1] == 0, "{f}");
+    let delayed = json_u64s(f, "/delayed_steps");
+    assert!(delayed[1] > 0 && delayed[0] == 0, "{f}");
+    // The listener heard silence while the speaker was away or dropped its messages.
+    assert!(json_u64s(f, "/silences_received")[1] > 0, "{f}");
+    // One cost entry per fault, with episodes before and after.
+    let cost = f["cost"].as_array().unwrap();
+    assert_eq!(cost.len(), 5, "{f}");
+    for c in cost {
+        assert!(c["before"][0].as_u64().unwrap() > 0, "{c}");
+    }
+    // The restarted agent resumed from its checkpoint and trained on.
+    let log = std::fs::read_to_string(run.join("logs/agent-1.log")).unwrap();
+    assert!(log.contains("resumed"), "agent 1 did not resume:\n{log}");
+    let metrics = std::fs::read_to_string(run.join("agent-1/metrics.csv")).unwrap();
+    let last: u64 = metrics
+        .lines()
+        .last()
+        .and_then(|l| l.split(',').next())
+        .and_then(|x| x.parse().ok())
+        .unwrap();
+    assert!(last > 30_000, "agent 1 stopped learning at {last}");
+}
