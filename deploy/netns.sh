@@ -185,6 +185,14 @@ cmd_netem() {
     say "netem: $ns ⇄ bridge: $*"
 }
 
+# Stops what demo started and removes the hosts it brought up.
+demo_cleanup() {
+    local p
+    for p in "${DEMO_PIDS[@]}"; do kill "$p" 2>/dev/null || true; done
+    wait 2>/dev/null || true
+    if ((DEMO_CREATED)); then cmd_down >/dev/null 2>&1 || true; fi
+}
+
 # demo: a run across the hosts with the release (or given) binaries.
 cmd_demo() {
     local bin_dir="" out="" train=40000 eval_eps=100 agents=2 cut_after="" cut_for=5 run=demo
@@ -203,7 +211,8 @@ cmd_demo() {
 demo [--bin-dir DIR] [--out DIR] [--train-steps N] [--eval-episodes N] [--agents N]
      [--cut-after SECONDS [--cut-for SECONDS]] [--run ID]
   env-server on h0 (listens on tcp/$SUBNET.1:7447), agent k on h<k+1> (connects there,
-  listens on its own address). --cut-after cuts the last agent's host that many seconds
+  listens on its own address), all with deploy/zenoh-multihost.json5. --cut-after cuts
+  the last agent's host that many seconds
   after the start, for --cut-for seconds (default 5). Logs and run folders go to --out
   (default: a new folder under /tmp). Binaries: --bin-dir, else \$CC_BIN_DIR, else the
   folder of env-server on PATH, else \${CARGO_TARGET_DIR:-target}/release.
@@ -228,35 +237,33 @@ EOF
         die "demo: no env-server and agent in $bin_dir (cargo build --release -p env-server -p agent, or --bin-dir)"
     out=${out:-$(mktemp -d /tmp/cc-netns-demo.XXXXXX)}
     mkdir -p "$out"
-    local created=0
+    # Globals: the EXIT trap runs after this function has returned.
+    DEMO_CREATED=0
+    DEMO_PIDS=()
     if ! ns_exists "$BR"; then
         cmd_up $((agents + 1)) >/dev/null
-        created=1
+        DEMO_CREATED=1
     fi
-    local pids=()
-    # shellcheck disable=SC2317  # called from the trap
-    cleanup() {
-        local p
-        for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
-        wait 2>/dev/null || true
-        ((created)) && cmd_down >/dev/null 2>&1 || true
-    }
-    trap cleanup EXIT
+    trap demo_cleanup EXIT
     local env_ep="tcp/$SUBNET.1:7447"
+    local zcfg
+    zcfg=$(cd "$(dirname "$0")" && pwd)/zenoh-multihost.json5
+    [ -f "$zcfg" ] || die "demo: no $zcfg"
     say "demo: env server on $PREFIX-h0 at $env_ep; logs in $out"
     ip netns exec "$PREFIX-h0" "$bin_dir/env-server" serve --env closedrooms --run "$run" \
-        --train-steps "$train" --eval-episodes "$eval_eps" --listen "$env_ep" \
+        --train-steps "$train" --eval-episodes "$eval_eps" \
+        --zenoh-config "$zcfg" --listen "$env_ep" \
         --run-dir "$out/run" >"$out/env-server.log" 2>&1 &
     local env_pid=$!
-    pids+=("$env_pid")
+    DEMO_PIDS+=("$env_pid")
     local k
     for ((k = 0; k < agents; k++)); do
         local h=$((k + 1))
         need_host "h$h" >/dev/null
         ip netns exec "$PREFIX-h$h" "$bin_dir/agent" --run "$run" --id "$k" \
-            --connect "$env_ep" --listen "tcp/$SUBNET.$((h + 1)):7448" \
+            --zenoh-config "$zcfg" --connect "$env_ep" --listen "tcp/$SUBNET.$((h + 1)):7448" \
             --run-dir "$out/run/agent-$k" >"$out/agent-$k.log" 2>&1 &
-        pids+=("$!")
+        DEMO_PIDS+=("$!")
     done
     if [ -n "$cut_after" ]; then
         sleep "$cut_after"
@@ -267,7 +274,8 @@ EOF
     local rc=0
     wait "$env_pid" || rc=$?
     say "demo: env server exited with $rc; env-stats: $out/run/env-stats.json"
-    for p in "${pids[@]:1}"; do wait "$p" || rc=$?; done
+    local p
+    for p in "${DEMO_PIDS[@]:1}"; do wait "$p" || rc=$?; done
     [ -f "$out/run/env-stats.json" ] && cat "$out/run/env-stats.json"
     return "$rc"
 }

@@ -19,8 +19,13 @@ impl MetricsWriter {
     pub fn open(path: &Path, columns: Vec<String>) -> Result<Self> {
         let header = columns.join(",");
         let mut path = path.to_path_buf();
+        let mut fresh = false;
         if let Ok(text) = std::fs::read_to_string(&path) {
-            if text.lines().next() != Some(header.as_str()) {
+            if text.trim().is_empty() {
+                // Killed between creating the file and writing its header.
+                fresh = true;
+                std::fs::write(&path, b"")?;
+            } else if text.lines().next() != Some(header.as_str()) {
                 path = path.with_extension(format!("{}.csv", std::process::id()));
             } else if !text.ends_with('\n') {
                 // A row cut short (power loss, full disk): drop it so that every row is whole.
@@ -31,12 +36,44 @@ impl MetricsWriter {
                     .set_len(keep as u64)?;
             }
         }
-        let fresh = !path.exists();
+        let fresh = fresh || !path.exists();
         let mut file = OpenOptions::new().create(true).append(true).open(&path)?;
         if fresh {
             file.write_all(format!("{header}\n").as_bytes())?;
         }
         Ok(Self { file, columns })
+    }
+
+    /// Drops the rows whose `column` is above `max` (rows written after the checkpoint a
+    /// resumed process starts from: that process writes them again), atomically.
+    pub fn drop_rows_after(path: &Path, column: &str, max: f64) -> Result<usize> {
+        let Ok(text) = std::fs::read_to_string(path) else {
+            return Ok(0);
+        };
+        let mut lines = text.lines();
+        let Some(header) = lines.next() else {
+            return Ok(0);
+        };
+        let Some(col) = header.split(',').position(|c| c == column) else {
+            return Ok(0);
+        };
+        let mut out = format!("{header}\n");
+        let mut dropped = 0;
+        for line in lines {
+            let v: Option<f64> = line.split(',').nth(col).and_then(|x| x.parse().ok());
+            if v.is_some_and(|v| v > max) {
+                dropped += 1;
+            } else {
+                out.push_str(line);
+                out.push('\n');
+            }
+        }
+        if dropped > 0 {
+            let tmp = path.with_extension("csv.tmp");
+            std::fs::write(&tmp, out)?;
+            std::fs::rename(&tmp, path)?;
+        }
+        Ok(dropped)
     }
 
     /// The columns.

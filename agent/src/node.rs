@@ -96,6 +96,7 @@ enum Event {
     Latent { from: usize, msg: Latent },
     Centroids { from: usize, c: Centroids },
     Peer { agent: usize, alive: bool },
+    EnvAlive(bool),
     Episodes(EpisodeStats),
     Shutdown(String),
     Signal,
@@ -246,8 +247,9 @@ fn subscribe(
         tx.clone(),
         tx.clone(),
         tx.clone(),
+        tx.clone(),
     ];
-    let [t0, t1, t2, t3, t4, t5, t6] = t;
+    let [t0, t1, t2, t3, t4, t5, t6, t7] = t;
     Ok(vec![
         bus::subscribe(
             session,
@@ -319,6 +321,9 @@ fn subscribe(
         bus::watch_agents(session, keys, n, move |agent, alive| {
             let _ = t5.send(Event::Peer { agent, alive });
         })?,
+        bus::watch_env(session, keys, move |alive| {
+            let _ = t7.send(Event::EnvAlive(alive));
+        })?,
     ])
 }
 
@@ -384,7 +389,12 @@ pub fn run(args: Args) -> Result<()> {
                     );
                 }
                 learner.restore(&tensors, state.learner)?;
-                tracing::info!(agent = me, path = %path.display(), update = learner.updates(), "resumed");
+                let dropped = MetricsWriter::drop_rows_after(
+                    &run_dir.join("metrics.csv"),
+                    "update",
+                    learner.updates() as f64,
+                )?;
+                tracing::info!(agent = me, path = %path.display(), update = learner.updates(), dropped_metrics_rows = dropped, "resumed");
             }
             None => {
                 tracing::info!(agent = me, dir = %ckpt_dir.display(), "no checkpoint to resume from; starting fresh")
@@ -459,6 +469,9 @@ pub fn run(args: Args) -> Result<()> {
     result
 }
 
+/// How long after a Shutdown the env server's token must be gone for the Shutdown to count.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
+
 /// Faults injected into this agent on purpose (robustness experiments).
 struct FaultPlan {
     delay: Duration,
@@ -505,6 +518,14 @@ struct Node {
     in_eval: bool,
     /// Whether this process has run training steps (so there is something to save).
     trained: bool,
+    /// Whether the env server's liveliness token is present.
+    env_alive: bool,
+    /// The update of the last checkpoint this process wrote.
+    saved_update: Option<u64>,
+    /// A Shutdown heard while the env server was still there, and when: it is obeyed
+    /// once the env server's token goes (the env server exits right after its Shutdown),
+    /// and ignored as forged if the env server is still there after a few seconds.
+    pending_shutdown: Option<(Instant, String)>,
     last_step: u64,
     // Counters for the metrics rows.
     silences: u64,
@@ -578,6 +599,9 @@ impl Node {
             alive: vec![false; n],
             in_eval: false,
             trained: false,
+            env_alive: false,
+            saved_update: None,
+            pending_shutdown: None,
             last_step: 0,
             silences: 0,
             missed: 0,
@@ -591,8 +615,10 @@ impl Node {
     /// Saves the learner, if this process has trained it: an evaluation of a trained run
     /// leaves its checkpoints untouched (sampling advances the rng, and a second
     /// evaluation must start from the same state as the first).
-    fn checkpoint(&self) -> Result<()> {
-        if !self.trained {
+    fn checkpoint(&mut self) -> Result<()> {
+        // Nothing new since the last save (e.g. at the switch to evaluation and again at
+        // exit): saving the same update again would replace the folder LATEST names.
+        if !self.trained || self.saved_update == Some(self.learner.updates()) {
             return Ok(());
         }
         let (tensors, state) = self.learner.snapshot();
@@ -603,6 +629,7 @@ impl Node {
             spec: self.learner.spec().clone(),
         };
         checkpoint::save(&self.ckpt_dir, self.learner.updates(), &tensors, &st)?;
+        self.saved_update = Some(self.learner.updates());
         Ok(())
     }
 
@@ -634,7 +661,20 @@ impl Node {
                     }
                 }
             }
-            Event::Shutdown(reason) => return Some(reason),
+            Event::Shutdown(reason) => {
+                if !self.env_alive {
+                    return Some(reason);
+                }
+                self.pending_shutdown = Some((Instant::now(), reason));
+            }
+            Event::EnvAlive(alive) => {
+                self.env_alive = alive;
+                if !alive {
+                    if let Some((_, reason)) = self.pending_shutdown.take() {
+                        return Some(reason);
+                    }
+                }
+            }
             Event::Signal => return Some("signal".into()),
         }
         None
@@ -665,6 +705,17 @@ impl Node {
         loop {
             if cancel.load(Ordering::Relaxed) {
                 return Ok(());
+            }
+            if self
+                .pending_shutdown
+                .as_ref()
+                .is_some_and(|(t, _)| t.elapsed() > SHUTDOWN_GRACE)
+            {
+                self.pending_shutdown = None;
+                faults.record(
+                    "control",
+                    &"a Shutdown while the env server is still running (forged?): ignored",
+                );
             }
             let obs = match pending.take() {
                 Some(o) => o,

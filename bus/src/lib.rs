@@ -117,6 +117,17 @@ impl ZenohArgs {
                 self.multicast_scouting.to_string(),
             )?;
         }
+        if self.config.is_none() {
+            // Our publishers block rather than drop (lock-step traffic must not be lost).
+            // zenoh's default lets a put towards a peer whose link just died wait 5 s,
+            // which stalls the healthy processes too (measured with a cut link in
+            // tests/tests/multihost.rs: 8–9 missed deadlines); 1 s bounds that stall.
+            set(
+                &mut c,
+                "transport/link/tx/queue/congestion_control/block/wait_before_close",
+                "1000000".into(),
+            )?;
+        }
         Ok(c)
     }
 
@@ -318,6 +329,21 @@ where
                 handler(agent, sample.kind() == zenoh::sample::SampleKind::Put);
             }
         })
+        .wait()
+        .map_err(Error::zenoh)
+}
+
+/// Follows the env server's liveliness token (`cc/<run>/alive/env`, history included):
+/// `handler(alive)`.
+pub fn watch_env<F>(session: &Session, keys: &Keys, handler: F) -> Result<Subscriber<()>>
+where
+    F: Fn(bool) + Send + Sync + 'static,
+{
+    session
+        .liveliness()
+        .declare_subscriber(keys.alive(protocol::Role::Env))
+        .history(true)
+        .callback(move |sample| handler(sample.kind() == zenoh::sample::SampleKind::Put))
         .wait()
         .map_err(Error::zenoh)
 }

@@ -209,6 +209,9 @@ pub struct TrainingFigure {
     pub lockstep_us_p99: f64,
     /// Actions that missed the env server's deadline.
     pub missed_actions: u64,
+    /// CPU time (user + system, all threads) per training env step, µs, updates
+    /// included: what training costs whatever else runs on the machine.
+    pub cpu_us_per_env_step: RunCpu,
     /// Peak resident memory of the run's processes.
     pub peak_rss_mb: RunRss,
 }
@@ -849,16 +852,16 @@ struct Launched {
     report: ServeReport,
     /// Each agent's peak resident memory, MB, by id.
     agent_rss: Vec<f64>,
-    /// CPU seconds (user + system) of the env server and of each agent within the window
-    /// of wall time that ended when the env server wrote its report and lasted
-    /// `window_seconds` (0 when not asked for or the samples do not cover it).
+    /// CPU seconds (user + system) of the env server and of each agent within the
+    /// measured phase: the window of wall time that ended when the env server wrote its
+    /// report and lasted as long as the phase (0 where the samples do not cover it).
     cpu: RunCpu,
 }
 
 /// Runs `cfg` as `launcher up` would (a quiet progress watcher on the bus included) while
-/// sampling the memory and CPU time of the children; with `window_seconds`, their CPU
-/// time in the last `window_seconds` before the env server wrote its report is measured.
-fn launch(ctx: &Ctx, cfg: &RunConfig, window_seconds: Option<f64>) -> Result<Launched> {
+/// sampling the memory and CPU time of the children; their CPU time is measured over the
+/// last `phase(report)` seconds before the env server wrote its report.
+fn launch(ctx: &Ctx, cfg: &RunConfig, phase: fn(&ServeReport) -> f64) -> Result<Launched> {
     summary::write_json(&cfg.run_dir.join("config.json"), cfg)?;
     let keys = Keys::new(&cfg.run_id)?;
     let session = bus::open(&bus::ZenohArgs {
@@ -883,13 +886,14 @@ fn launch(ctx: &Ctx, cfg: &RunConfig, window_seconds: Option<f64>) -> Result<Lau
     let report: ServeReport =
         serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     // The report is written the moment the measured phase ends.
-    let window = window_seconds.and_then(|secs| {
-        let end = std::fs::metadata(&path).ok()?.modified().ok()?;
-        Some((
-            end.checked_sub(Duration::try_from_secs_f64(secs).ok()?)?,
-            end,
-        ))
-    });
+    let secs = phase(&report);
+    let window = std::fs::metadata(&path)
+        .and_then(|m| m.modified())
+        .ok()
+        .and_then(|end| {
+            let len = Duration::try_from_secs_f64(secs).ok()?;
+            Some((end.checked_sub(len)?, end))
+        });
     let mut agent_rss = vec![0.0; cfg.agents];
     let mut cpu = RunCpu {
         env_server: 0.0,
@@ -938,7 +942,7 @@ fn acting_run(ctx: &Ctx, agents: usize, copies: usize, seconds: f64) -> Result<A
     cfg.eval_episodes = 1_000_000_000;
     cfg.env_args
         .extend(["--eval-seconds".into(), seconds.to_string()]);
-    let l = launch(ctx, &cfg, Some(seconds))?;
+    let l = launch(ctx, &cfg, |r| r.eval_seconds)?;
     let r = &l.report;
     if r.eval_lock_steps == 0 || r.eval_seconds <= 0.0 || r.lockstep.samples == 0 {
         bail!(
@@ -980,8 +984,9 @@ fn training_run(ctx: &Ctx, agents: usize, copies: usize, steps: u64) -> Result<T
     let Launched {
         report: r,
         agent_rss,
-        ..
-    } = launch(ctx, &cfg, None)?;
+        cpu,
+    } = launch(ctx, &cfg, |r| r.train_seconds)?;
+    let per_step = |c: f64| c * 1e6 / r.train_env_steps.max(1) as f64;
     // The same figure `launcher up` reports, from the same file.
     let s = summary::write(&cfg, start.elapsed().as_secs_f64())?;
     let mut all = Vec::new();
@@ -1015,6 +1020,10 @@ fn training_run(ctx: &Ctx, agents: usize, copies: usize, steps: u64) -> Result<T
         lockstep_us_p50: r.lockstep.p50_us,
         lockstep_us_p99: r.lockstep.p99_us,
         missed_actions: r.counters.missed_actions.iter().sum(),
+        cpu_us_per_env_step: RunCpu {
+            env_server: per_step(cpu.env_server),
+            agents: cpu.agents.iter().map(|&c| per_step(c)).collect(),
+        },
         peak_rss_mb: RunRss {
             env_server: kb_to_mb(r.peak_rss_kb),
             agents: agent_rss,
@@ -1298,11 +1307,11 @@ impl BenchReport {
             "\nTraining ({}, comm {}, defaults of `launcher up`):\n\n",
             self.env, self.comm
         ));
-        o.push_str("| agents | copies | env steps | env steps/s | PPO update ms, median (per agent) | updates per agent | time in updates | lock-step p50 / p99 µs | peak RSS MB env-server; agents |\n");
-        o.push_str("|---:|---:|---:|---:|---|---|---:|---|---|\n");
+        o.push_str("| agents | copies | env steps | env steps/s | PPO update ms, median (per agent) | updates per agent | time in updates | lock-step p50 / p99 µs | CPU µs per env step env-server; agents | peak RSS MB env-server; agents |\n");
+        o.push_str("|---:|---:|---:|---:|---|---|---:|---|---|---|\n");
         for f in &self.training {
             o.push_str(&format!(
-                "| {} | {} | {} | {} | {:.1} ({}) | {} | {:.0}% | {:.0} / {:.0} | {:.0}; {} |\n",
+                "| {} | {} | {} | {} | {:.1} ({}) | {} | {:.0}% | {:.0} / {:.0} | {:.1}; {} | {:.0}; {} |\n",
                 f.agents,
                 f.copies,
                 thousands(f.env_steps as f64),
@@ -1321,6 +1330,13 @@ impl BenchReport {
                 f.update_share * 100.0,
                 f.lockstep_us_p50,
                 f.lockstep_us_p99,
+                f.cpu_us_per_env_step.env_server,
+                f.cpu_us_per_env_step
+                    .agents
+                    .iter()
+                    .map(|x| format!("{x:.1}"))
+                    .collect::<Vec<_>>()
+                    .join(" / "),
                 f.peak_rss_mb.env_server,
                 mbs(&f.peak_rss_mb.agents)
             ));

@@ -136,6 +136,8 @@ pub struct ExperimentConfig {
     pub bin_dir: Option<PathBuf>,
     /// No progress bar.
     pub quiet: bool,
+    /// Run nothing: write the reports from the cells finished so far.
+    pub report_only: bool,
 }
 
 /// One cell of the grid.
@@ -297,7 +299,7 @@ pub fn run(cfg: &ExperimentConfig, cancel: &AtomicBool) -> Result<ExperimentRepo
     for c in &all {
         if c.finished()? {
             skipped += 1;
-        } else {
+        } else if !cfg.report_only {
             todo.push_back(c.clone());
         }
     }
@@ -375,7 +377,7 @@ pub fn run(cfg: &ExperimentConfig, cancel: &AtomicBool) -> Result<ExperimentRepo
                             ),
                             Err(e) => format!("{}: {e:#}", r.cell.name()),
                         };
-                        bar.println(line);
+                        say(&bar, cfg.quiet, line);
                     } else if !interrupted {
                         let log = r.cell.dir.join("up.log");
                         let why = format!(
@@ -383,7 +385,7 @@ pub fn run(cfg: &ExperimentConfig, cancel: &AtomicBool) -> Result<ExperimentRepo
                             log.display(),
                             crate::run::tail(&log, 12)
                         );
-                        bar.println(format!("{} FAILED: {why}", r.cell.name()));
+                        say(&bar, cfg.quiet, format!("{} FAILED: {why}", r.cell.name()));
                         failed.push((r.cell.name(), why));
                     }
                 }
@@ -425,6 +427,15 @@ pub fn run(cfg: &ExperimentConfig, cancel: &AtomicBool) -> Result<ExperimentRepo
         files,
         interrupted,
     })
+}
+
+/// A line above the bar, or on stderr when the bar is hidden.
+fn say(bar: &ProgressBar, quiet: bool, line: String) {
+    if quiet {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
+    }
 }
 
 fn start(cfg: &ExperimentConfig, cell: &Cell) -> Result<Child> {
@@ -481,6 +492,7 @@ mod tests {
             launcher: PathBuf::from("launcher"),
             bin_dir: None,
             quiet: true,
+            report_only: false,
         }
     }
 

@@ -188,6 +188,9 @@ struct ExperimentArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Run nothing: write results.md/.csv/.json and the curves from the cells finished so far.
+    #[arg(long)]
+    report_only: bool,
 }
 
 #[derive(clap::Args)]
@@ -381,6 +384,7 @@ fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         launcher: std::env::current_exe().context("locating the launcher binary")?,
         bin_dir: a.bin_dir.clone(),
         quiet: a.quiet,
+        report_only: a.report_only,
     };
     let r = experiment::run(&cfg, cancel)?;
     if r.interrupted {

@@ -37,6 +37,10 @@ pub const MAX_PAYLOAD: usize = 8 << 20;
 pub const MAX_AGENTS: usize = 64;
 /// Largest number of parallel env copies in a run.
 pub const MAX_COPIES: usize = 4096;
+/// Steps at or beyond this are refused by every decoder unless the receiver sets its own
+/// bound ([`Expect::max_step`]): 2^32 lock-steps is far beyond any run (2.7·10^11 env steps
+/// at 64 copies), and a forged far-future step must not reach a learner.
+pub const MAX_STEP: u64 = 1 << 32;
 
 #[cfg(test)]
 mod tests;

@@ -79,13 +79,116 @@ impl Payload for Act {
 }
 
 /// `cc/<run>/msg/<k>`, **the discrete topic**: a step number and one cluster index per
-/// env copy (or [`SILENCE`]), nothing else. The sender is named by the key.
+/// env copy (or [`SILENCE`]), nothing else. The sender is named by the key. On the wire
+/// the indices are bit-packed at the width their largest value needs (⌈log2 K⌉ bits for a
+/// codebook of K centres), see [`packed`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Msg {
     /// The step at which the sender computed these messages.
     pub step: u64,
     /// One index per copy, < K or [`SILENCE`].
+    #[serde(with = "packed")]
     pub indices: Vec<u8>,
+}
+
+/// The wire form of [`Msg::indices`]: `(code, count, bytes)` where the low nibble of
+/// `code` is the width w (1..=8 bits per index) and bit 4 says that the all-ones value of
+/// w bits stands for [`SILENCE`]; `count` indices follow, LSB first, in ⌈count·w/8⌉ bytes
+/// whose padding bits are zero. K = 8 costs 3 bits per copy, K = 16 four.
+pub mod packed {
+    use serde::de::Error as _;
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    use crate::{MAX_COPIES, SILENCE};
+
+    fn bits(x: u32) -> u32 {
+        32 - x.leading_zeros()
+    }
+
+    /// The width and the silence flag for `indices`.
+    pub fn width(indices: &[u8]) -> (u32, bool) {
+        let silence = indices.contains(&SILENCE);
+        let max = indices
+            .iter()
+            .filter(|&&i| i != SILENCE)
+            .max()
+            .copied()
+            .unwrap_or(0) as u32;
+        let w = if silence { bits(max + 1) } else { bits(max) };
+        (w.clamp(1, 8), silence)
+    }
+
+    /// Packs `indices` at width `w`, appending to `out`.
+    pub fn pack(indices: &[u8], w: u32, silence: bool, out: &mut Vec<u8>) {
+        let ones = (1u32 << w) - 1;
+        let (mut acc, mut n) = (0u32, 0u32);
+        for &i in indices {
+            let v = if silence && i == SILENCE { ones } else { i as u32 };
+            acc |= v << n;
+            n += w;
+            while n >= 8 {
+                out.push(acc as u8);
+                acc >>= 8;
+                n -= 8;
+            }
+        }
+        if n > 0 {
+            out.push(acc as u8);
+        }
+    }
+
+    /// Unpacks `count` indices of width `w`; `None` if the bytes do not fit exactly.
+    pub fn unpack(bytes: &[u8], count: usize, w: u32, silence: bool) -> Option<Vec<u8>> {
+        if !(1..=8).contains(&w) || bytes.len() != (count * w as usize).div_ceil(8) {
+            return None;
+        }
+        let ones = (1u32 << w) - 1;
+        let mut out = Vec::with_capacity(count);
+        let (mut acc, mut n) = (0u32, 0u32);
+        let mut it = bytes.iter();
+        for _ in 0..count {
+            while n < w {
+                acc |= (*it.next()? as u32) << n;
+                n += 8;
+            }
+            let v = acc & ones;
+            acc >>= w;
+            n -= w;
+            out.push(if silence && v == ones { SILENCE } else { v as u8 });
+        }
+        // Padding bits must be zero: one encoding per message.
+        (acc == 0).then_some(out)
+    }
+
+    /// Serde: writes the packed form.
+    pub fn serialize<S: Serializer>(indices: &[u8], s: S) -> Result<S::Ok, S::Error> {
+        let (w, silence) = width(indices);
+        let mut bytes = Vec::with_capacity((indices.len() * w as usize).div_ceil(8));
+        pack(indices, w, silence, &mut bytes);
+        let code = w as u8 | if silence { 0x10 } else { 0 };
+        (code, indices.len() as u32, bytes).serialize(s)
+    }
+
+    /// Serde: reads and checks the packed form.
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u8>, D::Error> {
+        let (code, count, bytes): (u8, u32, Vec<u8>) = Deserialize::deserialize(d)?;
+        if code & !0x1f != 0 {
+            return Err(D::Error::custom(format!("bad index code {code:#x}")));
+        }
+        let count = count as usize;
+        if count > MAX_COPIES {
+            return Err(D::Error::custom(format!(
+                "{count} indices (at most {MAX_COPIES})"
+            )));
+        }
+        unpack(&bytes, count, (code & 0x0f) as u32, code & 0x10 != 0).ok_or_else(|| {
+            D::Error::custom(format!(
+                "{} bytes do not hold {count} indices of {} bits",
+                bytes.len(),
+                code & 0x0f
+            ))
+        })
+    }
 }
 
 impl Payload for Msg {
@@ -402,7 +505,7 @@ fn check_bounded(field: &'static str, got: usize, max: usize) -> Result<(), Deco
 }
 
 fn check_step(step: u64, e: &Expect) -> Result<(), DecodeError> {
-    let max = e.max_step.unwrap_or(u64::MAX >> 1);
+    let max = e.max_step.unwrap_or(crate::MAX_STEP - 1);
     if step <= max {
         Ok(())
     } else {

@@ -93,9 +93,9 @@ fn every_type_roundtrips() {
         reason: "done".into(),
     });
     roundtrip(&Centroids {
-        k: 2,
+        k: 8,
         dim: 2,
-        centres: vec![0.5, -0.5, 1.0, 2.0],
+        centres: (0..16).map(|i| i as f32 * 0.25 - 1.0).collect(),
     });
 }
 
@@ -132,12 +132,58 @@ fn centroids_must_match_k_and_dim() {
 
 #[test]
 fn discrete_message_is_step_and_indices_only() {
-    // Header (4) + varint step (1) + varint length (1) + one byte per copy.
+    // Header (4) + varint step (1) + width code (1) + count (1) + byte length (1) + the
+    // indices at 3 bits each: 16 copies of K = 8 fit in 6 bytes.
+    let indices: Vec<u8> = (0..16).map(|i| (i % 8) as u8).collect();
     let bytes = encode(&Msg {
         step: 3,
-        indices: vec![1, 2, 3],
+        indices: indices.clone(),
     });
-    assert_eq!(bytes.len(), 4 + 1 + 1 + 3);
+    assert_eq!(bytes.len(), 4 + 1 + 1 + 1 + 1 + 6);
+    assert_eq!(bytes[5], 3, "3 bits per index for K = 8");
+    let back = decode::<Msg>(&bytes, &Expect::default()).unwrap();
+    assert_eq!(back.indices, indices);
+}
+
+#[test]
+fn packed_indices_round_trip_at_every_width_with_silence() {
+    for max in 0..=254u8 {
+        for silence in [false, true] {
+            let mut v: Vec<u8> = (0..37).map(|i| (i as u8) % (max.max(1)) ).collect();
+            v[5] = max;
+            if silence {
+                v[0] = SILENCE;
+                v[36] = SILENCE;
+            }
+            let m = Msg { step: 1, indices: v.clone() };
+            let d = decode::<Msg>(&encode(&m), &Expect::default()).unwrap();
+            assert_eq!(d.indices, v, "max {max} silence {silence}");
+        }
+    }
+    let all_silent = Msg { step: 0, indices: vec![SILENCE; 4] };
+    assert_eq!(decode::<Msg>(&encode(&all_silent), &Expect::default()).unwrap(), all_silent);
+    let empty = Msg { step: 0, indices: vec![] };
+    assert_eq!(decode::<Msg>(&encode(&empty), &Expect::default()).unwrap(), empty);
+}
+
+#[test]
+fn packed_indices_reject_non_canonical_bytes() {
+    let m = Msg { step: 1, indices: vec![1, 2, 3] };
+    let good = encode(&m);
+    // Layout after the header: step, code, count, byte length, bytes.
+    let n = good.len();
+    let mut b = good.clone();
+    b[n - 1] |= 0x80; // a padding bit set
+    assert!(decode::<Msg>(&b, &Expect::default()).is_err());
+    let mut b = good.clone();
+    b[5] = 9; // width 9
+    assert!(decode::<Msg>(&b, &Expect::default()).is_err());
+    let mut b = good.clone();
+    b[6] = 200; // more indices than the bytes hold
+    assert!(decode::<Msg>(&b, &Expect::default()).is_err());
+    let mut b = good;
+    b[5] |= 0x40; // unknown flag
+    assert!(decode::<Msg>(&b, &Expect::default()).is_err());
 }
 
 #[test]
@@ -649,7 +695,7 @@ fn any_train_stats() -> impl Strategy<Value = TrainStats> {
         any::<u64>(),
         any::<u64>(),
         prop_oneof![
-            4 => proptest::collection::vec(value.clone(), 0..6),
+            4 => proptest::collection::vec(value, 0..6),
             1 => proptest::collection::vec(value, 60..70),
         ],
     )

@@ -250,14 +250,20 @@ fn cluster_agents_train_write_metrics_and_checkpoints_and_resume() {
         for it in items {
             let m = decode::<Msg>(&it.bytes, &expect)
                 .unwrap_or_else(|e| panic!("a payload on {} does not decode: {e}", it.key));
+            // Byte for byte the canonical encoding of step and indices: nothing else rides
+            // on the discrete topic, and the indices are packed at ⌈log2 K⌉ bits or fewer.
             let bare = encode(&Msg {
                 step: m.step,
-                indices: vec![0; COPIES],
+                indices: m.indices.clone(),
             });
             assert_eq!(
-                it.bytes.len(),
-                bare.len(),
+                it.bytes, bare,
                 "a msg payload carries more than step and indices"
+            );
+            assert!(
+                bare.len() <= 4 + 3 + 1 + 2 + 2 + (COPIES * 3).div_ceil(8),
+                "{} bytes for {COPIES} indices of K = {K}",
+                bare.len()
             );
             // Bus step numbers run one past the env steps: the observation that closes
             // the last training rollout has a number of its own.

@@ -120,11 +120,13 @@ fn quick_bench_reports_every_figure() {
     for k in 0..2 {
         positive(t, &format!("/ppo_update_ms_per_agent/{k}"));
         positive(t, &format!("/peak_rss_mb/agents/{k}"));
+        positive(t, &format!("/cpu_us_per_env_step/agents/{k}"));
         assert!(
             json_u64(t, &format!("/updates_per_agent/{k}")) >= 1,
             "{t:#}"
         );
     }
+    positive(t, "/cpu_us_per_env_step/env_server");
     let share = positive(t, "/update_share");
     assert!(share < 1.0, "{t:#}");
 

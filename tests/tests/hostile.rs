@@ -10,9 +10,10 @@
 //! the clean run's bit for bit (runs are deterministic per seed when nothing invalid gets
 //! in, and the generous deadlines below keep scheduling out of the results).
 //!
-//! The last two tests pin down forgeries that today's validation lets through (a step far
-//! beyond the run, a `Control::Shutdown` from outside). They are marked **FINDING** and fail
-//! until the product code is fixed.
+//! The last two tests pin down forgeries that validation once let through (a step far
+//! beyond the run, now refused by every decoder at `protocol::MAX_STEP`; a
+//! `Control::Shutdown` from outside, now obeyed only once the env server's liveliness
+//! token is gone).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -1152,14 +1153,12 @@ impl Failures {
     }
 }
 
-/// **FINDING (fails until fixed).** Well-formed payloads whose step is far beyond the run
-/// (2^40, inside the protocol's step range) are "wrong step" forgeries (DESIGN §3: "step in
-/// range"). Today the agents decode with no step bound (`Expect::max_step` is unset in
-/// agent/src/node.rs) and act on them: a forged observation is stepped by the learner and
-/// answered (an action and a message for step 2^40 go out), forged messages, latents and
-/// episode stats are accepted uncounted, and the env server honours a forged `Leaving`
-/// status whatever its step (env-server/src/zenoh_bus.rs forwards `Status` without looking
-/// at `step`), so it stops waiting for a live agent.
+/// **FINDING (fixed).** Well-formed payloads whose step is far beyond the run (2^40) are
+/// "wrong step" forgeries (DESIGN §3: "step in range"). Agents once decoded them with no
+/// step bound and stepped a forged observation; the env server honoured a forged `Leaving`
+/// whatever its step. Every decoder now refuses steps at or beyond `protocol::MAX_STEP`
+/// (2^32) unless the receiver sets a tighter bound, so each forgery here is counted as
+/// malformed and none reaches a learner or the lock-step.
 #[test]
 fn finding_forged_steps_beyond_the_run_are_counted_and_never_reach_a_learner() {
     let _serial = heavy_lock();
@@ -1250,20 +1249,34 @@ fn finding_forged_steps_beyond_the_run_are_counted_and_never_reach_a_learner() {
                 step,
                 actions: vec![1; COPIES],
             }),
-            Who::EnvLate,
+            Who::Env,
             "an action for step 2^40",
         );
     }
+    // Each is well-formed: only a step bound (protocol::MAX_STEP) can reject it.
+    let unbounded = |e: &Expect| Expect {
+        max_step: Some(u64::MAX >> 1),
+        ..e.clone()
+    };
+    let (agent_ex, env_ex, ep_ex) = (
+        unbounded(&ex.agent),
+        unbounded(&ex.env),
+        unbounded(&ex.episodes),
+    );
     for s in &shots {
-        // Each is well-formed: only a step bound can reject it.
         let ok = match s.key.rsplit('/').nth(1) {
-            Some("obs") => decode::<Obs>(&s.bytes, &ex.agent).is_ok(),
-            Some("msg") => decode::<Msg>(&s.bytes, &ex.agent).is_ok(),
-            Some("latent") => decode::<Latent>(&s.bytes, &ex.agent).is_ok(),
-            Some("status") => decode::<Status>(&s.bytes, &ex.env).is_ok(),
-            Some("act") => decode::<Act>(&s.bytes, &ex.env).is_ok(),
-            _ => decode::<EpisodeStats>(&s.bytes, &ex.episodes).is_ok(),
+            Some("obs") => decode::<Obs>(&s.bytes, &agent_ex).is_ok(),
+            Some("msg") => decode::<Msg>(&s.bytes, &agent_ex).is_ok(),
+            Some("latent") => decode::<Latent>(&s.bytes, &agent_ex).is_ok(),
+            Some("status") => decode::<Status>(&s.bytes, &env_ex).is_ok(),
+            Some("act") => decode::<Act>(&s.bytes, &env_ex).is_ok(),
+            _ => decode::<EpisodeStats>(&s.bytes, &ep_ex).is_ok(),
         };
+        assert!(
+            s.bytes.len() > 4 && decode::<Obs>(&s.bytes, &ex.agent).is_err(),
+            "the default step bound refuses {}",
+            s.what
+        );
         assert!(ok, "{} is not well-formed", s.what);
     }
     let sent = tally(&shots);
@@ -1276,7 +1289,7 @@ fn finding_forged_steps_beyond_the_run_are_counted_and_never_reach_a_learner() {
     f.check(
         malformed == sent.env_malformed,
         format!(
-            "env server: {malformed} malformed counted, {} forged statuses of step 2^40 sent",
+            "env server: {malformed} malformed counted, {} forged statuses and actions of step 2^40 sent",
             sent.env_malformed
         ),
     );
@@ -1329,12 +1342,12 @@ fn finding_forged_steps_beyond_the_run_are_counted_and_never_reach_a_learner() {
     f.assert_none("forged steps beyond the run");
 }
 
-/// **FINDING (fails until fixed).** A well-formed `Control::Shutdown` from any peer of the
-/// bus ends every agent of the run: agent/src/node.rs subscribes to `cc/<run>/control` and
-/// leaves on the first `Shutdown`, whoever sent it (zenoh tells a subscriber nothing about
-/// the sender). The env server then finishes the budget with absent agents (no-ops), and
-/// every process still exits 0, so a run "succeeds" with garbage results. Only the env
-/// server (or the launcher) should be able to end a run.
+/// **FINDING (fixed).** A well-formed `Control::Shutdown` from any peer of the bus once
+/// ended every agent of the run (zenoh tells a subscriber nothing about the sender), and
+/// the env server then finished the budget with absent agents while every process exited
+/// 0. Agents now obey a Shutdown only once the env server's liveliness token is gone (it
+/// exits right after its own Shutdown) and ignore, and count, one heard while it is still
+/// there after a grace period.
 #[test]
 fn finding_a_forged_shutdown_does_not_end_the_run() {
     let _serial = heavy_lock();

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use e2e::*;
 
-const TRAIN_STEPS: u64 = 40_000;
+const TRAIN_STEPS: u64 = 30_000;
 const EVAL_EPISODES: u64 = 100;
 /// Longer than the 5 s lease of deploy/zenoh-multihost.json5: the sessions to h2 expire.
 const CUT_FOR: Duration = Duration::from_secs(9);
@@ -269,10 +269,11 @@ fn agents_on_other_hosts_survive_a_cut_link_and_rejoin() {
     );
     let missed = json_u64s(&report, "/counters/missed_actions");
     let absent = json_u64s(&report, "/counters/absent_steps");
-    // Agent 1 was waited for until its lease ran out, then not waited for.
+    // Agent 1 was waited for until its lease ran out (missed deadlines, unless the cut
+    // fell into one of its updates), then not waited for (absent steps).
     assert!(
-        missed[1] > 0 && absent[1] > 0,
-        "agent 1 was not counted missing during the cut: missed {missed:?}, absent {absent:?}"
+        absent[1] > 0,
+        "agent 1 was not counted absent during the cut: missed {missed:?}, absent {absent:?}"
     );
     // Agent 0's host kept its link: one other host's failure must not hold it up (more
     // than a second: see wait_before_close in deploy/zenoh-multihost.json5).

@@ -26,8 +26,8 @@ fn check_checkpoint(folder: &Path) -> Result<u64, String> {
         .file_name()
         .and_then(|n| n.to_str())
         .ok_or_else(|| format!("{}: no folder name", folder.display()))?;
-    let state = std::fs::read(folder.join("state.json"))
-        .map_err(|e| format!("{name}/state.json: {e}"))?;
+    let state =
+        std::fs::read(folder.join("state.json")).map_err(|e| format!("{name}/state.json: {e}"))?;
     let state: serde_json::Value =
         serde_json::from_slice(&state).map_err(|e| format!("{name}/state.json: {e}"))?;
     let update = state
@@ -77,10 +77,15 @@ fn check_checkpoint(folder: &Path) -> Result<u64, String> {
             other => return Err(bad(format!("{tname}: dtype {other:?}"))),
         };
         let [s, e] = offsets[..] else {
-            return Err(bad(format!("{tname}: data_offsets {:?}", t["data_offsets"])));
+            return Err(bad(format!(
+                "{tname}: data_offsets {:?}",
+                t["data_offsets"]
+            )));
         };
         if e < s || e - s != elems * size || e as usize > data {
-            return Err(bad(format!("{tname}: data_offsets {s}..{e} for {elems} × {size} bytes in {data} bytes of data")));
+            return Err(bad(format!(
+                "{tname}: data_offsets {s}..{e} for {elems} × {size} bytes in {data} bytes of data"
+            )));
         }
         end = end.max(e as usize);
         tensors += 1;
@@ -95,12 +100,15 @@ fn check_checkpoint(folder: &Path) -> Result<u64, String> {
 
 /// What a reader of the checkpoint folder finds, following the documented rule
 /// (agent/src/checkpoint.rs): `LATEST` first, then the complete `ckpt-*` folders, newest
-/// first. `Ok(None)`: no checkpoint at all. Also says whether `LATEST` named a folder that
-/// does not read back (then a reader falls back to an older checkpoint).
+/// first.
 struct Found {
+    /// The update of the checkpoint a reader loads (`None`: there is none yet).
     update: Option<u64>,
+    /// Why `LATEST` named a folder that does not read back (a reader then falls back to an
+    /// older checkpoint).
     latest_broken: Option<String>,
-    temporaries: usize,
+    /// Names of the temporary files and folders of writers that were killed.
+    temporaries: Vec<String>,
 }
 
 fn find_checkpoint(dir: &Path) -> Result<Found, String> {
@@ -110,19 +118,18 @@ fn find_checkpoint(dir: &Path) -> Result<Found, String> {
         candidates.push(dir.join(name.trim()));
     }
     let mut folders: Vec<PathBuf> = Vec::new();
-    let mut temporaries = 0;
+    let mut temporaries = Vec::new();
     for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
         let n = e.file_name().to_string_lossy().into_owned();
         if n.starts_with("ckpt-") {
             folders.push(e.path());
         } else if n.starts_with('.') {
-            temporaries += 1;
+            temporaries.push(n);
         }
     }
     folders.sort();
-    let complete = |p: &PathBuf| {
-        p.join("tensors.safetensors").is_file() && p.join("state.json").is_file()
-    };
+    let complete =
+        |p: &PathBuf| p.join("tensors.safetensors").is_file() && p.join("state.json").is_file();
     candidates.extend(folders.iter().rev().filter(|p| complete(p)).cloned());
     let mut latest_broken = None;
     let mut errors = Vec::new();
@@ -150,7 +157,10 @@ fn find_checkpoint(dir: &Path) -> Result<Found, String> {
             temporaries,
         })
     } else {
-        Err(format!("no readable checkpoint in {}: {errors:?}", dir.display()))
+        Err(format!(
+            "no readable checkpoint in {}: {errors:?}",
+            dir.display()
+        ))
     }
 }
 
@@ -183,10 +193,25 @@ fn metric_rows(path: &Path) -> usize {
 enum Moment {
     /// A random delay after the start.
     Random(Duration),
-    /// As soon as a checkpoint's temporary folder appears.
-    InCheckpointWrite,
-    /// A few milliseconds after a new metrics row (a checkpoint write follows it).
-    AfterRow(Duration),
+    /// As soon as a checkpoint's temporary folder appears, after `skip` checkpoints of this
+    /// incarnation completed.
+    InCheckpointWrite { skip: usize },
+    /// A few microseconds after the `skip + 1`-th new metrics row (a checkpoint write
+    /// follows every row).
+    AfterRow { skip: usize, delay: Duration },
+}
+
+/// Whether a checkpoint write of process `pid` is under way (its temporary folder exists).
+fn writing(ckpts: &Path, pid: u32) -> bool {
+    let pid = format!("-{pid}");
+    std::fs::read_dir(ckpts)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .any(|e| {
+            let n = e.file_name().to_string_lossy().into_owned();
+            n.starts_with(".ckpt-") && n.ends_with(&pid)
+        })
 }
 
 #[test]
@@ -196,7 +221,6 @@ fn an_agent_killed_at_random_moments_leaves_a_loadable_checkpoint_and_whole_rows
     let kills = if slow { 150 } else { 25 };
     let scratch = Scratch::new("nothinglost");
     let run = run_id("nothinglost");
-    let keys = protocol::Keys::new(&run).unwrap();
     // A budget the run never reaches: the test ends it.
     let args = [
         "--env",
@@ -239,37 +263,38 @@ fn an_agent_killed_at_random_moments_leaves_a_loadable_checkpoint_and_whole_rows
     for i in 0..kills {
         let mut a0 = agent(0, &victim_flags, &format!("agent-0-{i:03}"));
         let moment = match rng.random_range(0..3) {
-            0 => Moment::Random(Duration::from_millis(rng.random_range(0..2500))),
-            1 => Moment::InCheckpointWrite,
-            _ => Moment::AfterRow(Duration::from_micros(rng.random_range(0..4000))),
+            0 => Moment::Random(Duration::from_millis(rng.random_range(0..4000))),
+            1 => Moment::InCheckpointWrite {
+                skip: rng.random_range(0..3),
+            },
+            _ => Moment::AfterRow {
+                skip: rng.random_range(0..3),
+                delay: Duration::from_micros(rng.random_range(0..4000)),
+            },
         };
         moments.push(moment);
         let give_up = Instant::now() + Duration::from_secs(20);
+        let running = |a: &mut Child| Instant::now() < give_up && a.try_status().is_none();
         match moment {
             Moment::Random(d) => std::thread::sleep(d),
-            Moment::InCheckpointWrite => {
-                let tmp_prefix = ".ckpt-";
-                let pid = format!("-{}", a0.pid());
-                while Instant::now() < give_up && a0.try_status().is_none() {
-                    let writing = std::fs::read_dir(&ckpts).into_iter().flatten().flatten().any(|e| {
-                        let n = e.file_name().to_string_lossy().into_owned();
-                        n.starts_with(tmp_prefix) && n.ends_with(&pid)
-                    });
-                    if writing {
-                        break;
+            Moment::InCheckpointWrite { skip } => {
+                let latest = || std::fs::read_to_string(ckpts.join("LATEST")).ok();
+                let (mut seen, mut done) = (latest(), 0);
+                while running(&mut a0) && !(done >= skip && writing(&ckpts, a0.pid())) {
+                    let now = latest();
+                    if now != seen {
+                        seen = now;
+                        done += 1;
                     }
                     std::thread::sleep(Duration::from_micros(200));
                 }
             }
-            Moment::AfterRow(d) => {
-                let rows = metric_rows(&metrics);
-                while Instant::now() < give_up
-                    && a0.try_status().is_none()
-                    && metric_rows(&metrics) <= rows
-                {
+            Moment::AfterRow { skip, delay } => {
+                let rows = metric_rows(&metrics) + skip;
+                while running(&mut a0) && metric_rows(&metrics) <= rows {
                     std::thread::sleep(Duration::from_micros(200));
                 }
-                let until = Instant::now() + d;
+                let until = Instant::now() + delay;
                 while Instant::now() < until {
                     std::hint::spin_loop();
                 }
@@ -280,6 +305,7 @@ fn an_agent_killed_at_random_moments_leaves_a_loadable_checkpoint_and_whole_rows
             "kill {i}: agent 0 exited by itself before the kill ({moment:?})\n{}",
             a0.log_tail(30)
         );
+        let pid = a0.pid();
         a0.kill();
         let log = a0.stderr();
 
@@ -299,11 +325,16 @@ fn an_agent_killed_at_random_moments_leaves_a_loadable_checkpoint_and_whole_rows
             a0.log_tail(20)
         );
         // What the kill left: a loadable checkpoint (once there was one) and whole rows.
-        let found = find_checkpoint(&ckpts).unwrap_or_else(|e| panic!("kill {i} ({moment:?}): {e}"));
+        let found =
+            find_checkpoint(&ckpts).unwrap_or_else(|e| panic!("kill {i} ({moment:?}): {e}"));
         if let Some(why) = &found.latest_broken {
             fallbacks.push(format!("kill {i} ({moment:?}): {why}"));
         }
-        if found.temporaries > 0 {
+        if found
+            .temporaries
+            .iter()
+            .any(|t| t.ends_with(&format!("-{pid}")))
+        {
             mid_write += 1;
         }
         assert!(
@@ -314,8 +345,13 @@ fn an_agent_killed_at_random_moments_leaves_a_loadable_checkpoint_and_whole_rows
         last_update = found.update;
         expected_resume = found.update;
         if metrics.exists() {
-            let m = MetricsCsv::read(&metrics).unwrap_or_else(|e| panic!("kill {i} ({moment:?}): {e}"));
-            assert!(m.col("update").is_some(), "kill {i}: metrics.csv header {:?}", m.header);
+            let m =
+                MetricsCsv::read(&metrics).unwrap_or_else(|e| panic!("kill {i} ({moment:?}): {e}"));
+            assert!(
+                m.col("update").is_some(),
+                "kill {i}: metrics.csv header {:?}",
+                m.header
+            );
         }
         let strays: Vec<String> = std::fs::read_dir(&dir0)
             .into_iter()
@@ -350,18 +386,22 @@ fn an_agent_killed_at_random_moments_leaves_a_loadable_checkpoint_and_whole_rows
     );
     assert!(found.latest_broken.is_none());
     // Whole rows, but an update done again after a resume is a row again.
-    let updates: Vec<u64> = m.column("update").iter().map(|u| u.unwrap_or(-1.0) as u64).collect();
+    let updates: Vec<u64> = m
+        .column("update")
+        .iter()
+        .map(|u| u.unwrap_or(-1.0) as u64)
+        .collect();
     let mut seen = std::collections::BTreeSet::new();
     let repeated = updates.iter().filter(|u| !seen.insert(**u)).count();
     let by_kind = |f: fn(&Moment) -> bool| moments.iter().filter(|m| f(m)).count();
     eprintln!(
         "[e2e] nothing lost: {kills} kills in {:.1} s ({} random, {} in a checkpoint write, {} after a row); \
-         {mid_write} left a temporary checkpoint behind; {verified} restarts checked against the folder; \
+         {mid_write} were in a checkpoint write (left its temporary files); {verified} restarts checked against the folder; \
          LATEST unreadable {} times; last checkpoint update {:?}; {} metrics rows, {repeated} of them repeat an update",
         started.elapsed().as_secs_f64(),
         by_kind(|m| matches!(m, Moment::Random(_))),
-        by_kind(|m| matches!(m, Moment::InCheckpointWrite)),
-        by_kind(|m| matches!(m, Moment::AfterRow(_))),
+        by_kind(|m| matches!(m, Moment::InCheckpointWrite { .. })),
+        by_kind(|m| matches!(m, Moment::AfterRow { .. })),
         fallbacks.len(),
         found.update,
         m.rows.len(),
@@ -373,6 +413,9 @@ fn an_agent_killed_at_random_moments_leaves_a_loadable_checkpoint_and_whole_rows
         last_update.is_some(),
         "no checkpoint was ever written: the kills came too early to test anything"
     );
+    assert!(
+        mid_write >= 1,
+        "no kill landed in a checkpoint write: the test did not test what it says"
+    );
     drop(env);
-    let _ = keys;
 }
