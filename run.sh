@@ -33,7 +33,7 @@ case "$cmd" in
         log=$(mktemp)
         trap 'rm -f "$log"' EXIT
         set +e
-        cargo test --workspace --all-targets "$@" 2>&1 | tee "$log"
+        cargo test --workspace --all-targets --no-fail-fast "$@" 2>&1 | tee "$log"
         status=${PIPESTATUS[0]}
         set -e
         read -r passed failed < <(grep -E '^test result:' "$log" |

@@ -145,7 +145,13 @@ mod tests {
         let mut a = vec![9.0; 3 * 3];
         let mut b = vec![9.0; 3 * 3];
         latent_input(&mut a, &[Some(Heard::Vectors(vectors))], &fresh, 3, 2);
-        latent_input(&mut b, &[Some(Heard::Indices { indices, centres })], &fresh, 3, 2);
+        latent_input(
+            &mut b,
+            &[Some(Heard::Indices { indices, centres })],
+            &fresh,
+            3,
+            2,
+        );
         assert_eq!(a, b);
         assert_eq!(&a[..3], &[7.0, -0.125, 0.0]);
         assert_eq!(&a[6..], &[0.0, 0.0, 1.0]);
@@ -156,7 +162,13 @@ mod tests {
         let centres: &[f32] = &[1.0, 2.0];
         let mut out = vec![9.0; 2 * 3];
         let indices: &[u8] = &[SILENCE, 5];
-        latent_input(&mut out, &[Some(Heard::Indices { indices, centres })], &[false, false], 2, 2);
+        latent_input(
+            &mut out,
+            &[Some(Heard::Indices { indices, centres })],
+            &[false, false],
+            2,
+            2,
+        );
         assert_eq!(out, vec![0.0, 0.0, 1.0, 0.0, 0.0, 1.0]);
     }
 }

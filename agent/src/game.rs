@@ -88,15 +88,13 @@ pub fn referential_game(
                     copies,
                     cfg.k,
                 ),
-                CommMode::Latent | CommMode::Centroid => {
-                    latent_input(
-                        &mut msg[k],
-                        &[Some(Heard::Vectors(&last_vec[other]))],
-                        &dones,
-                        copies,
-                        32,
-                    )
-                }
+                CommMode::Latent | CommMode::Centroid => latent_input(
+                    &mut msg[k],
+                    &[Some(Heard::Vectors(&last_vec[other]))],
+                    &dones,
+                    copies,
+                    32,
+                ),
                 CommMode::None | CommMode::Random => {}
             }
         }

@@ -872,7 +872,8 @@ impl Node {
         );
         // Injected faults act on training env steps only: evaluation measures the policy.
         let env_step = t * b as u64;
-        let delay = train && !self.faults.delay.is_zero() && self.faults.delay_window.contains(env_step);
+        let delay =
+            train && !self.faults.delay.is_zero() && self.faults.delay_window.contains(env_step);
         let dropped = train
             && self.faults.drop > 0.0
             && self.faults.drop_window.contains(env_step)

@@ -57,7 +57,11 @@ impl FromStr for StepWindow {
         let (a, b) = s.split_once("..").ok_or_else(|| {
             format!("{s:?} is not a window: expected FROM..TO in env steps, e.g. 20k..40k, ..30k or 10k..")
         })?;
-        let from = if a.trim().is_empty() { 0 } else { parse_steps(a)? };
+        let from = if a.trim().is_empty() {
+            0
+        } else {
+            parse_steps(a)?
+        };
         let to = if b.trim().is_empty() {
             u64::MAX
         } else {

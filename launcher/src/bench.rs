@@ -72,8 +72,8 @@ pub struct BenchArgs {
     /// Timed round trips of the raw zenoh figure [default: 5000; --quick: 1000].
     #[arg(long, value_name = "N")]
     pub pings: Option<usize>,
-    /// Keep the run folders of the measurements in this folder [default: a temporary
-    /// folder, removed at the end unless the bench fails].
+    /// Keep the run folders of the measurements and bench.json in this new or empty
+    /// folder [default: a temporary folder, removed at the end unless the bench fails].
     #[arg(long)]
     pub dir: Option<PathBuf>,
     /// Folder of the env-server and agent binaries [default: the launcher's own folder].
@@ -143,7 +143,7 @@ pub struct RttSetup {
 pub struct RunRss {
     /// The env server (its own `VmHWM` at the end of the run).
     pub env_server: f64,
-    /// Each agent, by id (`VmHWM` sampled every 100 ms while it ran).
+    /// Each agent, by id (`VmHWM` sampled every 50 ms while it ran).
     pub agents: Vec<f64>,
 }
 
@@ -349,7 +349,16 @@ impl Ctx<'_> {
 pub fn run(a: &BenchArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     let plan = Plan::new(a)?;
     let (dir, temporary) = match &a.dir {
-        Some(d) => (d.clone(), false),
+        Some(d) => {
+            // Agents append to an existing metrics.csv: old rows would count as new.
+            if std::fs::read_dir(d).is_ok_and(|mut e| e.next().is_some()) {
+                bail!(
+                    "--dir {} is not empty: give a new or empty folder",
+                    d.display()
+                );
+            }
+            (d.clone(), false)
+        }
         None => (
             std::env::temp_dir().join(format!(
                 "cc-bench-{}-{:08x}",

@@ -76,9 +76,9 @@ impl EnvSpec {
     pub fn parse(s: &str) -> Result<Self> {
         let (name, agents) = match s.trim().split_once(':') {
             Some((n, a)) => {
-                let a: usize = a
-                    .parse()
-                    .with_context(|| format!("{s:?}: the number after ':' is a team size, e.g. bottleneck:3"))?;
+                let a: usize = a.parse().with_context(|| {
+                    format!("{s:?}: the number after ':' is a team size, e.g. bottleneck:3")
+                })?;
                 (n.trim().to_owned(), Some(a))
             }
             None => (s.trim().to_owned(), None),
@@ -187,9 +187,8 @@ impl Cell {
     }
 
     fn record(&self) -> Result<RunRecord> {
-        let s = read_summary(&self.dir).with_context(|| {
-            format!("{}: no summary.json", self.dir.display())
-        })?;
+        let s = read_summary(&self.dir)
+            .with_context(|| format!("{}: no summary.json", self.dir.display()))?;
         let eval = s
             .eval
             .clone()
@@ -291,8 +290,7 @@ pub fn run(cfg: &ExperimentConfig, cancel: &AtomicBool) -> Result<ExperimentRepo
     for c in &cfg.comms {
         check_comm(c)?;
     }
-    std::fs::create_dir_all(&cfg.out)
-        .with_context(|| format!("creating {}", cfg.out.display()))?;
+    std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
     let all = cells(cfg);
     let mut todo = VecDeque::new();
     let mut skipped = 0;
@@ -499,7 +497,10 @@ mod tests {
     #[test]
     fn env_specs_parse_and_validate() {
         let b = EnvSpec::parse("bottleneck:4").unwrap();
-        assert_eq!((b.label(), b.dir()), ("bottleneck:4".into(), "bottleneck-4".into()));
+        assert_eq!(
+            (b.label(), b.dir()),
+            ("bottleneck:4".into(), "bottleneck-4".into())
+        );
         let c = EnvSpec::parse(" closedrooms ").unwrap();
         assert_eq!((c.label(), c.agents), ("closedrooms".into(), 2));
         assert!(EnvSpec::parse("bottleneck:9").is_err());
@@ -528,10 +529,7 @@ mod tests {
         );
         assert_eq!((cs[0].steps, cs[0].copies), (50_000, 16));
         assert_eq!((cs[4].steps, cs[4].copies), (1_500_000, 64));
-        assert_eq!(
-            cs[5].dir,
-            dir.path().join("runs/bottleneck-3/none/seed-1")
-        );
+        assert_eq!(cs[5].dir, dir.path().join("runs/bottleneck-3/none/seed-1"));
     }
 
     #[test]
@@ -540,7 +538,10 @@ mod tests {
         let mut c = cfg(dir.path());
         c.comms = vec!["telepathy".into()];
         let err = run(&c, &AtomicBool::new(false)).unwrap_err().to_string();
-        assert!(err.contains("telepathy") && err.contains("cluster-spherical"), "{err}");
+        assert!(
+            err.contains("telepathy") && err.contains("cluster-spherical"),
+            "{err}"
+        );
         assert!(!dir.path().join("runs").exists());
     }
 
@@ -566,7 +567,10 @@ mod tests {
         });
         std::fs::write(c.dir.join("summary.json"), summary.to_string()).unwrap();
         let err = c.finished().unwrap_err().to_string();
-        assert!(err.contains("999 env steps") && err.contains("50000 env steps"), "{err}");
+        assert!(
+            err.contains("999 env steps") && err.contains("50000 env steps"),
+            "{err}"
+        );
         rc["steps"] = 50_000.into();
         std::fs::write(c.dir.join("config.json"), rc.to_string()).unwrap();
         assert!(c.finished().unwrap());

@@ -261,9 +261,10 @@ impl FaultPlan {
                 Fault::Delay { agent, ms, window } => {
                     (format!("delay agent {agent} by {ms} ms {window}"), window)
                 }
-                Fault::Drop { agent, p, window } => {
-                    (format!("drop {p} of agent {agent}'s messages {window}"), window)
-                }
+                Fault::Drop { agent, p, window } => (
+                    format!("drop {p} of agent {agent}'s messages {window}"),
+                    window,
+                ),
             };
             let w = StepWindow {
                 from: w.from.min(end),
@@ -327,7 +328,11 @@ pub fn training_episodes(path: &Path, copies: usize) -> Result<Vec<(u64, bool)>>
             continue;
         }
         let (Ok(step), Ok(succ)) = (f[0].parse::<u64>(), f[3].parse::<u8>()) else {
-            bail!("{} line {}: not a whole row: {line:?}", path.display(), i + 1);
+            bail!(
+                "{} line {}: not a whole row: {line:?}",
+                path.display(),
+                i + 1
+            );
         };
         out.push((step * copies as u64, succ == 1));
     }
@@ -376,7 +381,10 @@ mod tests {
     fn parses_every_fault_flag() {
         assert_eq!(
             Fault::parse_at("kill", "1@20k").unwrap(),
-            Fault::Kill { agent: 1, at: 20_000 }
+            Fault::Kill {
+                agent: 1,
+                at: 20_000
+            }
         );
         assert_eq!(
             Fault::parse_at("pause", "0@10k..15k").unwrap(),
@@ -438,8 +446,11 @@ mod tests {
             ["--fault-drop=0.25", "--fault-drop-window=1000..2000"]
         );
         assert!(p.agent_args(0).is_empty());
-        let a: Vec<(u64, usize, ActionKind)> =
-            p.actions().iter().map(|a| (a.at, a.agent, a.what)).collect();
+        let a: Vec<(u64, usize, ActionKind)> = p
+            .actions()
+            .iter()
+            .map(|a| (a.at, a.agent, a.what))
+            .collect();
         assert_eq!(
             a,
             [

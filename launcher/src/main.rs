@@ -115,7 +115,11 @@ struct FaultArgs {
 impl FaultArgs {
     fn plan(&self, agents: usize) -> Result<FaultPlan> {
         let mut v = Vec::new();
-        for (flag, list) in [("kill", &self.kill), ("restart", &self.restart), ("pause", &self.pause)] {
+        for (flag, list) in [
+            ("kill", &self.kill),
+            ("restart", &self.restart),
+            ("pause", &self.pause),
+        ] {
             for x in list {
                 v.push(Fault::parse_at(flag, x)?);
             }

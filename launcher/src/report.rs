@@ -1014,7 +1014,11 @@ fn draw_figure<DB: DrawingBackend>(
     cols: usize,
 ) -> Result<()> {
     root.fill(&WHITE).map_err(draw_err)?;
-    let body = root.titled(title, (FONT, 40)).map_err(draw_err)?;
+    // Room above the title: the embedded font's ascent is not counted by `titled`.
+    let body = root
+        .margin(14, 0, 0, 0)
+        .titled(title, (FONT, 40))
+        .map_err(draw_err)?;
     let cols = cols.clamp(1, panels.len().max(1));
     let rows = panels.len().div_ceil(cols).max(1);
     let areas = body.split_evenly((rows, cols));

@@ -228,7 +228,9 @@ pub fn launch(
     env_args.extend(cfg.env_args.iter().cloned());
 
     // Fresh logs (a restarted agent appends to its own).
-    for name in std::iter::once("env-server".to_owned()).chain((0..cfg.agents).map(|k| format!("agent-{k}"))) {
+    for name in std::iter::once("env-server".to_owned())
+        .chain((0..cfg.agents).map(|k| format!("agent-{k}")))
+    {
         File::create(logs.join(format!("{name}.log")))?;
     }
     let mut procs = Vec::new();
@@ -279,7 +281,13 @@ pub fn launch(
 }
 
 /// Does the due fault actions; returns how many were done.
-fn inject(procs: &mut [Proc], plan: &[crate::faults::Action], next: &mut usize, env_steps: u64, log: &mut FaultLog) -> Result<()> {
+fn inject(
+    procs: &mut [Proc],
+    plan: &[crate::faults::Action],
+    next: &mut usize,
+    env_steps: u64,
+    log: &mut FaultLog,
+) -> Result<()> {
     while let Some(a) = plan.get(*next) {
         if a.at > env_steps {
             break;

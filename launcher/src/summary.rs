@@ -196,7 +196,11 @@ pub fn bandwidth(cfg: &RunConfig) -> Option<Bandwidth> {
     })
 }
 
-fn faults_summary(cfg: &RunConfig, r: &ServeReport, bw: Option<&Bandwidth>) -> Option<FaultsSummary> {
+fn faults_summary(
+    cfg: &RunConfig,
+    r: &ServeReport,
+    bw: Option<&Bandwidth>,
+) -> Option<FaultsSummary> {
     if cfg.faults.is_empty() {
         return None;
     }

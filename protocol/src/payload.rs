@@ -22,7 +22,9 @@ pub struct Obs {
     pub step: u64,
     /// Training or evaluation.
     pub phase: Phase,
-    /// B × obs_dim one-hot cells, copy-major.
+    /// B × obs_dim one-hot cells, copy-major (encoded as one byte string: the same wire
+    /// bytes as a sequence, written and read in one copy instead of one call per byte).
+    #[serde(with = "serde_bytes")]
     pub obs: Vec<u8>,
     /// Agent k's reward of step t−1, one per copy (zeros at t = 0).
     pub rewards: Vec<f32>,
@@ -55,6 +57,7 @@ pub struct Act {
     /// The step these actions answer.
     pub step: u64,
     /// One action per copy.
+    #[serde(with = "serde_bytes")]
     pub actions: Vec<u8>,
 }
 
@@ -123,7 +126,11 @@ pub mod packed {
         let ones = (1u32 << w) - 1;
         let (mut acc, mut n) = (0u32, 0u32);
         for &i in indices {
-            let v = if silence && i == SILENCE { ones } else { i as u32 };
+            let v = if silence && i == SILENCE {
+                ones
+            } else {
+                i as u32
+            };
             acc |= v << n;
             n += w;
             while n >= 8 {
@@ -154,7 +161,11 @@ pub mod packed {
             let v = acc & ones;
             acc >>= w;
             n -= w;
-            out.push(if silence && v == ones { SILENCE } else { v as u8 });
+            out.push(if silence && v == ones {
+                SILENCE
+            } else {
+                v as u8
+            });
         }
         // Padding bits must be zero: one encoding per message.
         (acc == 0).then_some(out)
@@ -166,12 +177,17 @@ pub mod packed {
         let mut bytes = Vec::with_capacity((indices.len() * w as usize).div_ceil(8));
         pack(indices, w, silence, &mut bytes);
         let code = w as u8 | if silence { 0x10 } else { 0 };
-        (code, indices.len() as u32, bytes).serialize(s)
+        (
+            code,
+            indices.len() as u32,
+            serde_bytes::ByteBuf::from(bytes),
+        )
+            .serialize(s)
     }
 
     /// Serde: reads and checks the packed form.
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u8>, D::Error> {
-        let (code, count, bytes): (u8, u32, Vec<u8>) = Deserialize::deserialize(d)?;
+        let (code, count, bytes): (u8, u32, serde_bytes::ByteBuf) = Deserialize::deserialize(d)?;
         if code & !0x1f != 0 {
             return Err(D::Error::custom(format!("bad index code {code:#x}")));
         }

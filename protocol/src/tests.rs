@@ -149,26 +149,44 @@ fn discrete_message_is_step_and_indices_only() {
 fn packed_indices_round_trip_at_every_width_with_silence() {
     for max in 0..=254u8 {
         for silence in [false, true] {
-            let mut v: Vec<u8> = (0..37).map(|i| (i as u8) % (max.max(1)) ).collect();
+            let mut v: Vec<u8> = (0..37).map(|i| (i as u8) % (max.max(1))).collect();
             v[5] = max;
             if silence {
                 v[0] = SILENCE;
                 v[36] = SILENCE;
             }
-            let m = Msg { step: 1, indices: v.clone() };
+            let m = Msg {
+                step: 1,
+                indices: v.clone(),
+            };
             let d = decode::<Msg>(&encode(&m), &Expect::default()).unwrap();
             assert_eq!(d.indices, v, "max {max} silence {silence}");
         }
     }
-    let all_silent = Msg { step: 0, indices: vec![SILENCE; 4] };
-    assert_eq!(decode::<Msg>(&encode(&all_silent), &Expect::default()).unwrap(), all_silent);
-    let empty = Msg { step: 0, indices: vec![] };
-    assert_eq!(decode::<Msg>(&encode(&empty), &Expect::default()).unwrap(), empty);
+    let all_silent = Msg {
+        step: 0,
+        indices: vec![SILENCE; 4],
+    };
+    assert_eq!(
+        decode::<Msg>(&encode(&all_silent), &Expect::default()).unwrap(),
+        all_silent
+    );
+    let empty = Msg {
+        step: 0,
+        indices: vec![],
+    };
+    assert_eq!(
+        decode::<Msg>(&encode(&empty), &Expect::default()).unwrap(),
+        empty
+    );
 }
 
 #[test]
 fn packed_indices_reject_non_canonical_bytes() {
-    let m = Msg { step: 1, indices: vec![1, 2, 3] };
+    let m = Msg {
+        step: 1,
+        indices: vec![1, 2, 3],
+    };
     let good = encode(&m);
     // Layout after the header: step, code, count, byte length, bytes.
     let n = good.len();

@@ -148,7 +148,7 @@ fn quick_bench_reports_every_figure() {
 }
 
 #[test]
-fn bench_refuses_an_empty_measurement() {
+fn bench_refuses_an_empty_measurement_and_a_used_folder() {
     let scratch = Scratch::new("bench-flags");
     let out = run_cli(
         &launcher_bin(),
@@ -162,4 +162,16 @@ fn bench_refuses_an_empty_measurement() {
         "{}",
         out.stderr
     );
+    // A folder with files in it (an earlier bench's metrics.csv would be appended to).
+    let used = scratch.join("used");
+    std::fs::create_dir_all(used.join("train-2a-64c")).expect("a folder");
+    let used = used.display().to_string();
+    let out = run_cli(
+        &launcher_bin(),
+        &["bench", "--quick", "--dir", &used],
+        scratch.path(),
+        "bench-used",
+    );
+    assert!(!out.status.success());
+    assert!(out.stderr.contains("is not empty"), "{}", out.stderr);
 }

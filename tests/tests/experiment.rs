@@ -89,7 +89,10 @@ fn an_experiment_of_two_tiny_runs_writes_every_file_and_resumes() {
     assert!(w >= 800 && h >= 500, "curves PNG is {w}×{h}");
     png_size(&out.join("metrics-closedrooms.png"));
     let svg = std::fs::read_to_string(out.join("curves-closedrooms.svg")).unwrap();
-    assert!(svg.contains("ClusterComm") && svg.contains("NoComm"), "legend missing");
+    assert!(
+        svg.contains("ClusterComm") && svg.contains("NoComm"),
+        "legend missing"
+    );
 
     // The table: NoComm before ClusterComm (the paper's order), one seed each.
     let md = std::fs::read_to_string(out.join("results.md")).unwrap();
@@ -128,7 +131,11 @@ fn an_experiment_of_two_tiny_runs_writes_every_file_and_resumes() {
     std::fs::remove_file(out.join("results.md")).unwrap();
     let r2 = launcher(&args, scratch.path(), "exp-2", Duration::from_secs(60));
     assert!(r2.status.success(), "{}", r2.stderr);
-    assert!(r2.stderr.contains("2 finished before, 0 to run"), "{}", r2.stderr);
+    assert!(
+        r2.stderr.contains("2 finished before, 0 to run"),
+        "{}",
+        r2.stderr
+    );
     assert!(out.join("results.md").is_file());
     let after = std::fs::metadata(out.join("runs/closedrooms/none/seed-0/summary.json"))
         .unwrap()
@@ -151,7 +158,10 @@ fn experiment_rejects_bad_grids_before_running() {
     for (args, needle) in [
         (vec!["--env", "closedrooms:3"], "closedrooms"),
         (vec!["--env", "mars"], "mars"),
-        (vec!["--env", "closedrooms", "--comm", "telepathy"], "telepathy"),
+        (
+            vec!["--env", "closedrooms", "--comm", "telepathy"],
+            "telepathy",
+        ),
         (vec!["--env", "bottleneck:2", "--kill", "5@1k"], "agent 5"),
     ] {
         let mut a = vec!["experiment", "--out", &out, "--quiet"];
@@ -288,7 +298,11 @@ fn a_run_survives_kill_restart_pause_delay_and_drop() {
         .iter()
         .map(|e| format!("{}:{}", e[1], e[2].as_str().unwrap()))
         .collect();
-    assert_eq!(events, ["1:kill", "1:restart", "0:stop", "0:continue"], "{f}");
+    assert_eq!(
+        events,
+        ["1:kill", "1:restart", "0:stop", "0:continue"],
+        "{f}"
+    );
     // While agent 1 was dead the env server stepped without it.
     assert!(json_u64s(f, "/absent_steps")[1] > 0, "{f}");
     // Drops and delays happened inside the agents, counted there.
