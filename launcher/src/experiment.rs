@@ -21,14 +21,7 @@ use crate::run::RunConfig;
 use crate::summary::Summary;
 
 /// The communication modes, in the paper's row order.
-pub const COMM_MODES: [&str; 6] = [
-    "none",
-    "latent",
-    "cluster",
-    "cluster-spherical",
-    "centroid",
-    "random",
-];
+pub const COMM_MODES: [&str; 6] = crate::report::METHOD_ORDER;
 
 /// Default training budget in env steps for an environment and team size.
 pub fn default_steps(env: &str, agents: usize) -> u64 {

@@ -442,7 +442,7 @@ fn hostile_shots(
             Who::EnvLate,
             &ex.env,
             vec![
-                item("a step far ahead", f(vec![1; b], FAR + real_step)),
+                item("a step ahead", f(vec![1; b], real_step + 1000)),
                 item("step 0, long done", f(vec![1; b], 0)),
             ],
         );
