@@ -1163,13 +1163,15 @@ impl Failures {
 fn finding_forged_steps_beyond_the_run_are_counted_and_never_reach_a_learner() {
     let _serial = heavy_lock();
     let scratch = Scratch::new("hostile-steps");
-    const TRAIN: u64 = 8 * ROLLOUT;
+    const TRAIN: u64 = 32 * ROLLOUT;
     let (hub, hub_ep) = Bus::listen();
+    // Listening before the run starts: a fast run must not finish its first updates
+    // before the hub's subscription has reached the agents.
+    let train = hub.record("cc/*/stats/train/*");
+    let obs0 = hub.record("cc/*/obs/0");
+    let acts = hub.record("cc/*/act/*");
+    let msgs = hub.record("cc/*/msg/*");
     let mut r = start_run(&scratch, "s", &hub, &hub_ep, TRAIN, 0);
-    let train = hub.record(&r.keys.all("stats/train"));
-    let obs0 = hub.record(&r.keys.obs(0));
-    let acts = hub.record(&r.keys.all("act"));
-    let msgs = hub.record(&r.keys.all("msg"));
     wait_for_update(&r, &train, 2);
     let info = query_run_info(&hub, &r.keys);
     let ex = expects(&info);
@@ -1352,10 +1354,11 @@ fn finding_forged_steps_beyond_the_run_are_counted_and_never_reach_a_learner() {
 fn finding_a_forged_shutdown_does_not_end_the_run() {
     let _serial = heavy_lock();
     let scratch = Scratch::new("hostile-shutdown");
-    const TRAIN: u64 = 8 * ROLLOUT;
+    // Long enough that the run goes on well past the agents' 5 s grace after the forgery.
+    const TRAIN: u64 = 64 * ROLLOUT;
     let (hub, hub_ep) = Bus::listen();
+    let train = hub.record("cc/*/stats/train/*");
     let mut r = start_run(&scratch, "x", &hub, &hub_ep, TRAIN, 0);
-    let train = hub.record(&r.keys.all("stats/train"));
     wait_for_update(&r, &train, 2);
     let reason = "forged by an outside session";
     let control = bus::publisher(hub.session(), r.keys.control()).expect("a publisher");
