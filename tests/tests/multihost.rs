@@ -15,7 +15,10 @@ use std::time::{Duration, Instant};
 
 use e2e::*;
 
-const TRAIN_STEPS: u64 = 30_000;
+/// Long enough that the run goes on well past the restore: a peer reconnects with a backoff
+/// of up to several seconds, and a run that ends 2 s after the restore left agent 1 no
+/// time to rejoin (seen once in CI).
+const TRAIN_STEPS: u64 = 80_000;
 const EVAL_EPISODES: u64 = 100;
 /// Longer than the 5 s lease of deploy/zenoh-multihost.json5: the sessions to h2 expire.
 const CUT_FOR: Duration = Duration::from_secs(9);
