@@ -20,6 +20,7 @@ use bus::zenoh::pubsub::{Publisher, Subscriber};
 use bus::zenoh::{Session, Wait};
 use bus::FaultLog;
 use bus::StepWindow;
+use protocol::counters::PhaseCounters;
 use protocol::{
     decode, encode_into, Act, AgentState, Centroids, Control, EpisodeStats, Expect, Keys, Latent,
     Msg, Obs, Phase, Role, RunInfo, Status, TrainStats,
@@ -141,35 +142,6 @@ struct Pubs {
     bytes_latent: u64,
     /// What went out, per phase (`counters.json`).
     counters: [PhaseCounters; 2],
-}
-
-/// What one agent sent and heard in one phase, for `counters.json`.
-#[derive(Clone, Copy, Debug, Default, Serialize)]
-struct PhaseCounters {
-    /// Lock-steps acted.
-    steps: u64,
-    /// Env steps acted (lock-steps × copies).
-    env_steps: u64,
-    /// Payloads on the discrete topic and their bytes (header included).
-    msg_payloads: u64,
-    msg_bytes: u64,
-    /// Payloads on the latent topic and their bytes.
-    latent_payloads: u64,
-    latent_bytes: u64,
-    /// Centroid exchanges (CentroidComm evaluation) and their bytes.
-    centroid_payloads: u64,
-    centroid_bytes: u64,
-    /// Action payloads and their bytes.
-    act_payloads: u64,
-    act_bytes: u64,
-    /// Messages lost on purpose (--fault-drop).
-    dropped: u64,
-    /// Steps held back on purpose (--fault-delay-ms).
-    delayed: u64,
-    /// Other agents' messages that did not arrive in time (heard as silence).
-    silences_received: u64,
-    /// Own actions that missed the env server's deadline.
-    missed_actions: u64,
 }
 
 fn phase_ix(p: Phase) -> usize {

@@ -76,17 +76,24 @@ struct UpArgs {
     /// Folder of the env-server and agent binaries [default: the launcher's own folder].
     #[arg(long)]
     bin_dir: Option<PathBuf>,
+    #[command(flatten)]
+    extra: ExtraArgs,
+    #[command(flatten)]
+    faults: FaultArgs,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// Flags passed on to the children of a run.
+#[derive(clap::Args, Clone, Default)]
+struct ExtraArgs {
     /// Extra argument for every agent, e.g. --agent-arg=--learning-rate=1e-3 (repeatable).
     #[arg(long = "agent-arg", allow_hyphen_values = true)]
     agent_args: Vec<String>,
     /// Extra argument for the env server, e.g. --env-arg=--step-deadline-ms=1000 (repeatable).
     #[arg(long = "env-arg", allow_hyphen_values = true)]
     env_args: Vec<String>,
-    #[command(flatten)]
-    faults: FaultArgs,
-    /// No progress bar.
-    #[arg(long)]
-    quiet: bool,
 }
 
 /// Fault injection flags (times in training env steps, `k`/`M` suffixes).
@@ -178,12 +185,8 @@ struct ExperimentArgs {
     /// Evaluation episodes per cell.
     #[arg(long, default_value_t = 1000)]
     eval_episodes: u64,
-    /// Extra argument for every agent (repeatable), as in `up`.
-    #[arg(long = "agent-arg", allow_hyphen_values = true)]
-    agent_args: Vec<String>,
-    /// Extra argument for every env server (repeatable), as in `up`.
-    #[arg(long = "env-arg", allow_hyphen_values = true)]
-    env_args: Vec<String>,
+    #[command(flatten)]
+    extra: ExtraArgs,
     #[command(flatten)]
     faults: FaultArgs,
     /// Folder of the env-server and agent binaries [default: the launcher's own folder].
@@ -311,8 +314,8 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
             .map(|_| endpoint())
             .collect::<Result<_>>()?,
         run_dir: run_dir.clone(),
-        agent_args: a.agent_args.clone(),
-        env_args: a.env_args.clone(),
+        agent_args: a.extra.agent_args.clone(),
+        env_args: a.extra.env_args.clone(),
         resume: false,
         bin_dir: match &a.bin_dir {
             Some(d) => d.clone(),
@@ -368,10 +371,10 @@ fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     }
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     let mut up_args = Vec::new();
-    for x in &a.agent_args {
+    for x in &a.extra.agent_args {
         up_args.push(format!("--agent-arg={x}"));
     }
-    for x in &a.env_args {
+    for x in &a.extra.env_args {
         up_args.push(format!("--env-arg={x}"));
     }
     up_args.extend(a.faults.to_args());

@@ -4,6 +4,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use env_server::server::{EpisodeSummary, ServeReport};
+use protocol::counters::PhaseCounters;
 use serde::{Deserialize, Serialize};
 
 use crate::run::RunConfig;
@@ -128,22 +129,6 @@ struct AgentCounters {
     eval: PhaseCounters,
     #[serde(default)]
     peak_rss_mb: Option<f64>,
-}
-
-#[derive(Clone, Debug, Default, Deserialize)]
-#[serde(default)]
-struct PhaseCounters {
-    steps: u64,
-    msg_payloads: u64,
-    msg_bytes: u64,
-    latent_payloads: u64,
-    latent_bytes: u64,
-    centroid_payloads: u64,
-    centroid_bytes: u64,
-    act_bytes: u64,
-    dropped: u64,
-    delayed: u64,
-    silences_received: u64,
 }
 
 fn read_counters(dir: &Path, eval_only: bool) -> Option<AgentCounters> {

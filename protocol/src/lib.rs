@@ -13,6 +13,7 @@
 //! This crate depends on neither tokio, zenoh nor tch.
 
 mod codec;
+pub mod counters;
 mod keys;
 mod payload;
 
