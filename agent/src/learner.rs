@@ -13,11 +13,12 @@ use std::time::Instant;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
-use tch::{nn, Device, Kind, Tensor};
+use tch::{nn, Device, Tensor};
 
 use crate::adam::Adam;
 use crate::comm::msg_in_dim;
 use crate::config::{CommMode, Resolved};
+use crate::fastnet::ActNet;
 use crate::kmeans::{churn, Codebook};
 use crate::net::{logprob_entropy, NetShape, Policy};
 use crate::ppo::{explained_variance, gae, ppo_losses, LossCoefs};
@@ -167,6 +168,8 @@ pub struct Learner {
     msg_in: usize,
     vs: nn::VarStore,
     net: Policy,
+    /// The acting copy of `net`, refreshed after every update and restore.
+    fast: ActNet,
     opt: Adam,
     codebook: Option<Codebook>,
     rng: Pcg64Mcg,
@@ -185,6 +188,10 @@ pub struct Learner {
     actions: Vec<u8>,
     indices: Vec<u8>,
     latent: Vec<f32>,
+    // Scratch of the acting forward pass.
+    z: Vec<f32>,
+    probs: Vec<f32>,
+    values: Vec<f32>,
 }
 
 impl Learner {
@@ -205,16 +212,15 @@ impl Learner {
         let obs_in = cfg.base.frames * spec.obs_dim;
         let msg_in = msg_in_dim(mode, spec.agents, cfg.k, hidden);
         let vs = nn::VarStore::new(Device::Cpu);
-        let net = Policy::new(
-            &vs.root(),
-            NetShape {
-                obs_in: obs_in as i64,
-                msg_in: msg_in as i64,
-                hidden: hidden as i64,
-                actions: spec.actions as i64,
-                spherical: mode == CommMode::ClusterSpherical,
-            },
-        );
+        let shape = NetShape {
+            obs_in: obs_in as i64,
+            msg_in: msg_in as i64,
+            hidden: hidden as i64,
+            actions: spec.actions as i64,
+            spherical: mode == CommMode::ClusterSpherical,
+        };
+        let net = Policy::new(&vs.root(), shape);
+        let fast = ActNet::from_vars(&vs.variables(), shape)?;
         let opt = Adam::new(vs.variables().into_iter().collect());
         let codebook = mode.uses_codebook().then(|| {
             let mut c = Codebook::new(cfg.k, hidden);
@@ -240,6 +246,9 @@ impl Learner {
             actions: vec![0; b],
             indices: vec![protocol::SILENCE; b],
             latent: vec![0.0; b * hidden],
+            z: vec![0.0; b * hidden],
+            probs: vec![0.0; b * spec.actions],
+            values: vec![0.0; b],
             cfg,
             spec,
             mode,
@@ -247,9 +256,16 @@ impl Learner {
             msg_in,
             vs,
             net,
+            fast,
             opt,
             codebook,
         })
+    }
+
+    /// Copies the network's weights into the acting copy.
+    fn refresh_fast(&mut self) -> Result<()> {
+        self.fast = ActNet::from_vars(&self.vs.variables(), self.fast.shape())?;
+        Ok(())
     }
 
     /// Length of the message input [`Learner::step`] expects per copy.
@@ -385,43 +401,42 @@ impl Learner {
             }
         }
         self.started = true;
-        let obs = Tensor::from_slice(&self.frames).view([b as i64, self.obs_in as i64]);
-        let msg_t =
-            (self.msg_in > 0).then(|| Tensor::from_slice(msg).view([b as i64, self.msg_in as i64]));
         // 3. Update when the rollout is full.
         let stats = if self.will_update(train) {
-            Some(self.update(&obs, msg_t.as_ref())?)
+            let obs = Tensor::from_slice(&self.frames).view([b as i64, self.obs_in as i64]);
+            let msg_t = (self.msg_in > 0)
+                .then(|| Tensor::from_slice(msg).view([b as i64, self.msg_in as i64]));
+            let stats = self.update(&obs, msg_t.as_ref())?;
+            self.refresh_fast()?;
+            Some(stats)
         } else {
             None
         };
         // 4. Act and speak.
-        self.act(&obs, msg_t.as_ref(), msg, train)?;
+        self.act(msg, train);
         Ok(stats)
     }
 
-    fn act(
-        &mut self,
-        obs: &Tensor,
-        msg_t: Option<&Tensor>,
-        msg: &[f32],
-        train: bool,
-    ) -> Result<()> {
+    /// Picks the actions and the message of this step from the stacked frames and `msg`,
+    /// with the plain-f32 copy of the network ([`ActNet`]).
+    fn act(&mut self, msg: &[f32], train: bool) {
         let b = self.spec.copies;
         let a = self.spec.actions;
         if self.mode == CommMode::Random {
             for x in self.actions.iter_mut() {
                 *x = self.rng.random_range(0..a) as u8;
             }
-            return Ok(());
+            return;
         }
-        let (z, probs, values) = tch::no_grad(|| {
-            let z = self.net.encode_obs(obs);
-            let (logits, values) = self.net.heads(&z, msg_t);
-            (z, logits.softmax(-1, Kind::Float), values)
-        });
-        let probs: Vec<f32> = Vec::try_from(probs.flatten(0, 1))?;
-        let values: Vec<f32> = Vec::try_from(values)?;
-        let z: Vec<f32> = Vec::try_from(z.flatten(0, 1))?;
+        self.fast.forward(
+            &self.frames,
+            msg,
+            b,
+            &mut self.z,
+            &mut self.probs,
+            &mut self.values,
+        );
+        let (z, probs, values) = (&self.z, &self.probs, &self.values);
         let sample = train || self.cfg.base.eval_sample;
         for c in 0..b {
             let p = &probs[c * a..(c + 1) * a];
@@ -456,12 +471,12 @@ impl Learner {
         match self.mode {
             CommMode::Cluster | CommMode::ClusterSpherical => {
                 if let Some(cb) = &self.codebook {
-                    cb.assign(&z, &mut self.indices);
+                    cb.assign(z, &mut self.indices);
                 }
             }
             CommMode::Centroid => {
                 if let Some(cb) = &self.codebook {
-                    cb.assign(&z, &mut self.indices);
+                    cb.assign(z, &mut self.indices);
                     for c in 0..b {
                         let dst = &mut self.latent[c * h..(c + 1) * h];
                         match cb.nearest(&z[c * h..(c + 1) * h]) {
@@ -472,7 +487,7 @@ impl Learner {
                     }
                 }
             }
-            CommMode::Latent => self.latent.copy_from_slice(&z),
+            CommMode::Latent => self.latent.copy_from_slice(z),
             CommMode::None | CommMode::Random => {}
         }
         if train {
@@ -483,7 +498,6 @@ impl Learner {
             self.pending = true;
             self.global_step += b as u64;
         }
-        Ok(())
     }
 
     /// The indices the probe set maps to now (None without a fitted codebook).
@@ -709,7 +723,7 @@ impl Learner {
         self.rollout.clear();
         self.pending = false;
         self.started = false;
-        Ok(())
+        self.refresh_fast()
     }
 
     /// Number of parameters (for logs).
@@ -764,6 +778,59 @@ mod tests {
             .unwrap();
         assert_eq!(&l.rollout.actions[3..6], &second[..]);
         assert_eq!(&l.rollout.logprobs[3..6], &lp[..]);
+    }
+
+    #[test]
+    fn the_acting_copy_follows_the_network_through_updates() {
+        let cfg = AgentConfig {
+            comm: CommMode::Cluster,
+            num_steps: Some(4),
+            ..AgentConfig::default()
+        }
+        .resolve("closedrooms", 2)
+        .unwrap();
+        let spec = LearnerSpec {
+            agent: 0,
+            agents: 2,
+            copies: 3,
+            obs_dim: 4,
+            actions: 5,
+            noop: 0,
+            total_steps: 1000,
+            seed: 5,
+        };
+        let mut l = Learner::new(cfg, spec).unwrap();
+        let msg_in = l.msg_in();
+        let mut msg = vec![0.0f32; 3 * msg_in];
+        let before = l.fast.clone();
+        for t in 0..9u8 {
+            let frame: Vec<u8> = (0..12).map(|i| (i + t) % 3).collect();
+            for (i, m) in msg.iter_mut().enumerate() {
+                *m = ((i + t as usize) % 9 == 0) as u8 as f32;
+            }
+            l.step(&frame, &[1.0, 0.0, -1.0], &[false; 3], false, &msg, true)
+                .unwrap();
+        }
+        assert_eq!(l.updates(), 2);
+        // The learned weights moved, and the acting copy moved with them.
+        let (mut z0, mut p0, mut v0) = (vec![0.0; 3 * 32], vec![0.0; 15], vec![0.0; 3]);
+        let mut stale = before;
+        stale.forward(&l.frames, &msg, 3, &mut z0, &mut p0, &mut v0);
+        let obs = Tensor::from_slice(&l.frames).view([3, l.obs_in as i64]);
+        let m = Tensor::from_slice(&msg).view([3, msg_in as i64]);
+        let want: Vec<f32> = tch::no_grad(|| {
+            let z = l.net.encode_obs(&obs);
+            Vec::try_from(l.net.heads(&z, Some(&m)).1).unwrap()
+        });
+        let (mut z, mut p, mut v) = (vec![0.0; 3 * 32], vec![0.0; 15], vec![0.0; 3]);
+        l.fast.forward(&l.frames, &msg, 3, &mut z, &mut p, &mut v);
+        for (fast, torch) in v.iter().zip(&want) {
+            assert!((fast - torch).abs() < 1e-5, "{v:?} vs {want:?}");
+        }
+        assert!(
+            v0.iter().zip(&want).any(|(a, b)| (a - b).abs() > 1e-4),
+            "the updates changed nothing: {v0:?} vs {want:?}"
+        );
     }
 
     #[test]

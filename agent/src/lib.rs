@@ -13,6 +13,7 @@ pub mod adam;
 pub mod checkpoint;
 pub mod comm;
 pub mod config;
+pub mod fastnet;
 pub mod game;
 pub mod kmeans;
 pub mod learner;

@@ -1,0 +1,417 @@
+//! A plain-`f32` copy of the [`crate::net::Policy`] for acting.
+//!
+//! At B ≤ 64 copies one forward pass of the policy is a dozen libtorch ops on tiny
+//! tensors, and the dispatcher, allocation and tensor creation around them cost far more
+//! than the arithmetic (docs/PERFORMANCE.md). Acting needs no gradients, so the learner
+//! keeps this copy of the weights, refreshed from the `VarStore` after every update and
+//! restore, and acts with it: a few hundred multiply-adds per input, no allocation.
+//!
+//! The observation and the discrete message input are mostly zeros (one-hot grid
+//! channels, one-hot indices), so each dense layer runs as a sum of the weight rows of the
+//! non-zero inputs, with the weights stored input-major. The results equal libtorch's up to
+//! the order of float additions (≈1e-6 relative; checked in the tests below), so the
+//! log-probabilities stored in the rollout agree with the ones the PPO update recomputes.
+
+use std::collections::HashMap;
+
+use tch::Tensor;
+
+use crate::net::NetShape;
+use crate::{Error, Result};
+
+/// tanh by the rational approximation of Eigen (`ptanh_float`): a few ULP from the exact
+/// value, and unlike libm's `tanhf` a handful of multiplies that the compiler vectorises
+/// over a layer's outputs (libm's was 28% of an acting agent's CPU at B = 64).
+#[inline(always)]
+pub fn tanh_approx(x: f32) -> f32 {
+    const CLAMP: f32 = 7.905_311;
+    const A1: f32 = 4.893_524_6e-3;
+    const A3: f32 = 6.372_619e-4;
+    const A5: f32 = 1.485_722_4e-5;
+    const A7: f32 = 5.122_297e-8;
+    const A9: f32 = -8.604_672e-11;
+    const A11: f32 = 2.000_188e-13;
+    const A13: f32 = -2.760_768_5e-16;
+    const B0: f32 = 4.893_525e-3;
+    const B2: f32 = 2.268_434_6e-3;
+    const B4: f32 = 1.185_347_1e-4;
+    const B6: f32 = 1.198_258_4e-6;
+    let x = x.clamp(-CLAMP, CLAMP);
+    let x2 = x * x;
+    let mut p = x2 * A13 + A11;
+    p = x2 * p + A9;
+    p = x2 * p + A7;
+    p = x2 * p + A5;
+    p = x2 * p + A3;
+    p = x2 * p + A1;
+    p *= x;
+    let mut q = x2 * B6 + B4;
+    q = x2 * q + B2;
+    q = x2 * q + B0;
+    p / q
+}
+
+/// One linear layer, weights input-major (`wt[i * out + o]`).
+#[derive(Clone, Debug, Default)]
+struct Dense {
+    wt: Vec<f32>,
+    bias: Vec<f32>,
+    n_in: usize,
+    n_out: usize,
+}
+
+impl Dense {
+    /// Copies `name.weight` ([out, in]) and `name.bias` ([out]) out of the variables.
+    fn from_vars(
+        vars: &HashMap<String, Tensor>,
+        name: &str,
+        n_in: usize,
+        n_out: usize,
+    ) -> Result<Self> {
+        let get = |suffix: &str| -> Result<Vec<f32>> {
+            let key = format!("{name}.{suffix}");
+            let t = vars
+                .get(&key)
+                .ok_or_else(|| Error::Config(format!("policy has no parameter {key}")))?;
+            Ok(Vec::<f32>::try_from(t.detach().flatten(0, -1))?)
+        };
+        let w = get("weight")?;
+        let bias = get("bias")?;
+        if w.len() != n_in * n_out || bias.len() != n_out {
+            return Err(Error::Config(format!(
+                "{name}: {} weights and {} biases, expected {n_out}×{n_in}",
+                w.len(),
+                bias.len()
+            )));
+        }
+        let mut wt = vec![0.0; n_in * n_out];
+        for o in 0..n_out {
+            for i in 0..n_in {
+                wt[i * n_out + o] = w[o * n_in + i];
+            }
+        }
+        Ok(Self {
+            wt,
+            bias,
+            n_in,
+            n_out,
+        })
+    }
+
+    /// `out = W x + b` for one row. `nz` is scratch of at least `n_in` entries: the
+    /// non-zero inputs are listed first (without a branch per input, which mispredicts on
+    /// one-hot data), then only their weight rows are added.
+    #[inline]
+    fn forward(&self, x: &[f32], nz: &mut [u32], out: &mut [f32]) {
+        debug_assert_eq!(x.len(), self.n_in);
+        debug_assert_eq!(out.len(), self.n_out);
+        let nz = &mut nz[..x.len()];
+        let mut n = 0;
+        for (i, &xi) in x.iter().enumerate() {
+            nz[n] = i as u32;
+            n += (xi != 0.0) as usize;
+        }
+        out.copy_from_slice(&self.bias);
+        for &i in &nz[..n] {
+            let i = i as usize;
+            let xi = x[i];
+            let w = &self.wt[i * self.n_out..(i + 1) * self.n_out];
+            for (o, &wo) in out.iter_mut().zip(w) {
+                *o += xi * wo;
+            }
+        }
+    }
+}
+
+/// Two tanh layers: the observation or message encoder.
+#[derive(Clone, Debug, Default)]
+struct Mlp {
+    l1: Dense,
+    l2: Dense,
+}
+
+impl Mlp {
+    fn from_vars(
+        vars: &HashMap<String, Tensor>,
+        name: &str,
+        n_in: usize,
+        h: usize,
+    ) -> Result<Self> {
+        Ok(Self {
+            l1: Dense::from_vars(vars, &format!("{name}.l1"), n_in, h)?,
+            l2: Dense::from_vars(vars, &format!("{name}.l2"), h, h)?,
+        })
+    }
+
+    /// `out = tanh(W2 tanh(W1 x + b1) + b2)`; `tmp` holds the first layer's output, `nz`
+    /// is [`Dense::forward`]'s scratch.
+    #[inline]
+    fn forward(&self, x: &[f32], nz: &mut [u32], tmp: &mut [f32], out: &mut [f32]) {
+        self.l1.forward(x, nz, tmp);
+        tmp.iter_mut().for_each(|v| *v = tanh_approx(*v));
+        self.l2.forward(tmp, nz, out);
+        out.iter_mut().for_each(|v| *v = tanh_approx(*v));
+    }
+}
+
+/// The acting copy of a policy. See the module documentation.
+#[derive(Clone, Debug)]
+pub struct ActNet {
+    shape: NetShape,
+    obs_enc: Mlp,
+    msg_enc: Option<Mlp>,
+    actor: Dense,
+    critic: Dense,
+    radius: Option<f32>,
+    // Scratch for one row.
+    nz: Vec<u32>,
+    tmp: Vec<f32>,
+    joint: Vec<f32>,
+    logits: Vec<f32>,
+    value: Vec<f32>,
+}
+
+impl ActNet {
+    /// Copies the weights of a policy of `shape` out of its variables (as named by
+    /// [`crate::net::Policy::new`]).
+    pub fn from_vars(vars: &HashMap<String, Tensor>, shape: NetShape) -> Result<Self> {
+        let h = shape.hidden as usize;
+        let a = shape.actions as usize;
+        let obs_enc = Mlp::from_vars(vars, "obs_enc", shape.obs_in as usize, h)?;
+        let msg_enc = (shape.msg_in > 0)
+            .then(|| Mlp::from_vars(vars, "msg_enc", shape.msg_in as usize, h))
+            .transpose()?;
+        let joint = if msg_enc.is_some() { 2 * h } else { h };
+        let actor = Dense::from_vars(vars, "actor", joint, a)?;
+        let critic = Dense::from_vars(vars, "critic", joint, 1)?;
+        let radius = if shape.spherical {
+            let r = vars
+                .get("scale_norm.r")
+                .ok_or_else(|| Error::Config("policy has no parameter scale_norm.r".into()))?;
+            Some(r.detach().double_value(&[0]) as f32)
+        } else {
+            None
+        };
+        Ok(Self {
+            shape,
+            obs_enc,
+            msg_enc,
+            actor,
+            critic,
+            radius,
+            nz: vec![0; (shape.obs_in.max(shape.msg_in) as usize).max(joint)],
+            tmp: vec![0.0; h],
+            joint: vec![0.0; joint],
+            logits: vec![0.0; a],
+            value: vec![0.0; 1],
+        })
+    }
+
+    /// The shape it was built for.
+    pub fn shape(&self) -> NetShape {
+        self.shape
+    }
+
+    /// Forward pass over `copies` rows: `obs` (copies × obs_in), `msg` (copies × msg_in, or
+    /// empty without a message encoder). Writes the representation φ_o (copies × hidden,
+    /// after ScaleNorm in the spherical mode), the action probabilities (copies × |A|) and
+    /// the values (copies).
+    pub fn forward(
+        &mut self,
+        obs: &[f32],
+        msg: &[f32],
+        copies: usize,
+        z: &mut [f32],
+        probs: &mut [f32],
+        values: &mut [f32],
+    ) {
+        let h = self.shape.hidden as usize;
+        let a = self.shape.actions as usize;
+        let oi = self.shape.obs_in as usize;
+        let mi = self.shape.msg_in as usize;
+        debug_assert_eq!(obs.len(), copies * oi);
+        debug_assert_eq!(msg.len(), copies * mi);
+        for c in 0..copies {
+            let zc = &mut z[c * h..(c + 1) * h];
+            self.obs_enc
+                .forward(&obs[c * oi..(c + 1) * oi], &mut self.nz, &mut self.tmp, zc);
+            if let Some(r) = self.radius {
+                let norm = zc.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
+                zc.iter_mut().for_each(|v| *v = *v / norm * r);
+            }
+            self.joint[..h].copy_from_slice(zc);
+            if let Some(enc) = &self.msg_enc {
+                let (_, m_out) = self.joint.split_at_mut(h);
+                enc.forward(
+                    &msg[c * mi..(c + 1) * mi],
+                    &mut self.nz,
+                    &mut self.tmp,
+                    m_out,
+                );
+            }
+            self.actor
+                .forward(&self.joint, &mut self.nz, &mut self.logits);
+            self.critic
+                .forward(&self.joint, &mut self.nz, &mut self.value);
+            values[c] = self.value[0];
+            let max = self
+                .logits
+                .iter()
+                .copied()
+                .fold(f32::NEG_INFINITY, f32::max);
+            let pc = &mut probs[c * a..(c + 1) * a];
+            let mut sum = 0.0;
+            for (p, &l) in pc.iter_mut().zip(&self.logits) {
+                *p = (l - max).exp();
+                sum += *p;
+            }
+            pc.iter_mut().for_each(|p| *p /= sum);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net::Policy;
+    use tch::{nn, Device, Kind};
+
+    /// Random sparse inputs like the real ones: small integers, mostly zero.
+    fn sparse(n: usize, seed: i64) -> Tensor {
+        tch::manual_seed(seed);
+        let keep = Tensor::rand([n as i64], (Kind::Float, Device::Cpu)).lt(0.15);
+        let vals = Tensor::randint(4, [n as i64], (Kind::Float, Device::Cpu));
+        vals * keep.to_kind(Kind::Float)
+    }
+
+    fn check(shape: NetShape, dense_msg: bool) {
+        let b = 7usize;
+        let vs = nn::VarStore::new(Device::Cpu);
+        let policy = Policy::new(&vs.root(), shape);
+        // Non-zero biases, so a bias mix-up cannot hide.
+        tch::no_grad(|| {
+            for (_, mut v) in vs.variables() {
+                let noise = Tensor::randn(v.size(), (Kind::Float, Device::Cpu)) * 0.1;
+                let _ = v.g_add_(&noise);
+            }
+        });
+        let obs = sparse(b * shape.obs_in as usize, 3).view([b as i64, shape.obs_in]);
+        let msg = if dense_msg {
+            Tensor::randn([b as i64, shape.msg_in], (Kind::Float, Device::Cpu))
+        } else {
+            sparse(b * shape.msg_in as usize, 4).view([b as i64, shape.msg_in])
+        };
+        let (z_t, p_t, v_t) = tch::no_grad(|| {
+            let z = policy.encode_obs(&obs);
+            let m = (shape.msg_in > 0).then(|| msg.shallow_clone());
+            let (logits, v) = policy.heads(&z, m.as_ref());
+            (z, logits.softmax(-1, Kind::Float), v)
+        });
+        let want_z: Vec<f32> = Vec::try_from(z_t.flatten(0, 1)).unwrap();
+        let want_p: Vec<f32> = Vec::try_from(p_t.flatten(0, 1)).unwrap();
+        let want_v: Vec<f32> = Vec::try_from(v_t).unwrap();
+
+        let mut net = ActNet::from_vars(&vs.variables(), shape).unwrap();
+        let obs_v: Vec<f32> = Vec::try_from(obs.flatten(0, 1)).unwrap();
+        let msg_v: Vec<f32> = if shape.msg_in > 0 {
+            Vec::try_from(msg.flatten(0, 1)).unwrap()
+        } else {
+            Vec::new()
+        };
+        let h = shape.hidden as usize;
+        let a = shape.actions as usize;
+        let (mut z, mut p, mut v) = (vec![0.0; b * h], vec![0.0; b * a], vec![0.0; b]);
+        net.forward(&obs_v, &msg_v, b, &mut z, &mut p, &mut v);
+        let close = |x: &[f32], y: &[f32], what: &str| {
+            assert_eq!(x.len(), y.len());
+            for (i, (a, b)) in x.iter().zip(y).enumerate() {
+                assert!(
+                    (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                    "{what}[{i}]: fast {a} vs libtorch {b}"
+                );
+            }
+        };
+        close(&z, &want_z, "z");
+        close(&p, &want_p, "probs");
+        close(&v, &want_v, "values");
+        // Not trivially equal: the rows differ.
+        assert!(z[..h] != z[h..2 * h]);
+    }
+
+    #[test]
+    fn equals_libtorch_without_messages() {
+        check(
+            NetShape {
+                obs_in: 825,
+                msg_in: 0,
+                hidden: 32,
+                actions: 5,
+                spherical: false,
+            },
+            false,
+        );
+    }
+
+    #[test]
+    fn equals_libtorch_with_discrete_messages() {
+        check(
+            NetShape {
+                obs_in: 90,
+                msg_in: 27,
+                hidden: 32,
+                actions: 6,
+                spherical: false,
+            },
+            false,
+        );
+    }
+
+    #[test]
+    fn equals_libtorch_spherical_and_vector_messages() {
+        check(
+            NetShape {
+                obs_in: 60,
+                msg_in: 33,
+                hidden: 16,
+                actions: 4,
+                spherical: true,
+            },
+            true,
+        );
+    }
+
+    #[test]
+    fn tanh_approx_is_within_a_few_ulp() {
+        let mut worst = 0f32;
+        let mut x = -12.0f32;
+        while x < 12.0 {
+            let (a, b) = (tanh_approx(x), x.tanh());
+            worst = worst.max((a - b).abs() / b.abs().max(1e-30));
+            x += 1e-3;
+        }
+        for x in [0.0f32, 1e-8, -1e-8, 1e-4, f32::MAX, f32::MIN] {
+            let (a, b) = (tanh_approx(x), x.tanh());
+            assert!(
+                (a - b).abs() <= 1e-6 * b.abs().max(1e-30) + 1e-12,
+                "{x}: {a} vs {b}"
+            );
+        }
+        assert!(worst < 1e-6, "worst relative error {worst}");
+    }
+
+    #[test]
+    fn a_missing_parameter_is_an_error() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let shape = NetShape {
+            obs_in: 4,
+            msg_in: 0,
+            hidden: 8,
+            actions: 3,
+            spherical: false,
+        };
+        let _ = Policy::new(&vs.root(), shape);
+        let with_msg = NetShape { msg_in: 5, ..shape };
+        let err = ActNet::from_vars(&vs.variables(), with_msg).unwrap_err();
+        assert!(err.to_string().contains("msg_enc.l1.weight"), "{err}");
+    }
+}
