@@ -9,6 +9,7 @@
 pub mod cli;
 pub mod envs;
 pub mod error;
+pub mod latency;
 pub mod rollout;
 pub mod server;
 pub mod vec_env;

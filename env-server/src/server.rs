@@ -19,6 +19,7 @@ use protocol::{
 use serde::Serialize;
 
 use crate::envs::EnvConfig;
+use crate::latency::LatencyHist;
 use crate::vec_env::VecEnv;
 use crate::{Error, Result};
 
@@ -160,7 +161,8 @@ pub struct ServeReport {
     pub train_seconds: f64,
     /// All training episodes.
     pub train: EpisodeSummary,
-    /// The last 10% of training episodes (at least the last one).
+    /// The training episodes that ended in the last tenth of the training lock-steps (at
+    /// least the last episode).
     pub train_last: EpisodeSummary,
     /// Evaluation episodes (None when skipped or interrupted before).
     pub eval: Option<EpisodeSummary>,
@@ -256,11 +258,15 @@ pub fn run(
         missed: false,
     };
     let mut train_acc = Acc::default();
-    let mut train_records: Vec<(f64, bool, u32)> = Vec::new();
+    // The last tenth of the training lock-steps, for `train_last`, and the very last
+    // episode in case none ended in it (constant memory, whatever the budget).
+    let tail_from = train_lock_steps - train_lock_steps / 10;
+    let mut train_tail = Acc::default();
+    let mut train_final: Option<(f64, bool, u32)> = None;
     let mut eval_acc = Acc::default();
     let mut eval_active: Vec<bool> = Vec::new();
     let mut eval_started = 0u64;
-    let mut latencies: Vec<u32> = Vec::new();
+    let mut latencies = LatencyHist::default();
     let train_start = Instant::now();
     // Set at the end of the first evaluation lock-step; the steps after it are counted.
     let mut eval_clock: Option<Instant> = None;
@@ -338,7 +344,7 @@ pub fn run(
             }
         }
         if !anyone_updated && peers.iter().all(|p| p.state == AgentState::Acting) {
-            latencies.push(published.elapsed().as_micros().min(u32::MAX as u128) as u32);
+            latencies.record(published.elapsed().as_micros().min(u32::MAX as u128) as u32);
         }
         for k in 0..n {
             missed[k] = false;
@@ -388,8 +394,11 @@ pub fn run(
             match phase {
                 Phase::Train => {
                     train_acc.add(&r.returns, r.success, r.steps);
+                    if step >= tail_from {
+                        train_tail.add(&r.returns, r.success, r.steps);
+                    }
                     let mean = r.returns.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
-                    train_records.push((mean, r.success, r.steps));
+                    train_final = Some((mean, r.success, r.steps));
                     finished.push(ep);
                 }
                 Phase::Eval => {
@@ -457,13 +466,24 @@ pub fn run(
     }
     report.steps = step - closing_rounds;
     report.train = train_acc.summary();
-    report.train_last = last_share(&train_records);
+    report.train_last = match train_final {
+        Some((r, s, t)) if train_tail.n == 0 => {
+            let mut last = Acc::default();
+            last.add(&[r as f32], s, t);
+            last.summary()
+        }
+        _ => train_tail.summary(),
+    };
     if phase == Phase::Eval && !report.interrupted {
         report.eval = Some(eval_acc.summary());
     }
     counters.malformed = bus.malformed();
     report.counters = counters.clone();
-    report.lockstep = latency(&mut latencies);
+    report.lockstep = Latency {
+        samples: latencies.len(),
+        p50_us: latencies.quantile(0.5).unwrap_or(0.0),
+        p99_us: latencies.quantile(0.99).unwrap_or(0.0),
+    };
     report.peak_rss_kb = peak_rss_kb();
     bus.counters(&encode(&counters));
     let reason = if report.interrupted {
@@ -590,28 +610,6 @@ fn wait_for_agents(
     }
     tracing::info!(agents = peers.len(), "all agents present");
     Ok(())
-}
-
-fn last_share(records: &[(f64, bool, u32)]) -> EpisodeSummary {
-    let take = (records.len() / 10).max(1).min(records.len());
-    let mut acc = Acc::default();
-    for &(r, s, t) in &records[records.len() - take..] {
-        acc.add(&[r as f32], s, t);
-    }
-    acc.summary()
-}
-
-fn latency(samples: &mut [u32]) -> Latency {
-    if samples.is_empty() {
-        return Latency::default();
-    }
-    samples.sort_unstable();
-    let q = |p: f64| samples[((samples.len() - 1) as f64 * p).round() as usize] as f64;
-    Latency {
-        samples: samples.len() as u64,
-        p50_us: q(0.5),
-        p99_us: q(0.99),
-    }
 }
 
 /// Peak resident memory of this process (`VmHWM` in `/proc/self/status`), KiB; 0 where

@@ -67,7 +67,7 @@ pub struct BenchArgs {
     #[arg(long, value_name = "SECONDS")]
     pub acting_seconds: Option<f64>,
     /// Env steps of each training measurement [default: 100000; --quick: 20000].
-    #[arg(long, value_name = "STEPS")]
+    #[arg(long, value_name = "STEPS", value_parser = bus::parse_steps)]
     pub train_steps: Option<u64>,
     /// Timed round trips of the raw zenoh figure [default: 5000; --quick: 1000].
     #[arg(long, value_name = "N")]

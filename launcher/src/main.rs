@@ -53,8 +53,9 @@ struct UpArgs {
     #[arg(long, default_value = "cluster")]
     comm: String,
     /// Training budget in env steps = lock-steps × copies [default: per env: closedrooms
-    /// 50k, bottleneck 2/3/4 agents 400k/1.5M/1.5M, redbluedoors 3M, lbf 3M].
-    #[arg(long)]
+    /// 50k, bottleneck 2/3/4 agents 400k/1.5M/1.5M, redbluedoors 3M, lbf 3M]; k and M
+    /// suffixes, e.g. 3M.
+    #[arg(long, value_parser = bus::parse_steps)]
     steps: Option<u64>,
     /// Parallel env copies B (stepped together, one payload per agent per step)
     /// [default: 16 for closedrooms and bottleneck with 2 agents, 64 otherwise].
@@ -176,8 +177,9 @@ struct ExperimentArgs {
     /// Runs at a time [default: one per two cores, at least 1].
     #[arg(long)]
     jobs: Option<usize>,
-    /// Training budget in env steps for every cell [default: per env, as `up`].
-    #[arg(long)]
+    /// Training budget in env steps for every cell [default: per env, as `up`]; k and M
+    /// suffixes, e.g. 3M.
+    #[arg(long, value_parser = bus::parse_steps)]
     steps: Option<u64>,
     /// Parallel env copies for every cell [default: per env, as `up`].
     #[arg(long)]
