@@ -51,6 +51,35 @@ pub fn tanh_approx(x: f32) -> f32 {
     p / q
 }
 
+/// Writes the positions of the non-zero entries of `x` to the front of `nz` and returns
+/// how many there are. Sixteen entries at a time become a bit mask (a vector compare, no
+/// branch per entry, which would mispredict on one-hot data); only the set bits are
+/// visited.
+#[inline]
+fn nonzeros(x: &[f32], nz: &mut [u32]) -> usize {
+    const W: usize = 16;
+    let mut n = 0;
+    let chunks = x.chunks_exact(W);
+    let tail = chunks.remainder();
+    for (ci, ch) in chunks.enumerate() {
+        let mut m = 0u32;
+        for (j, &v) in ch.iter().enumerate() {
+            m |= ((v != 0.0) as u32) << j;
+        }
+        while m != 0 {
+            nz[n] = (ci * W) as u32 + m.trailing_zeros();
+            n += 1;
+            m &= m - 1;
+        }
+    }
+    let base = x.len() - tail.len();
+    for (j, &v) in tail.iter().enumerate() {
+        nz[n] = (base + j) as u32;
+        n += (v != 0.0) as usize;
+    }
+    n
+}
+
 /// One linear layer, weights input-major (`wt[i * out + o]`).
 #[derive(Clone, Debug, Default)]
 struct Dense {
@@ -99,18 +128,13 @@ impl Dense {
     }
 
     /// `out = W x + b` for one row. `nz` is scratch of at least `n_in` entries: the
-    /// non-zero inputs are listed first (without a branch per input, which mispredicts on
-    /// one-hot data), then only their weight rows are added.
+    /// non-zero inputs are listed first ([`nonzeros`]), then only their weight rows are
+    /// added.
     #[inline]
     fn forward(&self, x: &[f32], nz: &mut [u32], out: &mut [f32]) {
         debug_assert_eq!(x.len(), self.n_in);
         debug_assert_eq!(out.len(), self.n_out);
-        let nz = &mut nz[..x.len()];
-        let mut n = 0;
-        for (i, &xi) in x.iter().enumerate() {
-            nz[n] = i as u32;
-            n += (xi != 0.0) as usize;
-        }
+        let n = nonzeros(x, nz);
         out.copy_from_slice(&self.bias);
         for &i in &nz[..n] {
             let i = i as usize;
@@ -378,6 +402,29 @@ mod tests {
             },
             true,
         );
+    }
+
+    #[test]
+    fn nonzeros_lists_every_non_zero_in_order() {
+        for len in [0usize, 1, 15, 16, 17, 33, 825] {
+            let x: Vec<f32> = (0..len)
+                .map(|i| {
+                    if i % 7 == 3 || i % 16 == 15 {
+                        (i % 5) as f32 - 2.0
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let want: Vec<u32> = (0..len as u32).filter(|&i| x[i as usize] != 0.0).collect();
+            let mut nz = vec![0u32; len];
+            let n = nonzeros(&x, &mut nz);
+            assert_eq!(&nz[..n], &want[..], "len {len}");
+        }
+        // -0.0 is zero; NaN is not.
+        let mut nz = vec![0u32; 3];
+        assert_eq!(nonzeros(&[-0.0, f32::NAN, 0.0], &mut nz), 1);
+        assert_eq!(nz[0], 1);
     }
 
     #[test]

@@ -806,7 +806,7 @@ mod tests {
         for t in 0..9u8 {
             let frame: Vec<u8> = (0..12).map(|i| (i + t) % 3).collect();
             for (i, m) in msg.iter_mut().enumerate() {
-                *m = ((i + t as usize) % 9 == 0) as u8 as f32;
+                *m = (i + t as usize).is_multiple_of(9) as u8 as f32;
             }
             l.step(&frame, &[1.0, 0.0, -1.0], &[false; 3], false, &msg, true)
                 .unwrap();
