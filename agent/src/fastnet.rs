@@ -80,6 +80,13 @@ fn nonzeros(x: &[f32], nz: &mut [u32]) -> usize {
     n
 }
 
+/// ScaleNorm of one row: r · z / ‖z‖ (‖z‖ at least 1e-6, as in [`crate::net::scale_norm`]).
+#[inline]
+fn scale_row(z: &mut [f32], r: f32) {
+    let norm = z.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
+    z.iter_mut().for_each(|v| *v = *v / norm * r);
+}
+
 /// One linear layer, weights input-major (`wt[i * out + o]`).
 #[derive(Clone, Debug, Default)]
 struct Dense {
@@ -236,6 +243,23 @@ impl ActNet {
         self.shape
     }
 
+    /// φ_o alone (after ScaleNorm in the spherical mode) over `rows` rows of `obs`
+    /// (rows × obs_in) into `z` (rows × hidden): the representations a codebook refit
+    /// clusters.
+    pub fn encode(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
+        let h = self.shape.hidden as usize;
+        let oi = self.shape.obs_in as usize;
+        debug_assert_eq!(obs.len(), rows * oi);
+        for c in 0..rows {
+            let zc = &mut z[c * h..(c + 1) * h];
+            self.obs_enc
+                .forward(&obs[c * oi..(c + 1) * oi], &mut self.nz, &mut self.tmp, zc);
+            if let Some(r) = self.radius {
+                scale_row(zc, r);
+            }
+        }
+    }
+
     /// Forward pass over `copies` rows: `obs` (copies × obs_in), `msg` (copies × msg_in, or
     /// empty without a message encoder). Writes the representation φ_o (copies × hidden,
     /// after ScaleNorm in the spherical mode), the action probabilities (copies × |A|) and
@@ -260,8 +284,7 @@ impl ActNet {
             self.obs_enc
                 .forward(&obs[c * oi..(c + 1) * oi], &mut self.nz, &mut self.tmp, zc);
             if let Some(r) = self.radius {
-                let norm = zc.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
-                zc.iter_mut().for_each(|v| *v = *v / norm * r);
+                scale_row(zc, r);
             }
             self.joint[..h].copy_from_slice(zc);
             if let Some(enc) = &self.msg_enc {
@@ -356,6 +379,9 @@ mod tests {
             }
         };
         close(&z, &want_z, "z");
+        let mut z_only = vec![0.0; b * h];
+        net.encode(&obs_v, b, &mut z_only);
+        assert_eq!(z_only, z, "encode and forward give the same representation");
         close(&p, &want_p, "probs");
         close(&v, &want_v, "values");
         // Not trivially equal: the rows differ.

@@ -612,8 +612,11 @@ impl Learner {
             None => (f64::NAN, f64::NAN),
         };
         if self.codebook.is_some() {
-            let z = tch::no_grad(|| self.net.encode_obs(&b_obs));
-            let z: Vec<f32> = Vec::try_from(z.flatten(0, 1))?;
+            // By the updated weights, through the acting copy (sparse inputs: several times
+            // cheaper than libtorch's dense pass over the whole rollout).
+            let mut z = vec![0.0; n * c.base.hidden];
+            self.refresh_fast()?;
+            self.fast.encode(&self.rollout.obs, n, &mut z);
             if let Some(cb) = self.codebook.as_mut() {
                 cb.update(&z, &mut self.rng);
             }

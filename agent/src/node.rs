@@ -871,7 +871,17 @@ impl Node {
                 tracing::info!(agent = self.me, bytes = pubs.buf.len(), "sent centres");
             }
         }
-        // Speak, then act.
+        // Act, then speak: the env server waits for the action (the lock-step's critical
+        // path), the others need this message only after the env has stepped.
+        pubs.act_out.step = t;
+        pubs.act_out.actions.clear();
+        pubs.act_out
+            .actions
+            .extend_from_slice(self.learner.actions());
+        encode_into(&pubs.act_out, &mut pubs.buf);
+        bus::put(&pubs.act, &pubs.buf);
+        pubs.counters[ph].act_payloads += 1;
+        pubs.counters[ph].act_bytes += pubs.buf.len() as u64;
         let discrete = match self.mode {
             CommMode::Cluster | CommMode::ClusterSpherical => Some(true),
             CommMode::Centroid if self.send_indices => Some(true),
@@ -905,15 +915,6 @@ impl Node {
             pubs.counters[ph].latent_payloads += 1;
             pubs.counters[ph].latent_bytes += pubs.buf.len() as u64;
         }
-        pubs.act_out.step = t;
-        pubs.act_out.actions.clear();
-        pubs.act_out
-            .actions
-            .extend_from_slice(self.learner.actions());
-        encode_into(&pubs.act_out, &mut pubs.buf);
-        bus::put(&pubs.act, &pubs.buf);
-        pubs.counters[ph].act_payloads += 1;
-        pubs.counters[ph].act_bytes += pubs.buf.len() as u64;
         if let Some(s) = stats {
             self.after_update(&s, pubs, faults)?;
         }
