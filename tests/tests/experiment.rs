@@ -61,8 +61,9 @@ fn an_experiment_of_two_tiny_runs_writes_every_file_and_resumes() {
         "cluster,none",
         "--seeds",
         "1",
+        // A k suffix, as users write budgets (checked below: 6000 env steps).
         "--steps",
-        "6000",
+        "6k",
         "--eval-episodes",
         "50",
         "--out",
