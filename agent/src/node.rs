@@ -7,7 +7,7 @@ use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use agent::checkpoint::{self, CheckpointState};
@@ -98,7 +98,6 @@ enum Event {
     Centroids { from: usize, c: Centroids },
     Peer { agent: usize, alive: bool },
     EnvAlive(bool),
-    Episodes(EpisodeStats),
     Shutdown(String),
     Signal,
 }
@@ -204,6 +203,7 @@ fn subscribe(
     expect: &Expect,
     tx: &Sender<Event>,
     faults: &Arc<FaultLog>,
+    tally: &Arc<Mutex<EpisodeTally>>,
 ) -> Result<Vec<Subscriber<()>>> {
     let n = expect.agents.unwrap_or(0);
     let stats = Expect {
@@ -219,9 +219,9 @@ fn subscribe(
         tx.clone(),
         tx.clone(),
         tx.clone(),
-        tx.clone(),
     ];
-    let [t0, t1, t2, t3, t4, t5, t6, t7] = t;
+    let [t0, t1, t2, t4, t5, t6, t7] = t;
+    let tally = tally.clone();
     Ok(vec![
         bus::subscribe(
             session,
@@ -277,7 +277,16 @@ fn subscribe(
             stats,
             faults.clone(),
             move |_, st: EpisodeStats| {
-                let _ = t3.send(Event::Episodes(st));
+                // Counted here, on zenoh's thread: waking the step loop for every
+                // finished episode would cost it a context switch per lock-step.
+                if st.phase == Phase::Train {
+                    if let Ok(mut t) = tally.lock() {
+                        for e in &st.episodes {
+                            t.successes += e.success as u64;
+                            t.episodes += 1;
+                        }
+                    }
+                }
             },
         )?,
         bus::subscribe(
@@ -392,7 +401,8 @@ pub fn run(args: Args) -> Result<()> {
         ..Default::default()
     };
     let faults = Arc::new(FaultLog::new("agent", Duration::from_secs(2)));
-    let _subs = subscribe(&session, &keys, me, &expect, &tx, &faults)?;
+    let tally = Arc::new(Mutex::new(EpisodeTally::default()));
+    let _subs = subscribe(&session, &keys, me, &expect, &tx, &faults, &tally)?;
     let pubr = |key: String| bus::publisher(&session, key).map_err(|e| anyhow::anyhow!("{e}"));
     let mut pubs = Pubs {
         act: pubr(keys.act(me))?,
@@ -423,7 +433,7 @@ pub fn run(args: Args) -> Result<()> {
     let token = bus::alive(&session, keys.alive(Role::Agent(me)))?;
     tracing::info!(agent = me, run = %args.run, env = %info.env, comm = cfg.base.comm.as_str(), k = cfg.k, copies = spec.copies, "joined");
 
-    let mut node = Node::new(&args, learner, run_dir.clone(), ckpt_dir, n)?;
+    let mut node = Node::new(&args, learner, run_dir.clone(), ckpt_dir, n, tally)?;
     let result = node.run_loop(&rx, &mut pubs, faults.as_ref(), &cancel);
     // Leave cleanly whatever happened: checkpoint, metrics, a last status.
     if let Err(e) = node.checkpoint() {
@@ -439,6 +449,13 @@ pub fn run(args: Args) -> Result<()> {
     bus::close(session, Duration::from_secs(2));
     tracing::info!(agent = me, updates = node.learner.updates(), "left");
     result
+}
+
+/// Training episodes and successes reported by the env server since the last metrics row.
+#[derive(Clone, Copy, Debug, Default)]
+struct EpisodeTally {
+    successes: u64,
+    episodes: u64,
 }
 
 /// How long after a Shutdown the env server's token must be gone for the Shutdown to count.
@@ -502,7 +519,9 @@ struct Node {
     // Counters for the metrics rows.
     silences: u64,
     missed: u64,
-    ep_success: (u64, u64),
+    /// Training episodes finished since the last metrics row, counted by the stats
+    /// subscriber.
+    ep_success: Arc<Mutex<EpisodeTally>>,
     last_update_at: Instant,
     last_update_step: u64,
     started: Instant,
@@ -515,6 +534,7 @@ impl Node {
         run_dir: PathBuf,
         ckpt_dir: PathBuf,
         n: usize,
+        ep_success: Arc<Mutex<EpisodeTally>>,
     ) -> Result<Self> {
         let mut columns: Vec<String> = vec!["global_step".into(), "update".into()];
         columns.extend(
@@ -577,7 +597,7 @@ impl Node {
             last_step: 0,
             silences: 0,
             missed: 0,
-            ep_success: (0, 0),
+            ep_success,
             last_update_at: Instant::now(),
             last_update_step: 0,
             started: Instant::now(),
@@ -624,14 +644,6 @@ impl Node {
                     self.announce_centres = true;
                 }
                 self.alive[agent] = alive;
-            }
-            Event::Episodes(st) => {
-                if st.phase == Phase::Train {
-                    for e in &st.episodes {
-                        self.ep_success.0 += e.success as u64;
-                        self.ep_success.1 += 1;
-                    }
-                }
             }
             Event::Shutdown(reason) => {
                 if !self.env_alive {
@@ -967,12 +979,16 @@ impl Node {
         let sps = (s.global_step - self.last_update_step) as f64 / dt;
         self.last_update_at = now;
         self.last_update_step = s.global_step;
-        let success = if self.ep_success.1 > 0 {
-            self.ep_success.0 as f64 / self.ep_success.1 as f64
+        let tally = self
+            .ep_success
+            .lock()
+            .map(|mut t| std::mem::take(&mut *t))
+            .unwrap_or_default();
+        let success = if tally.episodes > 0 {
+            tally.successes as f64 / tally.episodes as f64
         } else {
             f64::NAN
         };
-        self.ep_success = (0, 0);
         let mut row = vec![s.global_step as f64, s.update as f64];
         let named = s.named();
         row.extend(named.iter().map(|(_, v)| *v));
