@@ -744,9 +744,13 @@ mod tests {
         let cfg = AgentConfig {
             comm: CommMode::None,
             ..AgentConfig::default()
-        }
-        .resolve("closedrooms", 2)
-        .unwrap();
+        };
+        learner_with(cfg, noop, 1)
+    }
+
+    /// A learner of agent 0 of 2, with 3 copies of 4 cells and 5 actions.
+    fn learner_with(cfg: AgentConfig, noop: u8, seed: u64) -> Learner {
+        let cfg = cfg.resolve("closedrooms", 2).unwrap();
         let spec = LearnerSpec {
             agent: 0,
             agents: 2,
@@ -755,7 +759,7 @@ mod tests {
             actions: 5,
             noop,
             total_steps: 1000,
-            seed: 1,
+            seed,
         };
         Learner::new(cfg, spec).unwrap()
     }
@@ -789,20 +793,8 @@ mod tests {
             comm: CommMode::Cluster,
             num_steps: Some(4),
             ..AgentConfig::default()
-        }
-        .resolve("closedrooms", 2)
-        .unwrap();
-        let spec = LearnerSpec {
-            agent: 0,
-            agents: 2,
-            copies: 3,
-            obs_dim: 4,
-            actions: 5,
-            noop: 0,
-            total_steps: 1000,
-            seed: 5,
         };
-        let mut l = Learner::new(cfg, spec).unwrap();
+        let mut l = learner_with(cfg, 0, 5);
         let msg_in = l.msg_in();
         let mut msg = vec![0.0f32; 3 * msg_in];
         let before = l.fast.clone();
