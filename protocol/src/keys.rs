@@ -116,8 +116,13 @@ impl Keys {
     pub fn agent_of(&self, key: &str, agents: usize) -> Option<usize> {
         let rest = key.strip_prefix(&self.root)?.strip_prefix('/')?;
         let (_, id) = rest.rsplit_once('/')?;
+        // Canonical decimal only ("3", not "03" or "+3"), checked without allocating: this
+        // runs for every received per-agent message.
+        let canonical = !id.is_empty()
+            && id.bytes().all(|c| c.is_ascii_digit())
+            && (id == "0" || !id.starts_with('0'));
         let k: usize = id.parse().ok()?;
-        (k < agents && id == k.to_string()).then_some(k)
+        (canonical && k < agents).then_some(k)
     }
 }
 
@@ -151,5 +156,9 @@ mod tests {
         assert_eq!(k.agent_of("cc/r1x/act/1", 2), None);
         assert_eq!(k.agent_of("cc/r1/act/01", 2), None);
         assert_eq!(k.agent_of("cc/r1/act/x", 2), None);
+        assert_eq!(k.agent_of("cc/r1/act/+1", 2), None);
+        assert_eq!(k.agent_of("cc/r1/act/", 2), None);
+        assert_eq!(k.agent_of("cc/r1/act/0", 2), Some(0));
+        assert_eq!(k.agent_of("cc/r1/act/00", 2), None);
     }
 }
