@@ -406,9 +406,7 @@ impl Learner {
             let obs = Tensor::from_slice(&self.frames).view([b as i64, self.obs_in as i64]);
             let msg_t = (self.msg_in > 0)
                 .then(|| Tensor::from_slice(msg).view([b as i64, self.msg_in as i64]));
-            let stats = self.update(&obs, msg_t.as_ref())?;
-            self.refresh_fast()?;
-            Some(stats)
+            Some(self.update(&obs, msg_t.as_ref())?)
         } else {
             None
         };
@@ -602,6 +600,8 @@ impl Learner {
             }
         }
         let l = last.ok_or_else(|| Error::Config("empty rollout".into()))?;
+        // The acting copy takes the new weights (the codebook refit below uses it too).
+        self.refresh_fast()?;
         let ev = explained_variance(&self.rollout.values, &ret);
         // Refit the codebook with this rollout's representations (by the updated encoder).
         let (usage, msg_entropy) = match &self.codebook {
@@ -614,8 +614,7 @@ impl Learner {
         if self.codebook.is_some() {
             // By the updated weights, through the acting copy (sparse inputs: several times
             // cheaper than libtorch's dense pass over the whole rollout).
-            let mut z = vec![0.0; n * c.base.hidden];
-            self.refresh_fast()?;
+            let mut z = vec![0.0; n * self.cfg.base.hidden];
             self.fast.encode(&self.rollout.obs, n, &mut z);
             if let Some(cb) = self.codebook.as_mut() {
                 cb.update(&z, &mut self.rng);

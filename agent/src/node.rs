@@ -278,7 +278,9 @@ fn subscribe(
             faults.clone(),
             move |_, st: EpisodeStats| {
                 // Counted here, on zenoh's thread: waking the step loop for every
-                // finished episode would cost it a context switch per lock-step.
+                // finished episode would cost it a context switch per lock-step. The env
+                // server sends these before the next observation on the same link, so
+                // they are counted before that observation reaches the step loop.
                 if st.phase == Phase::Train {
                     if let Ok(mut t) = tally.lock() {
                         for e in &st.episodes {
@@ -831,6 +833,17 @@ impl Node {
         let train = obs.phase == Phase::Train;
         self.trained |= train;
         let updating = self.learner.will_update(train);
+        // The episodes of this update's row: those the env server reported before this
+        // observation. Taken now, before this step's action lets the env step again, so
+        // the row does not depend on how fast the next report arrives.
+        let tally = if updating {
+            self.ep_success
+                .lock()
+                .map(|mut t| std::mem::take(&mut *t))
+                .unwrap_or_default()
+        } else {
+            EpisodeTally::default()
+        };
         if updating {
             pubs.status(self.me, AgentState::Updating, t);
         }
@@ -928,7 +941,7 @@ impl Node {
             pubs.counters[ph].latent_bytes += pubs.buf.len() as u64;
         }
         if let Some(s) = stats {
-            self.after_update(&s, pubs, faults)?;
+            self.after_update(&s, tally, pubs, faults)?;
         }
         Ok(())
     }
@@ -970,7 +983,13 @@ impl Node {
         Ok(())
     }
 
-    fn after_update(&mut self, s: &UpdateStats, pubs: &mut Pubs, faults: &FaultLog) -> Result<()> {
+    fn after_update(
+        &mut self,
+        s: &UpdateStats,
+        tally: EpisodeTally,
+        pubs: &mut Pubs,
+        faults: &FaultLog,
+    ) -> Result<()> {
         let now = Instant::now();
         let dt = now
             .duration_since(self.last_update_at)
@@ -979,11 +998,6 @@ impl Node {
         let sps = (s.global_step - self.last_update_step) as f64 / dt;
         self.last_update_at = now;
         self.last_update_step = s.global_step;
-        let tally = self
-            .ep_success
-            .lock()
-            .map(|mut t| std::mem::take(&mut *t))
-            .unwrap_or_default();
         let success = if tally.episodes > 0 {
             tally.successes as f64 / tally.episodes as f64
         } else {

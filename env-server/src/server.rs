@@ -268,7 +268,6 @@ pub fn run(
     let mut eval_started = 0u64;
     let mut latencies = LatencyHist::default();
     let mut stats_buf: Vec<u8> = Vec::new();
-    let mut stats_pending = false;
     let train_start = Instant::now();
     // Set at the end of the first evaluation lock-step; the steps after it are counted.
     let mut eval_clock: Option<Instant> = None;
@@ -299,12 +298,6 @@ pub fn run(
             bus.obs(k, &buf);
         }
         let published = Instant::now();
-        // The episodes that ended in the previous step go out after the observations,
-        // which are what the agents are waiting for.
-        if stats_pending {
-            bus.episodes(&stats_buf);
-            stats_pending = false;
-        }
         // 2. Collect actions until everyone present answered or their deadline passed.
         answered.iter_mut().for_each(|a| *a = false);
         actions.iter_mut().for_each(|a| *a = noop);
@@ -430,8 +423,11 @@ pub fn run(
                 phase,
                 episodes: finished,
             };
+            // Before the next observations, on the same link: an agent has counted these
+            // episodes when it sees that observation, so its metrics rows do not depend
+            // on timing.
             encode_into(&stats, &mut stats_buf);
-            stats_pending = true;
+            bus.episodes(&stats_buf);
         }
         let r = venv.rewards();
         for (k, rk) in rewards.iter_mut().enumerate() {
@@ -465,9 +461,6 @@ pub fn run(
                 break;
             }
         }
-    }
-    if stats_pending {
-        bus.episodes(&stats_buf);
     }
     if phase == Phase::Train && report.train_seconds == 0.0 {
         report.train_seconds = train_start.elapsed().as_secs_f64();
