@@ -336,10 +336,13 @@ fn agents_on_other_hosts_survive_a_cut_link_and_rejoin() {
             "agent {k} heard {recent} silences in its last 3 updates: the agents do not hear each other again"
         );
     }
+    // Agent 0's side of the cut: it heard agent 1 fall silent. (How many silent steps
+    // there are depends on how long the known stall above takes out of the 9 s cut: 12 to
+    // well over 32 seen; the env server's absent count above is the other side.)
     let rows0 = metrics(&scratch.join("agent-0/metrics.csv"));
     assert!(
-        rows0.last().map_or(0.0, |r| r.silences) >= 32.0,
-        "agent 0 never heard agent 1's silence: was the link cut at all?"
+        rows0.last().map_or(0.0, |r| r.silences) >= 1.0,
+        "agent 0 never heard agent 1's silence: was the link cut at all? absent {absent:?}"
     );
     drop(agents);
     drop(env);
