@@ -279,14 +279,9 @@ impl ActNet {
         let mi = self.shape.msg_in as usize;
         debug_assert_eq!(obs.len(), copies * oi);
         debug_assert_eq!(msg.len(), copies * mi);
+        self.encode(obs, copies, z);
         for c in 0..copies {
-            let zc = &mut z[c * h..(c + 1) * h];
-            self.obs_enc
-                .forward(&obs[c * oi..(c + 1) * oi], &mut self.nz, &mut self.tmp, zc);
-            if let Some(r) = self.radius {
-                scale_row(zc, r);
-            }
-            self.joint[..h].copy_from_slice(zc);
+            self.joint[..h].copy_from_slice(&z[c * h..(c + 1) * h]);
             if let Some(enc) = &self.msg_enc {
                 let (_, m_out) = self.joint.split_at_mut(h);
                 enc.forward(
@@ -320,12 +315,11 @@ impl ActNet {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::net::Policy;
+    use crate::net::{with_torch_rng, Policy};
     use tch::{nn, Device, Kind};
 
     /// Random sparse inputs like the real ones: small integers, mostly zero.
-    fn sparse(n: usize, seed: i64) -> Tensor {
-        tch::manual_seed(seed);
+    fn sparse(n: usize) -> Tensor {
         let keep = Tensor::rand([n as i64], (Kind::Float, Device::Cpu)).lt(0.15);
         let vals = Tensor::randint(4, [n as i64], (Kind::Float, Device::Cpu));
         vals * keep.to_kind(Kind::Float)
@@ -334,20 +328,23 @@ mod tests {
     fn check(shape: NetShape, dense_msg: bool) {
         let b = 7usize;
         let vs = nn::VarStore::new(Device::Cpu);
-        let policy = Policy::new(&vs.root(), shape);
-        // Non-zero biases, so a bias mix-up cannot hide.
-        tch::no_grad(|| {
-            for (_, mut v) in vs.variables() {
-                let noise = Tensor::randn(v.size(), (Kind::Float, Device::Cpu)) * 0.1;
-                let _ = v.g_add_(&noise);
-            }
+        let (policy, obs, msg) = with_torch_rng(3, || {
+            let policy = Policy::new(&vs.root(), shape);
+            // Non-zero biases, so a bias mix-up cannot hide.
+            tch::no_grad(|| {
+                for (_, mut v) in vs.variables() {
+                    let noise = Tensor::randn(v.size(), (Kind::Float, Device::Cpu)) * 0.1;
+                    let _ = v.g_add_(&noise);
+                }
+            });
+            let obs = sparse(b * shape.obs_in as usize).view([b as i64, shape.obs_in]);
+            let msg = if dense_msg {
+                Tensor::randn([b as i64, shape.msg_in], (Kind::Float, Device::Cpu))
+            } else {
+                sparse(b * shape.msg_in as usize).view([b as i64, shape.msg_in])
+            };
+            (policy, obs, msg)
         });
-        let obs = sparse(b * shape.obs_in as usize, 3).view([b as i64, shape.obs_in]);
-        let msg = if dense_msg {
-            Tensor::randn([b as i64, shape.msg_in], (Kind::Float, Device::Cpu))
-        } else {
-            sparse(b * shape.msg_in as usize, 4).view([b as i64, shape.msg_in])
-        };
         let (z_t, p_t, v_t) = tch::no_grad(|| {
             let z = policy.encode_obs(&obs);
             let m = (shape.msg_in > 0).then(|| msg.shallow_clone());
@@ -482,7 +479,7 @@ mod tests {
             actions: 3,
             spherical: false,
         };
-        let _ = Policy::new(&vs.root(), shape);
+        let _ = with_torch_rng(0, || Policy::new(&vs.root(), shape));
         let with_msg = NetShape { msg_in: 5, ..shape };
         let err = ActNet::from_vars(&vs.variables(), with_msg).unwrap_err();
         assert!(err.to_string().contains("msg_enc.l1.weight"), "{err}");

@@ -20,7 +20,7 @@ use crate::comm::msg_in_dim;
 use crate::config::{CommMode, Resolved};
 use crate::fastnet::ActNet;
 use crate::kmeans::{churn, Codebook};
-use crate::net::{logprob_entropy, NetShape, Policy};
+use crate::net::{logprob_entropy, with_torch_rng, NetShape, Policy};
 use crate::ppo::{explained_variance, gae, ppo_losses, LossCoefs};
 use crate::{Error, Result};
 
@@ -206,7 +206,6 @@ impl Learner {
             return Err(Error::Config(format!("impossible learner spec {spec:?}")));
         }
         tch::set_num_threads(1);
-        tch::manual_seed(spec.seed as i64);
         let mode = cfg.base.comm;
         let hidden = cfg.base.hidden;
         let obs_in = cfg.base.frames * spec.obs_dim;
@@ -219,7 +218,7 @@ impl Learner {
             actions: spec.actions as i64,
             spherical: mode == CommMode::ClusterSpherical,
         };
-        let net = Policy::new(&vs.root(), shape);
+        let net = with_torch_rng(spec.seed as i64, || Policy::new(&vs.root(), shape));
         let fast = ActNet::from_vars(&vs.variables(), shape)?;
         let opt = Adam::new(vs.variables().into_iter().collect());
         let codebook = mode.uses_codebook().then(|| {

@@ -100,6 +100,19 @@ impl Policy {
     }
 }
 
+/// libtorch's random generator is one per process: seeding it and drawing from it (a
+/// network's initial weights) must not interleave with another thread doing the same, or
+/// both get other numbers than their seed promises (in-process use, and the tests, which
+/// run in parallel threads).
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Runs `f` with libtorch's generator seeded with `seed` and held by this thread alone.
+pub fn with_torch_rng<T>(seed: i64, f: impl FnOnce() -> T) -> T {
+    let _held = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    tch::manual_seed(seed);
+    f()
+}
+
 /// ScaleNorm: r · x / ‖x‖ (rows), with a guard against ‖x‖ = 0.
 pub fn scale_norm(x: &Tensor, r: &Tensor) -> Tensor {
     let norm = x
@@ -142,7 +155,7 @@ mod tests {
             actions: 3,
             spherical: true,
         };
-        let p = Policy::new(&vs.root(), shape);
+        let p = with_torch_rng(0, || Policy::new(&vs.root(), shape));
         let names: Vec<String> = vs.variables().into_keys().collect();
         assert!(names.iter().any(|n| n == "scale_norm.r"), "{names:?}");
         let z = p.encode_obs(&Tensor::ones([5, 4], (Kind::Float, tch::Device::Cpu)));
@@ -163,7 +176,7 @@ mod tests {
             actions: 5,
             spherical: false,
         };
-        let p = Policy::new(&vs.root(), shape);
+        let p = with_torch_rng(0, || Policy::new(&vs.root(), shape));
         let z = p.encode_obs(&Tensor::zeros([4, 6], (Kind::Float, tch::Device::Cpu)));
         let m = Tensor::zeros([4, 9], (Kind::Float, tch::Device::Cpu));
         let (l, v) = p.heads(&z, Some(&m));

@@ -523,7 +523,7 @@ struct Node {
     missed: u64,
     /// Training episodes finished since the last metrics row, counted by the stats
     /// subscriber.
-    ep_success: Arc<Mutex<EpisodeTally>>,
+    episode_tally: Arc<Mutex<EpisodeTally>>,
     last_update_at: Instant,
     last_update_step: u64,
     started: Instant,
@@ -536,7 +536,7 @@ impl Node {
         run_dir: PathBuf,
         ckpt_dir: PathBuf,
         n: usize,
-        ep_success: Arc<Mutex<EpisodeTally>>,
+        episode_tally: Arc<Mutex<EpisodeTally>>,
     ) -> Result<Self> {
         let mut columns: Vec<String> = vec!["global_step".into(), "update".into()];
         columns.extend(
@@ -599,7 +599,7 @@ impl Node {
             last_step: 0,
             silences: 0,
             missed: 0,
-            ep_success,
+            episode_tally,
             last_update_at: Instant::now(),
             last_update_step: 0,
             started: Instant::now(),
@@ -837,7 +837,7 @@ impl Node {
         // observation. Taken now, before this step's action lets the env step again, so
         // the row does not depend on how fast the next report arrives.
         let tally = if updating {
-            self.ep_success
+            self.episode_tally
                 .lock()
                 .map(|mut t| std::mem::take(&mut *t))
                 .unwrap_or_default()
