@@ -142,16 +142,98 @@ impl Dense {
         debug_assert_eq!(x.len(), self.n_in);
         debug_assert_eq!(out.len(), self.n_out);
         let n = nonzeros(x, nz);
-        out.copy_from_slice(&self.bias);
-        for &i in &nz[..n] {
-            let i = i as usize;
-            let xi = x[i];
-            let w = &self.wt[i * self.n_out..(i + 1) * self.n_out];
-            for (o, &wo) in out.iter_mut().zip(w) {
-                *o += xi * wo;
+        let rows = &nz[..n];
+        // The usual widths get a fixed-size accumulator, which stays in registers instead
+        // of being loaded and stored for every input row (2–3× on this loop).
+        match self.n_out {
+            32 => self.rows_fixed::<32>(x, rows, out),
+            64 => self.rows_fixed::<64>(x, rows, out),
+            _ => {
+                out.copy_from_slice(&self.bias);
+                for &i in rows {
+                    let i = i as usize;
+                    let xi = x[i];
+                    let w = &self.wt[i * self.n_out..(i + 1) * self.n_out];
+                    for (o, &wo) in out.iter_mut().zip(w) {
+                        *o += xi * wo;
+                    }
+                }
             }
         }
     }
+
+    /// [`Dense::forward`]'s sum for `n_out == N`.
+    #[inline(always)]
+    fn rows_fixed<const N: usize>(&self, x: &[f32], rows: &[u32], out: &mut [f32]) {
+        let mut acc = [0.0f32; N];
+        acc.copy_from_slice(&self.bias[..N]);
+        for &i in rows {
+            let i = i as usize;
+            let xi = x[i];
+            for (a, &wo) in acc.iter_mut().zip(&self.wt[i * N..(i + 1) * N]) {
+                *a += xi * wo;
+            }
+        }
+        out[..N].copy_from_slice(&acc);
+    }
+}
+
+/// A small output layer on a dense input (the actor and critic heads: every input is
+/// non-zero, few outputs), weights output-major: one dot product per output.
+#[derive(Clone, Debug, Default)]
+struct Head {
+    w: Vec<f32>,
+    bias: Vec<f32>,
+    n_in: usize,
+}
+
+impl Head {
+    fn from_dense(d: &Dense) -> Self {
+        let mut w = vec![0.0; d.n_in * d.n_out];
+        for i in 0..d.n_in {
+            for o in 0..d.n_out {
+                w[o * d.n_in + i] = d.wt[i * d.n_out + o];
+            }
+        }
+        Self {
+            w,
+            bias: d.bias.clone(),
+            n_in: d.n_in,
+        }
+    }
+
+    /// `out = W x + b`.
+    #[inline]
+    fn forward(&self, x: &[f32], out: &mut [f32]) {
+        debug_assert_eq!(x.len(), self.n_in);
+        for ((o, row), &b) in out
+            .iter_mut()
+            .zip(self.w.chunks_exact(self.n_in))
+            .zip(&self.bias)
+        {
+            *o = b + dot(row, x);
+        }
+    }
+}
+
+/// Dot product in eight independent lanes (so the compiler vectorises it without
+/// reassociating floats itself).
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    const L: usize = 8;
+    let mut acc = [0.0f32; L];
+    let (ca, cb) = (a.chunks_exact(L), b.chunks_exact(L));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for j in 0..L {
+            acc[j] += x[j] * y[j];
+        }
+    }
+    let mut s: f32 = acc.iter().sum();
+    for (x, y) in ra.iter().zip(rb) {
+        s += x * y;
+    }
+    s
 }
 
 /// Two tanh layers: the observation or message encoder.
@@ -191,8 +273,8 @@ pub struct ActNet {
     shape: NetShape,
     obs_enc: Mlp,
     msg_enc: Option<Mlp>,
-    actor: Dense,
-    critic: Dense,
+    actor: Head,
+    critic: Head,
     radius: Option<f32>,
     // Scratch for one row.
     nz: Vec<u32>,
@@ -213,8 +295,8 @@ impl ActNet {
             .then(|| Mlp::from_vars(vars, "msg_enc", shape.msg_in as usize, h))
             .transpose()?;
         let joint = if msg_enc.is_some() { 2 * h } else { h };
-        let actor = Dense::from_vars(vars, "actor", joint, a)?;
-        let critic = Dense::from_vars(vars, "critic", joint, 1)?;
+        let actor = Head::from_dense(&Dense::from_vars(vars, "actor", joint, a)?);
+        let critic = Head::from_dense(&Dense::from_vars(vars, "critic", joint, 1)?);
         let radius = if shape.spherical {
             let r = vars
                 .get("scale_norm.r")
@@ -291,10 +373,8 @@ impl ActNet {
                     m_out,
                 );
             }
-            self.actor
-                .forward(&self.joint, &mut self.nz, &mut self.logits);
-            self.critic
-                .forward(&self.joint, &mut self.nz, &mut self.value);
+            self.actor.forward(&self.joint, &mut self.logits);
+            self.critic.forward(&self.joint, &mut self.value);
             values[c] = self.value[0];
             let max = self
                 .logits
@@ -424,6 +504,22 @@ mod tests {
                 spherical: true,
             },
             true,
+        );
+    }
+
+    #[test]
+    fn equals_libtorch_at_hidden_64() {
+        // The other fixed-width accumulator (32 is the default; 16 and 8 take the
+        // general loop).
+        check(
+            NetShape {
+                obs_in: 200,
+                msg_in: 18,
+                hidden: 64,
+                actions: 5,
+                spherical: false,
+            },
+            false,
         );
     }
 

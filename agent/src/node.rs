@@ -5,7 +5,7 @@
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -22,8 +22,8 @@ use bus::FaultLog;
 use bus::StepWindow;
 use protocol::counters::PhaseCounters;
 use protocol::{
-    decode, encode_into, Act, AgentState, Centroids, Control, EpisodeStats, Expect, Keys, Latent,
-    Msg, Obs, Phase, Role, RunInfo, Status, TrainStats,
+    decode, encode_into, Act, AgentState, Centroids, Control, Expect, Keys, Latent, Msg, Obs,
+    Phase, Role, RunInfo, Status, TrainStats,
 };
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
@@ -91,15 +91,21 @@ pub struct Args {
     pub zenoh: bus::ZenohArgs,
 }
 
+/// What reaches the step loop (the main thread). Observations the receive thread could
+/// step itself never come here (see [`Core::try_step`]).
 enum Event {
+    /// An observation the receive thread left to the step loop (an update, a phase
+    /// switch, an injected delay, messages still missing, or the loop was busy).
     Obs(Obs),
-    Msg { from: usize, msg: Msg },
-    Latent { from: usize, msg: Latent },
-    Centroids { from: usize, c: Centroids },
-    Peer { agent: usize, alive: bool },
+    /// A message the step loop waits for has arrived.
+    Wake,
+    /// A peer's liveliness token appeared where it was absent.
+    PeerJoined(usize),
     EnvAlive(bool),
     Shutdown(String),
     Signal,
+    /// A step on the receive thread failed.
+    Failed(String),
 }
 
 /// The last few messages of one peer, by step.
@@ -122,6 +128,62 @@ impl<T> Inbox<T> {
             .find(|(s, _)| *s == step)
             .map(|(_, v)| v)
     }
+}
+
+/// What the receive callbacks write and the step reads: the others' recent messages,
+/// their frozen centres and whether they are there. Locked briefly, by both.
+struct Mailbox {
+    me: usize,
+    mode: CommMode,
+    inbox: Vec<Inbox<Vec<u8>>>,
+    latent: Vec<Inbox<Vec<f32>>>,
+    /// The other agents' frozen centres (CentroidComm evaluation).
+    centres: Vec<Option<Vec<f32>>>,
+    alive: Vec<bool>,
+    /// The step loop holds an observation back until the messages of its previous step
+    /// are in: a callback that adds one wakes it.
+    waiting: bool,
+}
+
+impl Mailbox {
+    fn new(me: usize, n: usize, mode: CommMode) -> Self {
+        Self {
+            me,
+            mode,
+            inbox: (0..n).map(|_| Inbox::default()).collect(),
+            latent: (0..n).map(|_| Inbox::default()).collect(),
+            centres: vec![None; n],
+            alive: vec![false; n],
+            waiting: false,
+        }
+    }
+
+    /// Whether every present peer's message of `step` is in.
+    fn have_messages(&self, step: u64) -> bool {
+        (0..self.alive.len())
+            .filter(|&j| j != self.me && self.alive[j])
+            .all(|j| match self.mode {
+                CommMode::Cluster | CommMode::ClusterSpherical => self.inbox[j].get(step).is_some(),
+                CommMode::Latent => self.latent[j].get(step).is_some(),
+                CommMode::Centroid => {
+                    self.latent[j].get(step).is_some()
+                        || (self.inbox[j].get(step).is_some() && self.centres[j].is_some())
+                }
+                CommMode::None | CommMode::Random => true,
+            })
+    }
+
+    /// Whether observation `obs` may be stepped: its previous step's messages are in, or
+    /// nobody talks.
+    fn ready(&self, obs: &Obs) -> bool {
+        !self.mode.communicates() || obs.step == 0 || self.have_messages(obs.step - 1)
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    // A panic while locked leaves data that is still consistent for our uses (counters,
+    // inboxes): carry on rather than poison the process.
+    m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 struct Pubs {
@@ -196,98 +258,77 @@ fn query_info(session: &Session, keys: &Keys, timeout: Duration) -> Result<RunIn
     }
 }
 
+/// Declares the agent's subscriptions. Messages go straight into the mailbox; the
+/// observation is stepped right here on zenoh's receive thread when it can be (no
+/// hand-off to the step loop on the lock-step's critical path), else it goes to the
+/// step loop.
 fn subscribe(
     session: &Session,
     keys: &Keys,
-    me: usize,
     expect: &Expect,
-    tx: &Sender<Event>,
+    shared: &Shared,
     faults: &Arc<FaultLog>,
-    tally: &Arc<Mutex<EpisodeTally>>,
 ) -> Result<Vec<Subscriber<()>>> {
+    let me = shared.me;
     let n = expect.agents.unwrap_or(0);
-    let stats = Expect {
-        agents: expect.agents,
-        copies: expect.copies,
-        ..Default::default()
-    };
-    let t = [
-        tx.clone(),
-        tx.clone(),
-        tx.clone(),
-        tx.clone(),
-        tx.clone(),
-        tx.clone(),
-        tx.clone(),
-    ];
-    let [t0, t1, t2, t4, t5, t6, t7] = t;
-    let tally = tally.clone();
+    let (s0, s1, s2, s3, s4, s5, s6) = (
+        shared.clone(),
+        shared.clone(),
+        shared.clone(),
+        shared.clone(),
+        shared.clone(),
+        shared.clone(),
+        shared.clone(),
+    );
+    let step_faults = faults.clone();
     Ok(vec![
         bus::subscribe(
             session,
             keys.obs(me),
             expect.clone(),
             faults.clone(),
-            move |_, o: Obs| {
-                let _ = t0.send(Event::Obs(o));
-            },
+            move |_, o: Obs| s0.on_obs(o, &step_faults),
         )?,
-        bus::subscribe_agents(
+        bus::subscribe_agents_from(
             session,
             keys.all("msg"),
             keys,
             n,
+            bus::Locality::Remote,
             expect.clone(),
             faults.clone(),
             move |from, msg: Msg| {
                 if from != me {
-                    let _ = t1.send(Event::Msg { from, msg });
+                    s1.deliver(|m| m.inbox[from].put(msg.step, msg.indices));
                 }
             },
         )?,
-        bus::subscribe_agents(
+        bus::subscribe_agents_from(
             session,
             keys.all("latent"),
             keys,
             n,
+            bus::Locality::Remote,
             expect.clone(),
             faults.clone(),
             move |from, msg: Latent| {
                 if from != me {
-                    let _ = t2.send(Event::Latent { from, msg });
+                    s2.deliver(|m| m.latent[from].put(msg.step, msg.values));
                 }
             },
         )?,
-        bus::subscribe_agents(
+        bus::subscribe_agents_from(
             session,
             keys.all("centroids"),
             keys,
             n,
+            bus::Locality::Remote,
             expect.clone(),
             faults.clone(),
             move |from, c: Centroids| {
                 if from != me {
-                    let _ = t6.send(Event::Centroids { from, c });
-                }
-            },
-        )?,
-        bus::subscribe(
-            session,
-            keys.episodes(),
-            stats,
-            faults.clone(),
-            move |_, st: EpisodeStats| {
-                // Counted here, on zenoh's thread: waking the step loop for every
-                // finished episode would cost it a context switch per lock-step. The env
-                // server sends these before the next observation on the same link, so
-                // they are counted before that observation reaches the step loop.
-                if st.phase == Phase::Train {
-                    if let Ok(mut t) = tally.lock() {
-                        for e in &st.episodes {
-                            t.successes += e.success as u64;
-                            t.episodes += 1;
-                        }
-                    }
+                    tracing::info!(agent = me, from, k = c.k, "received centres");
+                    s3.deliver(|m| m.centres[from] = Some(c.centres));
                 }
             },
         )?,
@@ -298,16 +339,203 @@ fn subscribe(
             faults.clone(),
             move |_, c: Control| {
                 let Control::Shutdown { reason } = c;
-                let _ = t4.send(Event::Shutdown(reason));
+                s4.send(Event::Shutdown(reason));
             },
         )?,
         bus::watch_agents(session, keys, n, move |agent, alive| {
-            let _ = t5.send(Event::Peer { agent, alive });
+            let joined = {
+                let mut m = lock(&s5.mailbox);
+                let was = std::mem::replace(&mut m.alive[agent], alive);
+                alive && !was
+            };
+            if joined {
+                s5.send(Event::PeerJoined(agent));
+            }
         })?,
         bus::watch_env(session, keys, move |alive| {
-            let _ = t7.send(Event::EnvAlive(alive));
+            s6.send(Event::EnvAlive(alive));
         })?,
     ])
+}
+
+/// What the receive callbacks share with the step loop.
+#[derive(Clone)]
+struct Shared {
+    me: usize,
+    core: Arc<Mutex<Core>>,
+    mailbox: Arc<Mutex<Mailbox>>,
+    /// Observations sent to the step loop and not yet received by it: while any is in
+    /// flight, newer ones must follow it there (steps stay in order).
+    queued: Arc<AtomicUsize>,
+    tx: Sender<Event>,
+}
+
+impl Shared {
+    fn send(&self, ev: Event) {
+        // The receiver lives until the agent leaves; after that nothing needs the event.
+        let _ = self.tx.send(ev);
+    }
+
+    /// Adds a message to the mailbox and wakes the step loop if it waits for one.
+    fn deliver(&self, put: impl FnOnce(&mut Mailbox)) {
+        let wake = {
+            let mut m = lock(&self.mailbox);
+            put(&mut m);
+            m.waiting
+        };
+        if wake {
+            self.send(Event::Wake);
+        }
+    }
+
+    /// An observation arrived: step it here if nothing stands in the way, else hand it
+    /// to the step loop.
+    fn on_obs(&self, o: Obs, faults: &FaultLog) {
+        let o = match self.core.try_lock() {
+            Ok(mut c) if self.queued.load(Ordering::Acquire) == 0 => match c.try_step(o, faults) {
+                Fast::Done => return,
+                Fast::Failed(e) => {
+                    self.send(Event::Failed(e));
+                    return;
+                }
+                Fast::Forward(o) => {
+                    self.queued.fetch_add(1, Ordering::AcqRel);
+                    o
+                }
+            },
+            _ => {
+                self.queued.fetch_add(1, Ordering::AcqRel);
+                o
+            }
+        };
+        self.send(Event::Obs(o));
+    }
+}
+
+/// The step loop's state, shared with the observation callback.
+struct Core {
+    node: Node,
+    pubs: Pubs,
+    /// The step loop holds an observation (waiting for messages).
+    main_pending: bool,
+    /// The agent is leaving (or a step failed): every observation goes to the step loop.
+    stopped: bool,
+    /// Lock-steps stepped on the receive thread and by the step loop.
+    fast_steps: u64,
+    slow_steps: u64,
+}
+
+/// What [`Core::try_step`] did.
+enum Fast {
+    Done,
+    Forward(Obs),
+    Failed(String),
+}
+
+impl Core {
+    /// Steps `o` on the calling (receive) thread if it is an ordinary acting step whose
+    /// messages are all in; anything slow or unusual goes to the step loop.
+    fn try_step(&mut self, o: Obs, faults: &FaultLog) -> Fast {
+        if self.stopped || self.main_pending || !self.node.plain_step(&o) {
+            return Fast::Forward(o);
+        }
+        match self.node.step(&o, &mut self.pubs, faults) {
+            Ok(()) => {
+                self.fast_steps += 1;
+                Fast::Done
+            }
+            Err(e) => {
+                self.stopped = true;
+                Fast::Failed(format!("{e:#}"))
+            }
+        }
+    }
+}
+
+/// The step loop: control events, and the observations the receive thread left to it
+/// (updates, the switch to evaluation, injected delays, and observations whose
+/// messages are late, held until they come or the message deadline passes).
+fn run_loop(
+    shared: &Shared,
+    rx: &Receiver<Event>,
+    faults: &FaultLog,
+    cancel: &AtomicBool,
+) -> Result<()> {
+    let mut pending: Option<(Obs, Instant)> = None;
+    loop {
+        if cancel.load(Ordering::Relaxed) {
+            return Ok(());
+        }
+        let wait = pending.as_ref().map_or(Duration::from_secs(1), |(_, d)| {
+            d.saturating_duration_since(Instant::now())
+        });
+        let mut next = match rx.recv_timeout(wait) {
+            Ok(ev) => Some(ev),
+            Err(RecvTimeoutError::Timeout) => None,
+            Err(RecvTimeoutError::Disconnected) => bail!("the receive path closed"),
+        };
+        let mut core = shared
+            .core
+            .lock()
+            .map_err(|_| anyhow::anyhow!("a step panicked on the receive thread"))?;
+        let c = &mut *core;
+        if c.node
+            .pending_shutdown
+            .as_ref()
+            .is_some_and(|(t, _)| t.elapsed() > SHUTDOWN_GRACE)
+        {
+            c.node.pending_shutdown = None;
+            faults.record(
+                "control",
+                &"a Shutdown while the env server is still running (forged?): ignored",
+            );
+        }
+        // This event and everything queued behind it.
+        while let Some(ev) = next.take() {
+            match ev {
+                Event::Obs(o) => {
+                    shared.queued.fetch_sub(1, Ordering::AcqRel);
+                    match &pending {
+                        Some((p, _)) if p.step > o.step => {}
+                        held => {
+                            if let Some((p, _)) = held {
+                                tracing::debug!(
+                                    agent = c.node.me,
+                                    skipped = p.step,
+                                    "fell behind; skipping an observation"
+                                );
+                            }
+                            pending = Some((o, Instant::now() + c.node.msg_deadline));
+                        }
+                    }
+                }
+                Event::Failed(e) => bail!("{e}"),
+                ev => {
+                    if let Some(reason) = c.node.absorb(ev) {
+                        tracing::info!(agent = c.node.me, reason, "leaving");
+                        return Ok(());
+                    }
+                }
+            }
+            next = rx.try_recv().ok();
+        }
+        if let Some((obs, deadline)) = &pending {
+            // Check and ask to be woken under one lock: a message cannot slip between.
+            let ready = {
+                let mut m = lock(&shared.mailbox);
+                let ready = m.ready(obs) || Instant::now() >= *deadline;
+                m.waiting = !ready;
+                ready
+            };
+            if ready {
+                if let Some((obs, _)) = pending.take() {
+                    c.node.step(&obs, &mut c.pubs, faults)?;
+                    c.slow_steps += 1;
+                }
+            }
+        }
+        c.main_pending = pending.is_some();
+    }
 }
 
 /// Runs one agent until the env server says the run is over or a signal arrives.
@@ -403,10 +631,9 @@ pub fn run(args: Args) -> Result<()> {
         ..Default::default()
     };
     let faults = Arc::new(FaultLog::new("agent", Duration::from_secs(2)));
-    let tally = Arc::new(Mutex::new(EpisodeTally::default()));
-    let _subs = subscribe(&session, &keys, me, &expect, &tx, &faults, &tally)?;
+    let mailbox = Arc::new(Mutex::new(Mailbox::new(me, n, cfg.base.comm)));
     let pubr = |key: String| bus::publisher(&session, key).map_err(|e| anyhow::anyhow!("{e}"));
-    let mut pubs = Pubs {
+    let pubs = Pubs {
         act: pubr(keys.act(me))?,
         msg: pubr(keys.msg(me))?,
         latent: pubr(keys.latent(me))?,
@@ -432,28 +659,67 @@ pub fn run(args: Args) -> Result<()> {
         bytes_latent: 0,
         counters: [PhaseCounters::default(); 2],
     };
+    let node = Node::new(
+        &args,
+        learner,
+        run_dir.clone(),
+        ckpt_dir,
+        n,
+        mailbox.clone(),
+    )?;
+    let shared = Shared {
+        me,
+        core: Arc::new(Mutex::new(Core {
+            node,
+            pubs,
+            main_pending: false,
+            stopped: false,
+            fast_steps: 0,
+            slow_steps: 0,
+        })),
+        mailbox,
+        queued: Arc::new(AtomicUsize::new(0)),
+        tx: tx.clone(),
+    };
+    drop(tx);
+    let _subs = subscribe(&session, &keys, &expect, &shared, &faults)?;
     let token = bus::alive(&session, keys.alive(Role::Agent(me)))?;
     tracing::info!(agent = me, run = %args.run, env = %info.env, comm = cfg.base.comm.as_str(), k = cfg.k, copies = spec.copies, "joined");
 
-    let mut node = Node::new(&args, learner, run_dir.clone(), ckpt_dir, n, tally)?;
-    let result = node.run_loop(&rx, &mut pubs, faults.as_ref(), &cancel);
+    let result = run_loop(&shared, &rx, faults.as_ref(), &cancel);
     // Leave cleanly whatever happened: checkpoint, metrics, a last status.
+    let mut core = lock(&shared.core);
+    core.stopped = true;
+    let Core {
+        node,
+        pubs,
+        fast_steps,
+        slow_steps,
+        ..
+    } = &mut *core;
     if let Err(e) = node.checkpoint() {
         tracing::error!(agent = me, error = %e, "final checkpoint failed");
     }
     node.metrics.sync().ok();
-    if let Err(e) = node.write_counters(&pubs, faults.as_ref()) {
+    if let Err(e) = node.write_counters(pubs, faults.as_ref()) {
         tracing::error!(agent = me, error = %e, "writing counters.json failed");
     }
     pubs.status(me, AgentState::Leaving, node.last_step);
+    tracing::info!(
+        agent = me,
+        updates = node.learner.updates(),
+        receive_thread_steps = *fast_steps,
+        step_loop_steps = *slow_steps,
+        "left"
+    );
+    drop(core);
     drop(token);
     drop(_subs);
     bus::close(session, Duration::from_secs(2));
-    tracing::info!(agent = me, updates = node.learner.updates(), "left");
     result
 }
 
-/// Training episodes and successes reported by the env server since the last metrics row.
+/// Training episodes and successes seen in the observations since the last metrics row.
 #[derive(Clone, Copy, Debug, Default)]
 struct EpisodeTally {
     successes: u64,
@@ -481,7 +747,6 @@ fn peak_rss_mb() -> Option<f64> {
 
 struct Node {
     me: usize,
-    n: usize,
     mode: CommMode,
     k: usize,
     hidden: usize,
@@ -492,10 +757,8 @@ struct Node {
     msg_deadline: Duration,
     /// The other agents' ids, in order (the message input's slots).
     others: Vec<usize>,
-    inbox: Vec<Inbox<Vec<u8>>>,
-    latent_inbox: Vec<Inbox<Vec<f32>>>,
-    /// The other agents' frozen centres (CentroidComm evaluation).
-    peer_centres: Vec<Option<Vec<f32>>>,
+    /// The others' messages, written by the receive callbacks.
+    mailbox: Arc<Mutex<Mailbox>>,
     centroid_eval: CentroidEval,
     /// CentroidComm evaluation: this agent sends indices (its centres went out).
     send_indices: bool,
@@ -504,7 +767,6 @@ struct Node {
     faults: FaultPlan,
     fault_rng: rand_pcg::Pcg64,
     run_dir: PathBuf,
-    alive: Vec<bool>,
     msg_in: Vec<f32>,
     in_eval: bool,
     /// Whether this process has run training steps (so there is something to save).
@@ -521,9 +783,9 @@ struct Node {
     // Counters for the metrics rows.
     silences: u64,
     missed: u64,
-    /// Training episodes finished since the last metrics row, counted by the stats
-    /// subscriber.
-    episode_tally: Arc<Mutex<EpisodeTally>>,
+    /// Training episodes finished since the last metrics row (from the observations'
+    /// done and success flags).
+    episode_tally: EpisodeTally,
     last_update_at: Instant,
     last_update_step: u64,
     started: Instant,
@@ -536,7 +798,7 @@ impl Node {
         run_dir: PathBuf,
         ckpt_dir: PathBuf,
         n: usize,
-        episode_tally: Arc<Mutex<EpisodeTally>>,
+        mailbox: Arc<Mutex<Mailbox>>,
     ) -> Result<Self> {
         let mut columns: Vec<String> = vec!["global_step".into(), "update".into()];
         columns.extend(
@@ -563,7 +825,6 @@ impl Node {
         let cfg = learner.config().clone();
         Ok(Self {
             me: args.id,
-            n,
             mode: cfg.base.comm,
             k: cfg.k,
             hidden: cfg.base.hidden,
@@ -574,9 +835,7 @@ impl Node {
             checkpoint_every: args.checkpoint_every.max(1),
             msg_deadline: Duration::from_millis(args.msg_deadline_ms),
             others: (0..n).filter(|&j| j != args.id).collect(),
-            inbox: (0..n).map(|_| Inbox::default()).collect(),
-            latent_inbox: (0..n).map(|_| Inbox::default()).collect(),
-            peer_centres: vec![None; n],
+            mailbox,
             centroid_eval: args.centroid_eval,
             send_indices: false,
             announce_centres: false,
@@ -590,7 +849,6 @@ impl Node {
                 args.seed.wrapping_mul(7919).wrapping_add(args.id as u64),
             ),
             run_dir: run_dir.clone(),
-            alive: vec![false; n],
             in_eval: false,
             trained: false,
             env_alive: false,
@@ -599,7 +857,7 @@ impl Node {
             last_step: 0,
             silences: 0,
             missed: 0,
-            episode_tally,
+            episode_tally: EpisodeTally::default(),
             last_update_at: Instant::now(),
             last_update_step: 0,
             started: Instant::now(),
@@ -627,25 +885,18 @@ impl Node {
         Ok(())
     }
 
-    /// Applies one event; returns `Some(reason)` when the agent should leave.
-    fn absorb(&mut self, ev: Event, pending_obs: &mut Option<Obs>) -> Option<String> {
+    /// Applies one control event; returns `Some(reason)` when the agent should leave.
+    fn absorb(&mut self, ev: Event) -> Option<String> {
         match ev {
-            Event::Obs(o) => {
-                if pending_obs.as_ref().is_none_or(|p| p.step <= o.step) {
-                    *pending_obs = Some(o);
-                }
-            }
-            Event::Msg { from, msg } => self.inbox[from].put(msg.step, msg.indices),
-            Event::Latent { from, msg } => self.latent_inbox[from].put(msg.step, msg.values),
-            Event::Centroids { from, c } => {
-                tracing::info!(agent = self.me, from, k = c.k, "received centres");
-                self.peer_centres[from] = Some(c.centres);
-            }
-            Event::Peer { agent, alive } => {
-                if alive && !self.alive[agent] && self.send_indices {
+            Event::PeerJoined(agent) => {
+                if self.send_indices {
+                    tracing::info!(
+                        agent = self.me,
+                        peer = agent,
+                        "a peer joined: sending the centres again"
+                    );
                     self.announce_centres = true;
                 }
-                self.alive[agent] = alive;
             }
             Event::Shutdown(reason) => {
                 if !self.env_alive {
@@ -662,102 +913,29 @@ impl Node {
                 }
             }
             Event::Signal => return Some("signal".into()),
+            Event::Obs(_) | Event::Wake | Event::Failed(_) => {}
         }
         None
     }
 
-    fn have_messages(&self, step: u64) -> bool {
-        (0..self.n)
-            .filter(|&j| j != self.me && self.alive[j])
-            .all(|j| match self.mode {
-                CommMode::Cluster | CommMode::ClusterSpherical => self.inbox[j].get(step).is_some(),
-                CommMode::Latent => self.latent_inbox[j].get(step).is_some(),
-                CommMode::Centroid => {
-                    self.latent_inbox[j].get(step).is_some()
-                        || (self.inbox[j].get(step).is_some() && self.peer_centres[j].is_some())
-                }
-                CommMode::None | CommMode::Random => true,
-            })
+    /// Whether `obs` is an ordinary acting step that may run on the receive thread: no
+    /// update, no switch to evaluation, no injected delay (each of those blocks for a
+    /// while, which zenoh's threads must not), and every message it needs is in.
+    fn plain_step(&self, obs: &Obs) -> bool {
+        let train = obs.phase == Phase::Train;
+        train != self.in_eval
+            && !self.learner.will_update(train)
+            && !self.delayed(obs)
+            && lock(&self.mailbox).ready(obs)
     }
 
-    fn run_loop(
-        &mut self,
-        rx: &Receiver<Event>,
-        pubs: &mut Pubs,
-        faults: &FaultLog,
-        cancel: &AtomicBool,
-    ) -> Result<()> {
-        let mut pending: Option<Obs> = None;
-        loop {
-            if cancel.load(Ordering::Relaxed) {
-                return Ok(());
-            }
-            if self
-                .pending_shutdown
-                .as_ref()
-                .is_some_and(|(t, _)| t.elapsed() > SHUTDOWN_GRACE)
-            {
-                self.pending_shutdown = None;
-                faults.record(
-                    "control",
-                    &"a Shutdown while the env server is still running (forged?): ignored",
-                );
-            }
-            let obs = match pending.take() {
-                Some(o) => o,
-                None => match rx.recv_timeout(Duration::from_secs(1)) {
-                    Ok(ev) => {
-                        if let Some(reason) = self.absorb(ev, &mut pending) {
-                            tracing::info!(agent = self.me, reason, "leaving");
-                            return Ok(());
-                        }
-                        continue;
-                    }
-                    Err(RecvTimeoutError::Timeout) => continue,
-                    Err(RecvTimeoutError::Disconnected) => bail!("the receive path closed"),
-                },
-            };
-            // Drain what is queued: a newer observation supersedes this one.
-            let mut obs = obs;
-            while let Ok(ev) = rx.try_recv() {
-                let mut newer = None;
-                if let Some(reason) = self.absorb(ev, &mut newer) {
-                    tracing::info!(agent = self.me, reason, "leaving");
-                    return Ok(());
-                }
-                if let Some(o) = newer {
-                    if o.step > obs.step {
-                        tracing::debug!(
-                            agent = self.me,
-                            skipped = obs.step,
-                            "fell behind; skipping an observation"
-                        );
-                        obs = o;
-                    }
-                }
-            }
-            // Wait for the others' messages of the previous step.
-            if self.mode.communicates() && obs.step > 0 {
-                let deadline = Instant::now() + self.msg_deadline;
-                while !self.have_messages(obs.step - 1) {
-                    let now = Instant::now();
-                    if now >= deadline {
-                        break;
-                    }
-                    match rx.recv_timeout(deadline - now) {
-                        Ok(ev) => {
-                            if let Some(reason) = self.absorb(ev, &mut pending) {
-                                tracing::info!(agent = self.me, reason, "leaving");
-                                return Ok(());
-                            }
-                        }
-                        Err(RecvTimeoutError::Timeout) => break,
-                        Err(RecvTimeoutError::Disconnected) => bail!("the receive path closed"),
-                    }
-                }
-            }
-            self.step(&obs, pubs, faults)?;
-        }
+    /// Whether the injected delay applies to this step (training env steps only:
+    /// evaluation measures the policy).
+    fn delayed(&self, obs: &Obs) -> bool {
+        let env_step = obs.step * self.learner.spec().copies as u64;
+        obs.phase == Phase::Train
+            && !self.faults.delay.is_zero()
+            && self.faults.delay_window.contains(env_step)
     }
 
     fn step(&mut self, obs: &Obs, pubs: &mut Pubs, faults: &FaultLog) -> Result<()> {
@@ -791,13 +969,14 @@ impl Node {
         // Message input from the others' messages of step t−1.
         let prev = t.checked_sub(1);
         let mut silent = 0;
+        let mailbox = lock(&self.mailbox);
         match self.mode {
             CommMode::Cluster | CommMode::ClusterSpherical => {
                 let rec: Vec<Option<&[u8]>> = self
                     .others
                     .iter()
                     .map(|&j| {
-                        prev.and_then(|p| self.inbox[j].get(p))
+                        prev.and_then(|p| mailbox.inbox[j].get(p))
                             .map(|v| v.as_slice())
                     })
                     .collect();
@@ -810,10 +989,10 @@ impl Node {
                     .iter()
                     .map(|&j| {
                         let p = prev?;
-                        if let Some(v) = self.latent_inbox[j].get(p) {
+                        if let Some(v) = mailbox.latent[j].get(p) {
                             return Some(Heard::Vectors(v));
                         }
-                        match (self.inbox[j].get(p), &self.peer_centres[j]) {
+                        match (mailbox.inbox[j].get(p), &mailbox.centres[j]) {
                             (Some(indices), Some(centres)) if self.mode == CommMode::Centroid => {
                                 Some(Heard::Indices { indices, centres })
                             }
@@ -826,6 +1005,7 @@ impl Node {
             }
             CommMode::None | CommMode::Random => {}
         }
+        drop(mailbox);
         if t > 0 {
             self.silences += silent as u64;
             pubs.counters[ph].silences_received += silent as u64;
@@ -833,14 +1013,15 @@ impl Node {
         let train = obs.phase == Phase::Train;
         self.trained |= train;
         let updating = self.learner.will_update(train);
-        // The episodes of this update's row: those the env server reported before this
-        // observation. Taken now, before this step's action lets the env step again, so
-        // the row does not depend on how fast the next report arrives.
+        if train {
+            for (&done, &success) in obs.dones.iter().zip(&obs.successes) {
+                self.episode_tally.episodes += done as u64;
+                self.episode_tally.successes += success as u64;
+            }
+        }
+        // The episodes of this update's row: those that ended up to this observation.
         let tally = if updating {
-            self.episode_tally
-                .lock()
-                .map(|mut t| std::mem::take(&mut *t))
-                .unwrap_or_default()
+            std::mem::take(&mut self.episode_tally)
         } else {
             EpisodeTally::default()
         };
@@ -869,8 +1050,7 @@ impl Node {
         );
         // Injected faults act on training env steps only: evaluation measures the policy.
         let env_step = t * b as u64;
-        let delay =
-            train && !self.faults.delay.is_zero() && self.faults.delay_window.contains(env_step);
+        let delay = self.delayed(obs);
         let dropped = train
             && self.faults.drop > 0.0
             && self.faults.drop_window.contains(env_step)

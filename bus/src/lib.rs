@@ -16,6 +16,7 @@ use std::time::{Duration, Instant};
 use protocol::{decode, Expect, Keys, Payload};
 use zenoh::pubsub::Subscriber;
 use zenoh::qos::CongestionControl;
+pub use zenoh::sample::Locality;
 use zenoh::{Session, Wait};
 
 pub use zenoh;
@@ -269,8 +270,27 @@ where
     T: Payload,
     F: Fn(&str, T) + Send + Sync + 'static,
 {
+    subscribe_from(session, key, Locality::Any, expect, faults, handler)
+}
+
+/// [`subscribe`], taking only what comes from `origin` (`Locality::Remote`: not this
+/// session's own publications, which a subscriber of every agent's topic would otherwise
+/// decode and drop at each of its own puts).
+pub fn subscribe_from<T, F>(
+    session: &Session,
+    key: String,
+    origin: Locality,
+    expect: Expect,
+    faults: std::sync::Arc<FaultLog>,
+    handler: F,
+) -> Result<Subscriber<()>>
+where
+    T: Payload,
+    F: Fn(&str, T) + Send + Sync + 'static,
+{
     session
         .declare_subscriber(key)
+        .allowed_origin(origin)
         .callback(move |sample| {
             let key = sample.key_expr().as_str();
             match decode::<T>(&sample.payload().to_bytes(), &expect) {
@@ -298,14 +318,47 @@ where
     T: Payload,
     F: Fn(usize, T) + Send + Sync + 'static,
 {
+    subscribe_agents_from(
+        session,
+        key,
+        keys,
+        agents,
+        Locality::Any,
+        expect,
+        faults,
+        handler,
+    )
+}
+
+/// [`subscribe_agents`], taking only what comes from `origin` (see [`subscribe_from`]).
+#[allow(clippy::too_many_arguments)]
+pub fn subscribe_agents_from<T, F>(
+    session: &Session,
+    key: String,
+    keys: &Keys,
+    agents: usize,
+    origin: Locality,
+    expect: Expect,
+    faults: std::sync::Arc<FaultLog>,
+    handler: F,
+) -> Result<Subscriber<()>>
+where
+    T: Payload,
+    F: Fn(usize, T) + Send + Sync + 'static,
+{
     let keys = keys.clone();
     let f = faults.clone();
-    subscribe(session, key, expect, faults, move |key, v: T| {
-        match keys.agent_of(key, agents) {
+    subscribe_from(
+        session,
+        key,
+        origin,
+        expect,
+        faults,
+        move |key, v: T| match keys.agent_of(key, agents) {
             Some(k) => handler(k, v),
             None => f.record(key, &"key names no agent of this run"),
-        }
-    })
+        },
+    )
 }
 
 /// Follows the agents' liveliness tokens (`cc/<run>/alive/agent/*`, history included):
@@ -346,6 +399,41 @@ where
         .callback(move |sample| handler(sample.kind() == zenoh::sample::SampleKind::Put))
         .wait()
         .map_err(Error::zenoh)
+}
+
+/// zenoh's thread pools for a run on one machine (the `ZENOH_RUNTIME` syntax), which the
+/// launcher sets for itself and its children: the accept, net and rx pools handed over to
+/// the one-thread `app` pool, so that a socket's readiness, the read and our receive
+/// callback run on one thread; tx keeps its own thread. zenoh's default spreads the
+/// receive path over acc or net (the socket's reactor) and rx (the read), so each message
+/// crosses one more thread; on two cores shared by N + 1 processes those wake-ups were
+/// most of the lock-step (docs/PERFORMANCE.md has the A/B).
+///
+/// Not for separate hosts: there a stalled link can hold zenoh's one receive thread (a
+/// blocking push towards it, up to `wait_before_close`) long enough for the healthy
+/// links' leases to expire; the multi-host e2e test (a cut link, short leases) loses the
+/// healthy agent that way. The standalone binaries keep zenoh's default layout.
+///
+/// tx stays apart on purpose: the agent publishes its action from the receive callback,
+/// and with tx on the same thread a put that finds the queue full would wait for the
+/// thread it blocks (zenoh then closes the link; the hostile e2e test caught it).
+pub const LOCKSTEP_RUNTIME: &str =
+    "(rx: (handover: app), acc: (handover: app), net: (handover: app))";
+
+/// Makes [`LOCKSTEP_RUNTIME`] this process's zenoh thread layout, unless `ZENOH_RUNTIME`
+/// is set already (a user's own layout wins). Call it first in `main`, before any thread
+/// starts and before the first zenoh session; child processes inherit it. Returns the
+/// layout in force.
+pub fn init_zenoh_runtime() -> String {
+    match std::env::var("ZENOH_RUNTIME") {
+        Ok(v) => v,
+        Err(_) => {
+            // Single-threaded at this point (the caller's contract), so no other thread
+            // reads the environment while it changes.
+            std::env::set_var("ZENOH_RUNTIME", LOCKSTEP_RUNTIME);
+            LOCKSTEP_RUNTIME.to_string()
+        }
+    }
 }
 
 /// Installs the `tracing` subscriber of a binary: logs to stderr, filtered by `RUST_LOG`

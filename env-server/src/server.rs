@@ -244,6 +244,8 @@ pub fn run(
     };
     venv.reset_all();
     let mut dones = vec![phase == Phase::Eval; b];
+    // Whether the episode that ended in each copy at the last step was a success.
+    let mut successes = vec![false; b];
     let mut rewards = vec![vec![0.0f32; b]; n];
     let mut missed = vec![false; n];
     let mut actions = vec![noop; b * n];
@@ -255,6 +257,7 @@ pub fn run(
         obs: Vec::with_capacity(b * spec.obs_dim),
         rewards: Vec::with_capacity(b),
         dones: Vec::with_capacity(b),
+        successes: Vec::with_capacity(b),
         missed: false,
     };
     let mut train_acc = Acc::default();
@@ -268,6 +271,7 @@ pub fn run(
     let mut eval_started = 0u64;
     let mut latencies = LatencyHist::default();
     let mut stats_buf: Vec<u8> = Vec::new();
+    let mut stats_pending = false;
     let train_start = Instant::now();
     // Set at the end of the first evaluation lock-step; the steps after it are counted.
     let mut eval_clock: Option<Instant> = None;
@@ -293,11 +297,16 @@ pub fn run(
             obs.rewards.extend_from_slice(&rewards[k]);
             obs.dones.clear();
             obs.dones.extend_from_slice(&dones);
+            obs.successes.clear();
+            obs.successes.extend_from_slice(&successes);
             obs.missed = missed[k];
             encode_into(&obs, &mut buf);
             bus.obs(k, &buf);
         }
         let published = Instant::now();
+        if std::mem::take(&mut stats_pending) {
+            bus.episodes(&stats_buf);
+        }
         // 2. Collect actions until everyone present answered or their deadline passed.
         answered.iter_mut().for_each(|a| *a = false);
         actions.iter_mut().for_each(|a| *a = noop);
@@ -375,6 +384,7 @@ pub fn run(
             phase = Phase::Eval;
             venv.reset_all();
             dones.iter_mut().for_each(|d| *d = true);
+            successes.iter_mut().for_each(|s| *s = false);
             rewards
                 .iter_mut()
                 .for_each(|r| r.iter_mut().for_each(|x| *x = 0.0));
@@ -385,7 +395,9 @@ pub fn run(
         // 3. Step every copy.
         let records = venv.step(&actions);
         let mut finished = Vec::new();
+        successes.iter_mut().for_each(|s| *s = false);
         for r in records {
+            successes[r.copy] = r.success;
             let ep = Episode {
                 copy: r.copy as u32,
                 returns: r.returns.clone(),
@@ -423,11 +435,11 @@ pub fn run(
                 phase,
                 episodes: finished,
             };
-            // Before the next observations, on the same link: an agent has counted these
-            // episodes when it sees that observation, so its metrics rows do not depend
-            // on timing.
+            // Sent after the next observations, off the lock-step's critical path: the
+            // agents read the outcomes from the observations' flags; this is for the
+            // launcher and other observers.
             encode_into(&stats, &mut stats_buf);
-            bus.episodes(&stats_buf);
+            stats_pending = true;
         }
         let r = venv.rewards();
         for (k, rk) in rewards.iter_mut().enumerate() {
@@ -461,6 +473,9 @@ pub fn run(
                 break;
             }
         }
+    }
+    if stats_pending {
+        bus.episodes(&stats_buf);
     }
     if phase == Phase::Train && report.train_seconds == 0.0 {
         report.train_seconds = train_start.elapsed().as_secs_f64();

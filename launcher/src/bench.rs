@@ -42,8 +42,6 @@ use crate::summary;
 
 /// The environment every measurement runs on.
 const ENV: &str = "bottleneck";
-/// The communication mode of every measurement (the project's own).
-const COMM: &str = "cluster";
 /// Round trips sent before the timed ones (connections, allocators and caches warm up).
 const WARMUP_PINGS: usize = 200;
 /// Target: lock-step latency (2 agents, B = 16) at most this multiple of the raw round trip.
@@ -63,6 +61,10 @@ pub struct BenchArgs {
     /// training run at 64 copies, shorter phases; the figures are noisier.
     #[arg(long)]
     pub quick: bool,
+    /// Communication mode of the agents in every run (the targets are for `cluster`, the
+    /// project's own; `none` shows what the agent-to-agent messages cost).
+    #[arg(long, default_value = "cluster")]
+    pub comm: String,
     /// Seconds of each acting-only measurement [default: 4; --quick: 1.5].
     #[arg(long, value_name = "SECONDS")]
     pub acting_seconds: Option<f64>,
@@ -98,6 +100,9 @@ pub struct EchoArgs {
     /// Length of each reply in bytes (at least 8: the ping's sequence number).
     #[arg(long)]
     pub pong_bytes: usize,
+    /// Which agent's keys to answer on (the fan-out round trip starts one echo per agent).
+    #[arg(long, default_value_t = 0)]
+    pub agent: usize,
     /// Leave after this many seconds whatever happens (no orphan outlives a dead bench).
     #[arg(long, default_value_t = 120)]
     pub lifetime_s: u64,
@@ -130,6 +135,8 @@ pub struct Machine {
 /// The raw round trip's setup.
 #[derive(Clone, Debug, Serialize)]
 pub struct RttSetup {
+    /// Echo processes pinged at once (1: the plain round trip).
+    pub echoes: usize,
     /// Timed round trips.
     pub samples: usize,
     /// Bytes of each ping (an encoded observation of 2 agents' Bottleneck with 16 copies).
@@ -263,6 +270,14 @@ pub struct BenchReport {
     pub zenoh_rtt_us_p99: f64,
     /// How the round trip was measured.
     pub zenoh_rtt: RttSetup,
+    /// Median raw zenoh fan-out round trip: one ping to each of 2 echo processes, until
+    /// both replied, µs. The bus's own floor for a lock-step of 2 agents (no env, no
+    /// learner, no encoding).
+    pub zenoh_fanout_us_p50: f64,
+    /// 99th percentile of the same, µs.
+    pub zenoh_fanout_us_p99: f64,
+    /// How the fan-out round trip was measured.
+    pub zenoh_fanout: RttSetup,
     /// Acting-only figures, one per agents × copies.
     pub acting: Vec<ActingFigure>,
     /// Training figures, one per copies.
@@ -287,6 +302,7 @@ struct Plan {
 
 impl Plan {
     fn new(a: &BenchArgs) -> Result<Self> {
+        crate::experiment::check_comm(&a.comm)?;
         let (acting, training) = if a.quick {
             (vec![(2, 16), (2, 64)], vec![(2, 64)])
         } else {
@@ -323,7 +339,7 @@ impl Plan {
     }
 
     fn stages(&self) -> usize {
-        1 + self.acting.len() + self.training.len()
+        2 + self.acting.len() + self.training.len()
     }
 }
 
@@ -332,6 +348,7 @@ struct Ctx<'a> {
     dir: PathBuf,
     bin_dir: PathBuf,
     zenoh_config: Option<PathBuf>,
+    comm: String,
     cancel: &'a Arc<AtomicBool>,
     stage: usize,
     stages: usize,
@@ -377,6 +394,7 @@ pub fn run(a: &BenchArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         dir: dir.clone(),
         bin_dir,
         zenoh_config: a.zenoh_config.clone(),
+        comm: a.comm.clone(),
         cancel,
         stage: 0,
         stages: plan.stages(),
@@ -421,8 +439,14 @@ fn measure(plan: &Plan, quick: bool, ctx: &mut Ctx) -> Result<BenchReport> {
         "raw zenoh round trip, 2 processes on loopback, {} pings",
         plan.pings
     ));
-    let (rtt, rtt_setup) = zenoh_rtt(ctx, plan.pings)?;
+    let (rtt, rtt_setup) = zenoh_rtt(ctx, plan.pings, 1)?;
     eprintln!("        p50 {:.0} µs, p99 {:.0} µs", rtt.p50, rtt.p99);
+    ctx.announce(&format!(
+        "raw zenoh fan-out round trip, 1 + 2 processes on loopback, {} rounds",
+        plan.pings
+    ));
+    let (fan, fan_setup) = zenoh_rtt(ctx, plan.pings, 2)?;
+    eprintln!("        p50 {:.0} µs, p99 {:.0} µs", fan.p50, fan.p99);
     let mut acting = Vec::new();
     for &(n, b) in &plan.acting {
         ctx.announce(&format!(
@@ -483,10 +507,13 @@ fn measure(plan: &Plan, quick: bool, ctx: &mut Ctx) -> Result<BenchReport> {
         },
         quick,
         env: ENV.into(),
-        comm: COMM.into(),
+        comm: ctx.comm.clone(),
         zenoh_rtt_us_p50: rtt.p50,
         zenoh_rtt_us_p99: rtt.p99,
         zenoh_rtt: rtt_setup,
+        zenoh_fanout_us_p50: fan.p50,
+        zenoh_fanout_us_p99: fan.p99,
+        zenoh_fanout: fan_setup,
         acting,
         training,
         peak_rss_mb: peak,
@@ -582,6 +609,7 @@ fn payload_sizes(agents: usize, copies: usize) -> Result<(usize, usize)> {
         obs: vec![0; copies * spec.obs_dim],
         rewards: vec![0.0; copies],
         dones: vec![false; copies],
+        successes: vec![false; copies],
         missed: false,
     };
     let act = Act {
@@ -591,13 +619,14 @@ fn payload_sizes(agents: usize, copies: usize) -> Result<(usize, usize)> {
     Ok((encode(&obs).len(), encode(&act).len()))
 }
 
-/// Times `pings` round trips to a `launcher zenoh-echo` child: the ping goes out on agent
-/// 0's observation key of a bench-only run, the reply comes back on its action key. Bytes
-/// only (the first 8 carry a sequence number), published with the lock-step publishers'
-/// settings; the clock starts when the put returns (as the env server's lock-step clock
-/// does) and stops when the reply reaches the main thread through a channel (as actions
-/// reach the env server's step loop).
-fn zenoh_rtt(ctx: &Ctx, pings: usize) -> Result<(Percentiles, RttSetup)> {
+/// Times `pings` round trips to `echoes` `launcher zenoh-echo` children (1: the plain
+/// round trip; 2: the fan-out of a 2-agent lock-step): each round puts one ping on every
+/// echo's observation key of a bench-only run and ends when every echo has replied on its
+/// action key. Bytes only (the first 8 carry a sequence number), published with the
+/// lock-step publishers' settings; the clock starts when the last put returns (as the env
+/// server's lock-step clock does) and stops when the last reply reaches the main thread
+/// through a channel (as actions reach the env server's step loop).
+fn zenoh_rtt(ctx: &Ctx, pings: usize, echoes: usize) -> Result<(Percentiles, RttSetup)> {
     let (ping_bytes, pong_bytes) = payload_sizes(2, 16)?;
     let keys = Keys::new(&format!("bench-rtt-{:08x}", rand::random::<u32>()))?;
     let endpoint = format!(
@@ -610,14 +639,19 @@ fn zenoh_rtt(ctx: &Ctx, pings: usize) -> Result<(Percentiles, RttSetup)> {
         ..Default::default()
     })
     .context("opening the bench's zenoh session")?;
-    let result = ping_echo(
-        ctx, &session, &keys, &endpoint, pings, ping_bytes, pong_bytes,
-    );
+    let shape = PingShape {
+        pings,
+        echoes,
+        ping_bytes,
+        pong_bytes,
+    };
+    let result = ping_echo(ctx, &session, &keys, &endpoint, &shape);
     bus::close(session, Duration::from_secs(1));
     let mut samples = result?;
     Ok((
         percentiles(&mut samples),
         RttSetup {
+            echoes,
             samples: pings,
             ping_bytes,
             pong_bytes,
@@ -625,104 +659,137 @@ fn zenoh_rtt(ctx: &Ctx, pings: usize) -> Result<(Percentiles, RttSetup)> {
     ))
 }
 
+/// What [`ping_echo`] sends.
+struct PingShape {
+    pings: usize,
+    echoes: usize,
+    ping_bytes: usize,
+    pong_bytes: usize,
+}
+
 fn ping_echo(
     ctx: &Ctx,
     session: &bus::zenoh::Session,
     keys: &Keys,
     endpoint: &str,
-    pings: usize,
-    ping_bytes: usize,
-    pong_bytes: usize,
+    shape: &PingShape,
 ) -> Result<Vec<f64>> {
-    let (tx, rx) = std::sync::mpsc::channel::<u64>();
-    let _replies = session
-        .declare_subscriber(keys.act(0))
-        .callback(move |sample| {
-            if let Some(seq) = read_seq(&sample.payload().to_bytes()) {
-                let _ = tx.send(seq);
-            }
-        })
-        .wait()
-        .map_err(z)?;
-    let up = Arc::new(AtomicBool::new(false));
+    let n = shape.echoes;
+    let (tx, rx) = std::sync::mpsc::channel::<(usize, u64)>();
+    let mut replies = Vec::with_capacity(n);
+    for k in 0..n {
+        let tx = tx.clone();
+        replies.push(
+            session
+                .declare_subscriber(keys.act(k))
+                .callback(move |sample| {
+                    if let Some(seq) = read_seq(&sample.payload().to_bytes()) {
+                        let _ = tx.send((k, seq));
+                    }
+                })
+                .wait()
+                .map_err(z)?,
+        );
+    }
+    let up = Arc::new(std::sync::Mutex::new(vec![false; n]));
     let u = up.clone();
-    let _watch = bus::watch_agents(session, keys, 1, move |_, alive| {
-        u.store(alive, Ordering::Relaxed)
+    let _watch = bus::watch_agents(session, keys, n, move |k, alive| {
+        if let Ok(mut u) = u.lock() {
+            u[k] = alive;
+        }
     })?;
-    let publisher = bus::publisher(session, keys.obs(0))?;
+    let all_up = || up.lock().map(|u| u.iter().all(|&a| a)).unwrap_or(false);
+    let publishers = (0..n)
+        .map(|k| bus::publisher(session, keys.obs(k)))
+        .collect::<bus::Result<Vec<_>>>()?;
     let control = bus::publisher(session, keys.control())?;
 
-    let log = ctx.dir.join("zenoh-echo.log");
-    let out = std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
     let exe = std::env::current_exe().context("locating the launcher binary")?;
-    let mut cmd = Command::new(exe);
-    cmd.args([
-        "zenoh-echo",
-        "--run",
-        keys.run(),
-        "--connect",
-        endpoint,
-        "--pong-bytes",
-        &pong_bytes.to_string(),
-    ]);
-    if let Some(c) = &ctx.zenoh_config {
-        cmd.arg("--zenoh-config").arg(c);
+    let mut children = Vec::with_capacity(n);
+    let mut logs = Vec::with_capacity(n);
+    for k in 0..n {
+        let log = ctx.dir.join(format!("zenoh-echo-{n}-{k}.log"));
+        let out =
+            std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+        let mut cmd = Command::new(&exe);
+        cmd.args([
+            "zenoh-echo",
+            "--run",
+            keys.run(),
+            "--connect",
+            endpoint,
+            "--agent",
+            &k.to_string(),
+            "--pong-bytes",
+            &shape.pong_bytes.to_string(),
+        ]);
+        if let Some(c) = &ctx.zenoh_config {
+            cmd.arg("--zenoh-config").arg(c);
+        }
+        children.push(Reaped(
+            cmd.stdin(Stdio::null())
+                .stdout(out.try_clone()?)
+                .stderr(out)
+                .spawn()
+                .context("starting a zenoh echo process")?,
+        ));
+        logs.push(log);
     }
-    let mut child = Reaped(
-        cmd.stdin(Stdio::null())
-            .stdout(out.try_clone()?)
-            .stderr(out)
-            .spawn()
-            .context("starting the zenoh echo process")?,
-    );
     let joined = Instant::now();
-    while !up.load(Ordering::Relaxed) {
+    while !all_up() {
         if ctx.cancel.load(Ordering::Relaxed) {
             bail!("interrupted");
         }
-        if let Ok(Some(status)) = child.0.try_wait() {
-            bail!(
-                "the zenoh echo process exited at start ({status}):\n{}",
-                run::tail(&log, 20)
-            );
+        for (child, log) in children.iter_mut().zip(&logs) {
+            if let Ok(Some(status)) = child.0.try_wait() {
+                bail!(
+                    "a zenoh echo process exited at start ({status}):\n{}",
+                    run::tail(log, 20)
+                );
+            }
         }
         if joined.elapsed() > Duration::from_secs(30) {
-            bail!("the zenoh echo process did not appear on the bus within 30 s");
+            bail!("the zenoh echo processes did not appear on the bus within 30 s");
         }
         std::thread::sleep(Duration::from_millis(10));
     }
 
-    let mut ping = vec![0u8; ping_bytes.max(8)];
+    let mut ping = vec![0u8; shape.ping_bytes.max(8)];
     let mut seq = 0u64;
+    let mut round = |seq: u64, timeout: Duration| -> Result<Option<Instant>> {
+        ping[..8].copy_from_slice(&seq.to_le_bytes());
+        for p in &publishers {
+            p.put(ping.clone()).wait().map_err(z)?;
+        }
+        let sent = Instant::now();
+        Ok(await_all(&rx, n, seq, timeout)?.then_some(sent))
+    };
     // Warm-up: a ping may be lost while the declarations are still propagating, so an
-    // unanswered one is sent again.
+    // unanswered round is sent again.
     let mut answered = 0;
     while answered < WARMUP_PINGS {
         if ctx.cancel.load(Ordering::Relaxed) {
             bail!("interrupted");
         }
         if joined.elapsed() > Duration::from_secs(60) {
-            bail!("the zenoh echo process answered only {answered} of the first pings within 60 s");
+            bail!(
+                "the zenoh echo processes answered only {answered} of the first rounds within 60 s"
+            );
         }
         seq += 1;
-        ping[..8].copy_from_slice(&seq.to_le_bytes());
-        publisher.put(ping.clone()).wait().map_err(z)?;
-        if await_seq(&rx, seq, Duration::from_millis(500))? {
+        if round(seq, Duration::from_millis(500))?.is_some() {
             answered += 1;
         }
     }
-    let mut samples = Vec::with_capacity(pings);
-    for _ in 0..pings {
+    let mut samples = Vec::with_capacity(shape.pings);
+    for _ in 0..shape.pings {
         if ctx.cancel.load(Ordering::Relaxed) {
             bail!("interrupted");
         }
         seq += 1;
-        ping[..8].copy_from_slice(&seq.to_le_bytes());
-        publisher.put(ping.clone()).wait().map_err(z)?;
-        let sent = Instant::now();
-        if !await_seq(&rx, seq, Duration::from_secs(2))? {
-            bail!("the zenoh echo process did not answer ping {seq} within 2 s");
-        }
+        let Some(sent) = round(seq, Duration::from_secs(2))? else {
+            bail!("the zenoh echo processes did not all answer ping {seq} within 2 s");
+        };
         samples.push(sent.elapsed().as_secs_f64() * 1e6);
     }
     bus::put(
@@ -733,7 +800,10 @@ fn ping_echo(
     );
     let end = Instant::now();
     while end.elapsed() < Duration::from_secs(3) {
-        if let Ok(Some(_)) = child.0.try_wait() {
+        if children
+            .iter_mut()
+            .all(|c| matches!(c.0.try_wait(), Ok(Some(_))))
+        {
             break;
         }
         std::thread::sleep(Duration::from_millis(10));
@@ -745,27 +815,35 @@ fn z(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow::anyhow!("zenoh: {e}")
 }
 
-/// Waits for the reply numbered `seq` (older ones are skipped); false on timeout.
-fn await_seq(rx: &std::sync::mpsc::Receiver<u64>, seq: u64, timeout: Duration) -> Result<bool> {
+/// Waits until each of the `n` echoes has sent the reply numbered `seq` (older ones are
+/// skipped); false on timeout.
+fn await_all(
+    rx: &std::sync::mpsc::Receiver<(usize, u64)>,
+    n: usize,
+    seq: u64,
+    timeout: Duration,
+) -> Result<bool> {
     let end = Instant::now() + timeout;
-    loop {
+    let mut got = 0u64;
+    let all = (1u64 << n) - 1;
+    while got != all {
         let left = end.saturating_duration_since(Instant::now());
         match rx.recv_timeout(left) {
-            Ok(s) if s == seq => return Ok(true),
+            Ok((k, s)) if s == seq && k < n => got |= 1 << k,
             Ok(_) => {}
             Err(RecvTimeoutError::Timeout) => return Ok(false),
             Err(RecvTimeoutError::Disconnected) => bail!("the reply subscription closed"),
         }
     }
+    Ok(true)
 }
 
-/// The sequence number in the first 8 bytes of a ping or reply.
 fn read_seq(bytes: &[u8]) -> Option<u64> {
     let head: [u8; 8] = bytes.get(..8)?.try_into().ok()?;
     Some(u64::from_le_bytes(head))
 }
 
-/// `launcher zenoh-echo`: answers every ping on agent 0's observation key of run `--run`
+/// `launcher zenoh-echo`: answers every ping on agent `--agent`'s observation key of run `--run`
 /// with `--pong-bytes` bytes on its action key, straight from the subscriber callback;
 /// leaves at the run's shutdown message, a signal, or after `--lifetime-s`.
 pub fn echo(a: &EchoArgs, cancel: &AtomicBool) -> Result<()> {
@@ -776,11 +854,11 @@ pub fn echo(a: &EchoArgs, cancel: &AtomicBool) -> Result<()> {
         ..Default::default()
     })
     .context("opening the zenoh session")?;
-    let publisher = Arc::new(bus::publisher(&session, keys.act(0))?);
+    let publisher = Arc::new(bus::publisher(&session, keys.act(a.agent))?);
     let pong_len = a.pong_bytes.max(8);
     let p = publisher.clone();
     let pings = session
-        .declare_subscriber(keys.obs(0))
+        .declare_subscriber(keys.obs(a.agent))
         .callback(move |sample| {
             let mut pong = vec![0u8; pong_len];
             if let Some(seq) = read_seq(&sample.payload().to_bytes()) {
@@ -802,7 +880,7 @@ pub fn echo(a: &EchoArgs, cancel: &AtomicBool) -> Result<()> {
         faults,
         move |_, _: Control| d.store(true, Ordering::Relaxed),
     )?;
-    let token = bus::alive(&session, keys.alive(Role::Agent(0)))?;
+    let token = bus::alive(&session, keys.alive(Role::Agent(a.agent)))?;
     let start = Instant::now();
     let lifetime = Duration::from_secs(a.lifetime_s);
     while !cancel.load(Ordering::Relaxed)
@@ -838,7 +916,7 @@ fn run_config(ctx: &Ctx, name: &str, agents: usize, copies: usize) -> Result<Run
         run_id: format!("bench-{name}-{:08x}", rand::random::<u32>()),
         env: EnvArgs::named(ENV, Some(agents)),
         agents,
-        comm: COMM.into(),
+        comm: ctx.comm.clone(),
         steps: 0,
         copies,
         seed: 0,
@@ -1291,6 +1369,14 @@ impl BenchReport {
             self.zenoh_rtt_us_p99
         ));
         o.push_str(&format!(
+            "Raw zenoh fan-out round trip, one ping to each of {} echo processes until all replied ({} timed, same bytes): p50 {:.0} µs, p99 {:.0} µs (the bus's own floor for a lock-step of {} agents)\n\n",
+            self.zenoh_fanout.echoes,
+            self.zenoh_fanout.samples,
+            self.zenoh_fanout_us_p50,
+            self.zenoh_fanout_us_p99,
+            self.zenoh_fanout.echoes
+        ));
+        o.push_str(&format!(
             "Acting only ({}, comm {}, fresh agents in the evaluation phase, nobody learns):\n\n",
             self.env, self.comm
         ));
@@ -1369,6 +1455,20 @@ impl BenchReport {
                 t.agents,
                 t.copies,
                 if t.pass { "pass" } else { "FAIL" }
+            ));
+        }
+        if let Some(f) = self
+            .acting
+            .iter()
+            .find(|f| f.agents == self.zenoh_fanout.echoes && f.copies == 16)
+        {
+            o.push_str(&format!(
+                "\nLock-step p50 at {} agents, 16 copies, against the bus's fan-out floor: {:.2}× ({:.0} / {:.0} µs); the fan-out floor against the round trip: {:.2}×.\n",
+                f.agents,
+                f.lockstep_us_p50 / self.zenoh_fanout_us_p50.max(1e-9),
+                f.lockstep_us_p50,
+                self.zenoh_fanout_us_p50,
+                self.zenoh_fanout_us_p50 / self.zenoh_rtt_us_p50.max(1e-9)
             ));
         }
         o.push_str(&format!("\nWall time {:.0} s.", self.wall_seconds));
@@ -1501,6 +1601,7 @@ mod tests {
             dir: None,
             bin_dir: None,
             zenoh_config: None,
+            comm: "cluster".into(),
         };
         let p = Plan::new(&a).expect("defaults are valid");
         assert!(p.acting.contains(&(2, 16)) && p.acting.contains(&(2, 64)));
@@ -1511,11 +1612,17 @@ mod tests {
         })
         .expect("valid");
         assert_eq!(full.acting.len(), 6);
-        assert_eq!(full.stages(), 9);
+        assert_eq!(full.stages(), 10);
         assert!(Plan::new(&BenchArgs {
             acting_seconds: Some(0.0),
-            ..a
+            ..a.clone()
         })
         .is_err());
+        let err = Plan::new(&BenchArgs {
+            comm: "clusters".into(),
+            ..a
+        })
+        .expect_err("an unknown mode is refused before anything starts");
+        assert!(err.to_string().contains("clusters"), "{err}");
     }
 }

@@ -225,7 +225,11 @@ struct EvalArgs {
 }
 
 fn main() -> Result<()> {
+    // Everything the launcher starts runs on this machine: the one-thread receive path
+    // (bus::LOCKSTEP_RUNTIME) for it and, by inheritance, for its children.
+    let runtime = bus::init_zenoh_runtime();
     bus::init_tracing("warn,zenoh=error");
+    tracing::debug!(zenoh_runtime = %runtime, "zenoh thread layout");
     let cancel = Arc::new(AtomicBool::new(false));
     let c = cancel.clone();
     bus::on_signals(move || c.store(true, Ordering::Relaxed))

@@ -140,6 +140,9 @@ pub enum DecodeError {
         /// Largest valid step.
         max: u64,
     },
+    /// A success flag on a copy whose episode did not end.
+    #[error("successes[{0}] is set but that copy's episode did not end")]
+    SuccessWithoutDone(usize),
     /// A NaN or infinite float where a finite one is required.
     #[error("{0}: non-finite value")]
     NonFinite(&'static str),

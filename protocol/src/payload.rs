@@ -30,6 +30,10 @@ pub struct Obs {
     pub rewards: Vec<f32>,
     /// Whether copy b's episode ended at step t−1 (so `obs` of b starts a new episode).
     pub dones: Vec<bool>,
+    /// Whether copy b's episode that ended at step t−1 was a success (false where
+    /// `dones[b]` is false). The agents count their training success rate from these, so
+    /// that they need no second subscription (and no second wake-up) per lock-step.
+    pub successes: Vec<bool>,
     /// Whether agent k's action for step t−1 missed the deadline and became the no-op.
     pub missed: bool,
 }
@@ -44,6 +48,15 @@ impl Payload for Obs {
         if let Some(b) = e.copies {
             check_len("rewards", b, self.rewards.len())?;
             check_len("dones", b, self.dones.len())?;
+        }
+        check_len("successes", self.dones.len(), self.successes.len())?;
+        if let Some(c) = self
+            .successes
+            .iter()
+            .zip(&self.dones)
+            .position(|(&s, &d)| s && !d)
+        {
+            return Err(DecodeError::SuccessWithoutDone(c));
         }
         check_bounded("obs", self.obs.len(), MAX_COPIES * 4096)?;
         check_bounded("rewards", self.rewards.len(), MAX_COPIES)?;

@@ -23,6 +23,7 @@ fn obs() -> Obs {
         obs: vec![1; 12],
         rewards: vec![0.5, -0.1, 0.0],
         dones: vec![false, true, false],
+        successes: vec![false, true, false],
         missed: false,
     }
 }
@@ -288,6 +289,19 @@ fn each_invalid_field_is_rejected() {
         DecodeError::BatchLength { field: "dones", .. }
     ));
     let mut o = obs();
+    o.successes.pop();
+    assert!(matches!(
+        bad(encode(&o)),
+        DecodeError::BatchLength {
+            field: "successes",
+            ..
+        }
+    ));
+    // A success where no episode ended.
+    let mut o = obs();
+    o.successes[2] = true;
+    assert_eq!(bad(encode(&o)), DecodeError::SuccessWithoutDone(2));
+    let mut o = obs();
     o.rewards[0] = f32::NAN;
     assert_eq!(bad(encode(&o)), DecodeError::NonFinite("rewards"));
     let mut o = obs();
@@ -496,8 +510,10 @@ proptest! {
     #[test]
     fn obs_roundtrips(step in 0u64..1000, cells in proptest::collection::vec(0u8..2, 12),
                       rewards in proptest::collection::vec(-1.0f32..1.0, 3),
-                      dones in proptest::collection::vec(any::<bool>(), 3), missed in any::<bool>()) {
-        let o = Obs { step, phase: Phase::Train, obs: cells, rewards, dones, missed };
+                      dones in proptest::collection::vec(any::<bool>(), 3), wins in proptest::collection::vec(any::<bool>(), 3),
+                      missed in any::<bool>()) {
+        let successes = dones.iter().zip(&wins).map(|(&d, &w)| d && w).collect();
+        let o = Obs { step, phase: Phase::Train, obs: cells, rewards, dones, successes, missed };
         prop_assert_eq!(decode::<Obs>(&encode(&o), &expect()).unwrap(), o);
     }
 
@@ -606,16 +622,20 @@ fn any_obs() -> impl Strategy<Value = Obs> {
         vec_of(prop_oneof![0u8..2, any::<u8>()], 12),
         vec_of(any_f32(), 3),
         vec_of(any::<bool>(), 3),
+        vec_of(any::<bool>(), 3),
         any::<bool>(),
     )
-        .prop_map(|(step, phase, obs, rewards, dones, missed)| Obs {
-            step,
-            phase,
-            obs,
-            rewards,
-            dones,
-            missed,
-        })
+        .prop_map(
+            |(step, phase, obs, rewards, dones, successes, missed)| Obs {
+                step,
+                phase,
+                obs,
+                rewards,
+                dones,
+                successes,
+                missed,
+            },
+        )
 }
 
 fn any_act() -> impl Strategy<Value = Act> {

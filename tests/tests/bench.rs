@@ -67,17 +67,34 @@ fn quick_bench_reports_every_figure() {
     // Progress went to stderr, one line per stage.
     let err = child.stderr();
     assert!(
-        err.contains("bench [1/4]") && err.contains("bench [4/4]"),
+        err.contains("bench [1/5]") && err.contains("bench [5/5]"),
         "{err}"
     );
 
     assert!(json_u64(&v, "/machine/nproc") >= 1);
+    // The launcher gives itself and its children the one-thread receive path unless the
+    // user chose a layout.
+    if std::env::var_os("ZENOH_RUNTIME").is_none() {
+        assert_eq!(
+            v["machine"]["zenoh_runtime"],
+            Value::String(bus::LOCKSTEP_RUNTIME.into()),
+            "{:#}",
+            v["machine"]
+        );
+    }
     assert_eq!(v["quick"], Value::Bool(true));
     let rtt50 = positive(&v, "/zenoh_rtt_us_p50");
     let rtt99 = positive(&v, "/zenoh_rtt_us_p99");
     assert!(rtt99 >= rtt50, "p99 {rtt99} < p50 {rtt50}");
     assert_eq!(json_u64(&v, "/zenoh_rtt/samples"), 1000);
     assert!(json_u64(&v, "/zenoh_rtt/ping_bytes") > json_u64(&v, "/zenoh_rtt/pong_bytes"));
+    assert_eq!(json_u64(&v, "/zenoh_rtt/echoes"), 1);
+    // The fan-out round trip: one ping to each of 2 echoes, until both replied.
+    let fan50 = positive(&v, "/zenoh_fanout_us_p50");
+    let fan99 = positive(&v, "/zenoh_fanout_us_p99");
+    assert!(fan99 >= fan50, "fan-out p99 {fan99} < p50 {fan50}");
+    assert_eq!(json_u64(&v, "/zenoh_fanout/echoes"), 2);
+    assert_eq!(json_u64(&v, "/zenoh_fanout/samples"), 1000);
 
     let acting = array(&v, "/acting");
     let grid: Vec<(u64, u64)> = acting

@@ -113,6 +113,9 @@ struct Seen {
     missed: bool,
     phase: Phase,
     answered: bool,
+    /// Episodes that ended at the previous step, and how many of them succeeded.
+    ended: u64,
+    succeeded: u64,
 }
 
 /// A scripted agent k: holds (or not) the liveliness token of agent k, subscribes to its
@@ -195,6 +198,8 @@ impl Scripted {
                     missed: obs.missed,
                     phase: obs.phase,
                     answered: reply == Reply::Answer,
+                    ended: obs.dones.iter().filter(|&&d| d).count() as u64,
+                    succeeded: obs.successes.iter().filter(|&&s| s).count() as u64,
                 });
             }
         });
@@ -371,7 +376,7 @@ fn scripted_agents_complete_episodes_and_stats_arrive() {
         max_step: Some(STEPS - 1),
         ..Default::default()
     };
-    let mut n = 0;
+    let (mut n, mut wins) = (0, 0);
     for item in episodes.snapshot() {
         let st = decode::<EpisodeStats>(&item.bytes, &expect)
             .unwrap_or_else(|e| panic!("episode stats do not decode: {e}"));
@@ -392,6 +397,19 @@ fn scripted_agents_complete_episodes_and_stats_arrive() {
             );
         }
         n += st.episodes.len() as u64;
+        wins += st.episodes.iter().filter(|e| e.success).count() as u64;
+    }
+    // The observations carry the same outcomes (the agents count their success rate
+    // from them): every episode ends in some observation's done flags, each agent sees it.
+    for (s, who) in [(&s0, "agent 0"), (&s1, "agent 1")] {
+        let ended: u64 = s.iter().map(|x| x.ended).sum();
+        let succeeded: u64 = s.iter().map(|x| x.succeeded).sum();
+        assert_eq!(
+            (ended, succeeded),
+            (n, wins),
+            "{who}: episodes (ended, succeeded) in the observations vs on {}",
+            keys.episodes()
+        );
     }
     assert_eq!(
         n,

@@ -347,6 +347,7 @@ fn hostile_shots(
         obs: vec![0; b * d],
         rewards: vec![0.0; b],
         dones: vec![false; b],
+        successes: vec![false; b],
         missed: false,
     };
     let act = Act {
@@ -562,6 +563,20 @@ fn hostile_shots(
                     }),
                 ),
                 item("dones one long", with(&|o| o.dones.push(true))),
+                item(
+                    "successes one short",
+                    with(&|o| {
+                        o.successes.pop();
+                    }),
+                ),
+                // The agents count their success rate from these flags.
+                item(
+                    "a success where no episode ended",
+                    with(&|o| {
+                        o.dones[2] = false;
+                        o.successes[2] = true;
+                    }),
+                ),
                 item("a NaN reward", with(&|o| o.rewards[3] = f32::NAN)),
                 item(
                     "an infinite reward",
@@ -699,13 +714,14 @@ fn hostile_shots(
         }
     }
 
-    // stats/episodes → every agent.
+    // stats/episodes: the launcher's (the agents read the outcomes from their
+    // observations); no process of the run subscribes.
     let key = keys.episodes();
     let e = &ex.episodes;
     aim::<EpisodeStats>(
         &mut s,
         &key,
-        Who::Agents,
+        Who::Nobody,
         e,
         broken::<EpisodeStats>(&encode(&episodes), e, oversized, rng),
     );
@@ -717,7 +733,7 @@ fn hostile_shots(
     aim::<EpisodeStats>(
         &mut s,
         &key,
-        Who::Agents,
+        Who::Nobody,
         e,
         vec![
             item("copy = B", with(&|ep| ep.copy = COPIES as u32)),
@@ -1232,7 +1248,7 @@ fn finding_forged_steps_beyond_the_run_are_counted_and_never_reach_a_learner() {
                     steps: 1,
                 }],
             }),
-            Who::Agents,
+            Who::Nobody,
             "episode stats of step 2^40",
         );
         shot(
