@@ -972,36 +972,37 @@ impl Node {
         let mailbox = lock(&self.mailbox);
         match self.mode {
             CommMode::Cluster | CommMode::ClusterSpherical => {
-                let rec: Vec<Option<&[u8]>> = self
-                    .others
-                    .iter()
-                    .map(|&j| {
-                        prev.and_then(|p| mailbox.inbox[j].get(p))
-                            .map(|v| v.as_slice())
-                    })
-                    .collect();
+                // On the stack: no allocation per step (N ≤ MAX_AGENTS, checked at join).
+                let mut heard: [Option<&[u8]>; protocol::MAX_AGENTS] = [None; protocol::MAX_AGENTS];
+                for (slot, &j) in heard.iter_mut().zip(&self.others) {
+                    *slot = prev
+                        .and_then(|p| mailbox.inbox[j].get(p))
+                        .map(|v| v.as_slice());
+                }
+                let rec = &heard[..self.others.len()];
                 silent = rec.iter().filter(|r| r.is_none()).count();
-                discrete_input(&mut self.msg_in, &rec, &obs.dones, b, self.k);
+                discrete_input(&mut self.msg_in, rec, &obs.dones, b, self.k);
             }
             CommMode::Latent | CommMode::Centroid => {
-                let rec: Vec<Option<Heard<'_>>> = self
-                    .others
-                    .iter()
-                    .map(|&j| {
-                        let p = prev?;
+                let mut heard: [Option<Heard<'_>>; protocol::MAX_AGENTS] =
+                    [None; protocol::MAX_AGENTS];
+                let centroid = self.mode == CommMode::Centroid;
+                for (slot, &j) in heard.iter_mut().zip(&self.others) {
+                    *slot = prev.and_then(|p| {
                         if let Some(v) = mailbox.latent[j].get(p) {
                             return Some(Heard::Vectors(v));
                         }
                         match (mailbox.inbox[j].get(p), &mailbox.centres[j]) {
-                            (Some(indices), Some(centres)) if self.mode == CommMode::Centroid => {
+                            (Some(indices), Some(centres)) if centroid => {
                                 Some(Heard::Indices { indices, centres })
                             }
                             _ => None,
                         }
-                    })
-                    .collect();
+                    });
+                }
+                let rec = &heard[..self.others.len()];
                 silent = rec.iter().filter(|r| r.is_none()).count();
-                latent_input(&mut self.msg_in, &rec, &obs.dones, b, self.hidden);
+                latent_input(&mut self.msg_in, rec, &obs.dones, b, self.hidden);
             }
             CommMode::None | CommMode::Random => {}
         }
