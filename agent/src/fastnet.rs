@@ -55,7 +55,7 @@ pub fn tanh_approx(x: f32) -> f32 {
 /// how many there are. Sixteen entries at a time become a bit mask (a vector compare, no
 /// branch per entry, which would mispredict on one-hot data); only the set bits are
 /// visited.
-#[inline]
+#[inline(always)]
 fn nonzeros(x: &[f32], nz: &mut [u32]) -> usize {
     const W: usize = 16;
     let mut n = 0;
@@ -81,7 +81,7 @@ fn nonzeros(x: &[f32], nz: &mut [u32]) -> usize {
 }
 
 /// ScaleNorm of one row: r · z / ‖z‖ (‖z‖ at least 1e-6, as in [`crate::net::scale_norm`]).
-#[inline]
+#[inline(always)]
 fn scale_row(z: &mut [f32], r: f32) {
     let norm = z.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
     z.iter_mut().for_each(|v| *v = *v / norm * r);
@@ -137,7 +137,7 @@ impl Dense {
     /// `out = W x + b` for one row. `nz` is scratch of at least `n_in` entries: the
     /// non-zero inputs are listed first ([`nonzeros`]), then only their weight rows are
     /// added.
-    #[inline]
+    #[inline(always)]
     fn forward(&self, x: &[f32], nz: &mut [u32], out: &mut [f32]) {
         debug_assert_eq!(x.len(), self.n_in);
         debug_assert_eq!(out.len(), self.n_out);
@@ -203,7 +203,7 @@ impl Head {
     }
 
     /// `out = W x + b`.
-    #[inline]
+    #[inline(always)]
     fn forward(&self, x: &[f32], out: &mut [f32]) {
         debug_assert_eq!(x.len(), self.n_in);
         for ((o, row), &b) in out
@@ -258,7 +258,7 @@ impl Mlp {
 
     /// `out = tanh(W2 tanh(W1 x + b1) + b2)`; `tmp` holds the first layer's output, `nz`
     /// is [`Dense::forward`]'s scratch.
-    #[inline]
+    #[inline(always)]
     fn forward(&self, x: &[f32], nz: &mut [u32], tmp: &mut [f32], out: &mut [f32]) {
         self.l1.forward(x, nz, tmp);
         tmp.iter_mut().for_each(|v| *v = tanh_approx(*v));
@@ -282,6 +282,22 @@ pub struct ActNet {
     joint: Vec<f32>,
     logits: Vec<f32>,
     value: Vec<f32>,
+    /// Run the passes compiled for AVX2 (8 floats per instruction instead of SSE2's 4):
+    /// set when the CPU has it. Both compile the same code, and every sum keeps its
+    /// order (no float is reassociated), so the results are bit for bit the same.
+    wide: bool,
+}
+
+/// Whether this CPU runs the AVX2 build of the passes.
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 impl ActNet {
@@ -317,7 +333,19 @@ impl ActNet {
             joint: vec![0.0; joint],
             logits: vec![0.0; a],
             value: vec![0.0; 1],
+            wide: has_avx2(),
         })
+    }
+
+    /// Whether the passes run in their AVX2 build (the CPU has it and it is allowed).
+    pub fn wide(&self) -> bool {
+        self.wide
+    }
+
+    /// Allows (the default, where the CPU has it) or forbids the AVX2 build of the
+    /// passes; for benchmarks and tests. It cannot be switched on where the CPU lacks it.
+    pub fn set_wide(&mut self, allowed: bool) {
+        self.wide = allowed && has_avx2();
     }
 
     /// The shape it was built for.
@@ -329,6 +357,22 @@ impl ActNet {
     /// (rows × obs_in) into `z` (rows × hidden): the representations a codebook refit
     /// clusters.
     pub fn encode(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if self.wide {
+            // SAFETY: `wide` is only ever true where the CPU has AVX2 (`has_avx2`).
+            return unsafe { self.encode_avx2(obs, rows, z) };
+        }
+        self.encode_rows(obs, rows, z)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn encode_avx2(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
+        self.encode_rows(obs, rows, z)
+    }
+
+    #[inline(always)]
+    fn encode_rows(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
         let h = self.shape.hidden as usize;
         let oi = self.shape.obs_in as usize;
         debug_assert_eq!(obs.len(), rows * oi);
@@ -355,13 +399,45 @@ impl ActNet {
         probs: &mut [f32],
         values: &mut [f32],
     ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.wide {
+            // SAFETY: `wide` is only ever true where the CPU has AVX2 (`has_avx2`).
+            return unsafe { self.forward_avx2(obs, msg, copies, z, probs, values) };
+        }
+        self.forward_rows(obs, msg, copies, z, probs, values)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn forward_avx2(
+        &mut self,
+        obs: &[f32],
+        msg: &[f32],
+        copies: usize,
+        z: &mut [f32],
+        probs: &mut [f32],
+        values: &mut [f32],
+    ) {
+        self.forward_rows(obs, msg, copies, z, probs, values)
+    }
+
+    #[inline(always)]
+    fn forward_rows(
+        &mut self,
+        obs: &[f32],
+        msg: &[f32],
+        copies: usize,
+        z: &mut [f32],
+        probs: &mut [f32],
+        values: &mut [f32],
+    ) {
         let h = self.shape.hidden as usize;
         let a = self.shape.actions as usize;
         let oi = self.shape.obs_in as usize;
         let mi = self.shape.msg_in as usize;
         debug_assert_eq!(obs.len(), copies * oi);
         debug_assert_eq!(msg.len(), copies * mi);
-        self.encode(obs, copies, z);
+        self.encode_rows(obs, copies, z);
         for c in 0..copies {
             self.joint[..h].copy_from_slice(&z[c * h..(c + 1) * h]);
             if let Some(enc) = &self.msg_enc {
@@ -459,6 +535,19 @@ mod tests {
         let mut z_only = vec![0.0; b * h];
         net.encode(&obs_v, b, &mut z_only);
         assert_eq!(z_only, z, "encode and forward give the same representation");
+        // The AVX2 and the SSE2 builds agree bit for bit (where this CPU has AVX2; else
+        // both calls take the same path).
+        let wide = net.wide();
+        net.set_wide(false);
+        let (mut z2, mut p2, mut v2) = (vec![0.0; b * h], vec![0.0; b * a], vec![0.0; b]);
+        net.forward(&obs_v, &msg_v, b, &mut z2, &mut p2, &mut v2);
+        assert_eq!(
+            (&z2, &p2, &v2),
+            (&z, &p, &v),
+            "narrow vs wide (wide: {wide})"
+        );
+        net.set_wide(true);
+        assert_eq!(net.wide(), wide, "set_wide(true) restores what the CPU has");
         close(&p, &want_p, "probs");
         close(&v, &want_v, "values");
         // Not trivially equal: the rows differ.
