@@ -270,8 +270,9 @@ pub fn run(
     let mut eval_active: Vec<bool> = Vec::new();
     let mut eval_started = 0u64;
     let mut latencies = LatencyHist::default();
-    let mut stats_buf: Vec<u8> = Vec::new();
-    let mut stats_pending = false;
+    // Finished episodes not yet on the bus: they go out with the counters' cadence (or
+    // when a payload would be full, or at a phase change), not one payload per lock-step.
+    let mut outbox = EpisodeOutbox::new(phase);
     let train_start = Instant::now();
     // Set at the end of the first evaluation lock-step; the steps after it are counted.
     let mut eval_clock: Option<Instant> = None;
@@ -304,8 +305,8 @@ pub fn run(
             bus.obs(k, &buf);
         }
         let published = Instant::now();
-        if std::mem::take(&mut stats_pending) {
-            bus.episodes(&stats_buf);
+        if outbox.due(cfg.counters_every, b) {
+            outbox.flush(bus);
         }
         // 2. Collect actions until everyone present answered or their deadline passed.
         answered.iter_mut().for_each(|a| *a = false);
@@ -430,16 +431,10 @@ pub fn run(
         counters.episodes += finished.len() as u64;
         if !finished.is_empty() {
             episodes_out.write(step, phase, &finished)?;
-            let stats = EpisodeStats {
-                step,
-                phase,
-                episodes: finished,
-            };
-            // Sent after the next observations, off the lock-step's critical path: the
-            // agents read the outcomes from the observations' flags; this is for the
-            // launcher and other observers.
-            encode_into(&stats, &mut stats_buf);
-            stats_pending = true;
+            // For the launcher and other observers (the agents read the outcomes from
+            // their observations' flags), batched and sent after the next observations,
+            // off the lock-step's critical path.
+            outbox.add(bus, step, phase, finished);
         }
         let r = venv.rewards();
         for (k, rk) in rewards.iter_mut().enumerate() {
@@ -474,9 +469,7 @@ pub fn run(
             }
         }
     }
-    if stats_pending {
-        bus.episodes(&stats_buf);
-    }
+    outbox.flush(bus);
     if phase == Phase::Train && report.train_seconds == 0.0 {
         report.train_seconds = train_start.elapsed().as_secs_f64();
         report.train_env_steps = counters.env_steps;
@@ -519,6 +512,61 @@ pub fn run(
         write_json_atomic(&dir.join("env-stats.json"), &report)?;
     }
     Ok(report)
+}
+
+/// Finished episodes waiting to go on the bus as one [`EpisodeStats`] (one phase each).
+struct EpisodeOutbox {
+    episodes: Vec<Episode>,
+    phase: Phase,
+    step: u64,
+    sent: Instant,
+    buf: Vec<u8>,
+}
+
+impl EpisodeOutbox {
+    fn new(phase: Phase) -> Self {
+        Self {
+            episodes: Vec::new(),
+            phase,
+            step: 0,
+            sent: Instant::now(),
+            buf: Vec::new(),
+        }
+    }
+
+    /// Adds the episodes that ended at `step` (sending what waits first if it is of the
+    /// other phase).
+    fn add(&mut self, bus: &dyn ServerBus, step: u64, phase: Phase, finished: Vec<Episode>) {
+        if phase != self.phase {
+            self.flush(bus);
+            self.phase = phase;
+        }
+        self.step = step;
+        self.episodes.extend(finished);
+    }
+
+    /// Whether to send now: `every` has passed since the last payload, or one more step
+    /// of `copies` episodes could overflow a payload ([`protocol::MAX_COPIES`] episodes).
+    fn due(&self, every: Duration, copies: usize) -> bool {
+        !self.episodes.is_empty()
+            && (self.sent.elapsed() >= every || self.episodes.len() + copies > protocol::MAX_COPIES)
+    }
+
+    fn flush(&mut self, bus: &dyn ServerBus) {
+        if self.episodes.is_empty() {
+            return;
+        }
+        let stats = EpisodeStats {
+            step: self.step,
+            phase: self.phase,
+            episodes: std::mem::take(&mut self.episodes),
+        };
+        encode_into(&stats, &mut self.buf);
+        bus.episodes(&self.buf);
+        self.episodes = stats.episodes;
+        self.episodes.clear();
+        self.sent = Instant::now();
+    }
 }
 
 fn start_eval(copies: usize, episodes: u64) -> (Vec<bool>, u64) {
@@ -710,5 +758,77 @@ impl EpisodeWriter {
             f.flush()?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::cell::RefCell;
+
+    use protocol::{decode, Expect};
+
+    use super::*;
+
+    /// Keeps what goes out on the episodes key.
+    #[derive(Default)]
+    struct Sent(RefCell<Vec<EpisodeStats>>);
+
+    impl ServerBus for Sent {
+        fn obs(&self, _: usize, _: &[u8]) {}
+        fn episodes(&self, payload: &[u8]) {
+            let st = decode::<EpisodeStats>(payload, &Expect::default())
+                .unwrap_or_else(|e| panic!("the outbox sent a bad payload: {e}"));
+            self.0.borrow_mut().push(st);
+        }
+        fn counters(&self, _: &[u8]) {}
+        fn control(&self, _: &[u8]) {}
+        fn malformed(&self) -> u64 {
+            0
+        }
+    }
+
+    fn episodes(n: usize) -> Vec<Episode> {
+        (0..n)
+            .map(|c| Episode {
+                copy: c as u32,
+                returns: vec![1.0, 0.0],
+                success: c % 2 == 0,
+                steps: 3,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_episode_outbox_batches_by_time_size_and_phase() {
+        let bus = Sent::default();
+        let every = Duration::from_secs(3600);
+        let mut o = EpisodeOutbox::new(Phase::Train);
+        assert!(!o.due(Duration::ZERO, 16), "nothing to send");
+        o.add(&bus, 1, Phase::Train, episodes(5));
+        o.add(&bus, 2, Phase::Train, episodes(7));
+        assert!(!o.due(every, 16), "neither time nor size is up");
+        assert!(o.due(Duration::ZERO, 16), "time is up");
+        // One more step of 4085 copies could overflow a payload of MAX_COPIES episodes.
+        assert!(o.due(every, protocol::MAX_COPIES - 11));
+        assert!(!o.due(every, protocol::MAX_COPIES - 12));
+        // A phase change sends the other phase's episodes first.
+        o.add(&bus, 3, Phase::Eval, episodes(2));
+        o.flush(&bus);
+        o.flush(&bus);
+        let sent = bus.0.borrow();
+        assert_eq!(sent.len(), 2, "an empty outbox sends nothing");
+        assert_eq!(
+            (sent[0].phase, sent[0].step, sent[0].episodes.len()),
+            (Phase::Train, 2, 12)
+        );
+        assert_eq!(
+            (sent[1].phase, sent[1].step, sent[1].episodes.len()),
+            (Phase::Eval, 3, 2)
+        );
+        assert_eq!(
+            sent[0].episodes[5..],
+            episodes(7)[..],
+            "in order, none lost"
+        );
     }
 }

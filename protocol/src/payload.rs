@@ -343,10 +343,11 @@ pub struct Episode {
     pub steps: u32,
 }
 
-/// `cc/<run>/stats/episodes`: the episodes that ended at one step.
+/// `cc/<run>/stats/episodes`: episodes that ended since the previous report, of one phase
+/// (the env server sends them a few times a second, not at every step).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeStats {
-    /// Env step (per copy) at which they ended.
+    /// Env step (per copy) at which the last of them ended.
     pub step: u64,
     /// Training or evaluation.
     pub phase: Phase,
