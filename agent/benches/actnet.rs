@@ -3,6 +3,9 @@
 //! 5 × 5 × 11 view, discrete messages from one peer with K = 8, hidden 32, 5 actions) at
 //! B = 16 and 64 rows, in the SSE2 build and, where the CPU has it, the AVX2 build.
 //! Inputs are one-hot like the real ones. Prints the median of 15 batches of 2000 passes.
+//!
+//! Under `cargo test` (no `--bench` argument) it only checks, in a few passes, that both
+//! builds give finite probabilities that sum to one and agree bit for bit.
 
 use std::time::Instant;
 
@@ -12,6 +15,7 @@ use rand::{Rng, SeedableRng};
 use tch::{nn, Device};
 
 fn main() {
+    let timing = std::env::args().any(|a| a == "--bench");
     let shape = NetShape {
         obs_in: 3 * 275,
         msg_in: 9,
@@ -40,6 +44,24 @@ fn main() {
             row[rng.random_range(0..9)] = 1.0;
         }
         let (mut z, mut p, mut v) = (vec![0.0; b * 32], vec![0.0; b * 5], vec![0.0; b]);
+        if !timing {
+            let mut outs = Vec::new();
+            for wide in [false, true] {
+                net.set_wide(wide);
+                net.forward(&obs, &msg, b, &mut z, &mut p, &mut v);
+                for row in p.chunks(5) {
+                    let sum: f32 = row.iter().sum();
+                    assert!(
+                        row.iter().all(|x| x.is_finite()) && (sum - 1.0).abs() < 1e-5,
+                        "B = {b}: probabilities {row:?}"
+                    );
+                }
+                outs.push((z.clone(), p.clone(), v.clone()));
+            }
+            assert_eq!(outs[0], outs[1], "B = {b}: the two builds differ");
+            println!("  B = {b:>2}: ok (run `cargo bench -p agent --bench actnet` for timings)");
+            continue;
+        }
         for wide in [false, true] {
             net.set_wide(wide);
             if wide && !net.wide() {
