@@ -343,13 +343,18 @@ fn subscribe(
             },
         )?,
         bus::watch_agents(session, keys, n, move |agent, alive| {
-            let joined = {
+            let (joined, wake) = {
                 let mut m = lock(&s5.mailbox);
                 let was = std::mem::replace(&mut m.alive[agent], alive);
-                alive && !was
+                // A peer gone while the step loop waits for messages: it need not wait
+                // for that peer's any more.
+                (alive && !was, !alive && was && m.waiting)
             };
             if joined {
                 s5.send(Event::PeerJoined(agent));
+            }
+            if wake {
+                s5.send(Event::Wake);
             }
         })?,
         bus::watch_env(session, keys, move |alive| {
@@ -464,6 +469,7 @@ fn run_loop(
     let mut pending: Option<(Obs, Instant)> = None;
     loop {
         if cancel.load(Ordering::Relaxed) {
+            lock(&shared.core).stopped = true;
             return Ok(());
         }
         let wait = pending.as_ref().map_or(Duration::from_secs(1), |(_, d)| {
@@ -513,6 +519,8 @@ fn run_loop(
                 ev => {
                     if let Some(reason) = c.node.absorb(ev) {
                         tracing::info!(agent = c.node.me, reason, "leaving");
+                        // Decided under the lock: no step on the receive thread after it.
+                        c.stopped = true;
                         return Ok(());
                     }
                 }
@@ -529,7 +537,10 @@ fn run_loop(
             };
             if ready {
                 if let Some((obs, _)) = pending.take() {
-                    c.node.step(&obs, &mut c.pubs, faults)?;
+                    if let Err(e) = c.node.step(&obs, &mut c.pubs, faults) {
+                        c.stopped = true;
+                        return Err(e);
+                    }
                     c.slow_steps += 1;
                 }
             }
@@ -687,7 +698,9 @@ pub fn run(args: Args) -> Result<()> {
     tracing::info!(agent = me, run = %args.run, env = %info.env, comm = cfg.base.comm.as_str(), k = cfg.k, copies = spec.copies, "joined");
 
     let result = run_loop(&shared, &rx, faults.as_ref(), &cancel);
-    // Leave cleanly whatever happened: checkpoint, metrics, a last status.
+    // Leave cleanly whatever happened: checkpoint, metrics, a last status. A step that
+    // panicked may have left the learner half-updated: no checkpoint of that.
+    let panicked = shared.core.is_poisoned();
     let mut core = lock(&shared.core);
     core.stopped = true;
     let Core {
@@ -697,7 +710,12 @@ pub fn run(args: Args) -> Result<()> {
         slow_steps,
         ..
     } = &mut *core;
-    if let Err(e) = node.checkpoint() {
+    if panicked {
+        tracing::error!(
+            agent = me,
+            "a step panicked: no final checkpoint (the last one stays)"
+        );
+    } else if let Err(e) = node.checkpoint() {
         tracing::error!(agent = me, error = %e, "final checkpoint failed");
     }
     node.metrics.sync().ok();
