@@ -300,6 +300,23 @@ fn has_avx2() -> bool {
     }
 }
 
+/// Runs `f` (whose callees are all `#[inline(always)]`) compiled for AVX2 when `wide`,
+/// else in the portable build.
+#[inline(always)]
+fn in_build<R>(wide: bool, f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    if wide {
+        #[target_feature(enable = "avx2")]
+        unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        // SAFETY: `wide` is only ever true where the CPU has AVX2 (`has_avx2`).
+        return unsafe { avx2(f) };
+    }
+    let _ = wide;
+    f()
+}
+
 impl ActNet {
     /// Copies the weights of a policy of `shape` out of its variables (as named by
     /// [`crate::net::Policy::new`]).
@@ -357,18 +374,8 @@ impl ActNet {
     /// (rows × obs_in) into `z` (rows × hidden): the representations a codebook refit
     /// clusters.
     pub fn encode(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if self.wide {
-            // SAFETY: `wide` is only ever true where the CPU has AVX2 (`has_avx2`).
-            return unsafe { self.encode_avx2(obs, rows, z) };
-        }
-        self.encode_rows(obs, rows, z)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn encode_avx2(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
-        self.encode_rows(obs, rows, z)
+        let wide = self.wide;
+        in_build(wide, || self.encode_rows(obs, rows, z))
     }
 
     #[inline(always)]
@@ -399,26 +406,10 @@ impl ActNet {
         probs: &mut [f32],
         values: &mut [f32],
     ) {
-        #[cfg(target_arch = "x86_64")]
-        if self.wide {
-            // SAFETY: `wide` is only ever true where the CPU has AVX2 (`has_avx2`).
-            return unsafe { self.forward_avx2(obs, msg, copies, z, probs, values) };
-        }
-        self.forward_rows(obs, msg, copies, z, probs, values)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn forward_avx2(
-        &mut self,
-        obs: &[f32],
-        msg: &[f32],
-        copies: usize,
-        z: &mut [f32],
-        probs: &mut [f32],
-        values: &mut [f32],
-    ) {
-        self.forward_rows(obs, msg, copies, z, probs, values)
+        let wide = self.wide;
+        in_build(wide, || {
+            self.forward_rows(obs, msg, copies, z, probs, values)
+        })
     }
 
     #[inline(always)]

@@ -271,15 +271,8 @@ fn subscribe(
 ) -> Result<Vec<Subscriber<()>>> {
     let me = shared.me;
     let n = expect.agents.unwrap_or(0);
-    let (s0, s1, s2, s3, s4, s5, s6) = (
-        shared.clone(),
-        shared.clone(),
-        shared.clone(),
-        shared.clone(),
-        shared.clone(),
-        shared.clone(),
-        shared.clone(),
-    );
+    // One handle per callback.
+    let [s0, s1, s2, s3, s4, s5, s6] = std::array::from_fn(|_| shared.clone());
     let step_faults = faults.clone();
     Ok(vec![
         bus::subscribe(

@@ -563,8 +563,6 @@ impl EpisodeOutbox {
         };
         encode_into(&stats, &mut self.buf);
         bus.episodes(&self.buf);
-        self.episodes = stats.episodes;
-        self.episodes.clear();
         self.sent = Instant::now();
     }
 }
