@@ -3,8 +3,9 @@
 //! rollouts and benchmarks ([`rollout`]), and the lock-step server ([`server`]) that
 //! serves them to agent processes over zenoh.
 //!
-//! Everything but [`zenoh_bus`] works in-process without zenoh; [`server::run`] takes
-//! its transport as a [`server::ServerBus`] and a channel of [`server::Event`]s.
+//! Everything but [`zenoh_bus`] works in-process without zenoh; a [`server::Server`] takes
+//! its transport as a [`server::ServerBus`] (outgoing) and [`server::Event`]s handed to
+//! [`server::Server::handle`] (incoming).
 
 pub mod cli;
 pub mod envs;

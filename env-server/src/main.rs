@@ -8,7 +8,7 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use env_server::cli::EnvArgs;
-use env_server::server::{self, ServeConfig};
+use env_server::server::{ServeConfig, Server};
 use env_server::vec_env::VecEnv;
 use env_server::zenoh_bus::ZenohServerBus;
 use protocol::{Expect, Keys, RunInfo, MAX_COPIES};
@@ -245,7 +245,6 @@ fn serve(a: ServeArgs) -> Result<()> {
             .context("installing signal handlers")?;
     }
     let session = bus::open(&a.zenoh).context("opening the zenoh session")?;
-    let (tx, rx) = std::sync::mpsc::channel();
     let expect = Expect {
         agents: Some(spec.agents),
         copies: Some(a.copies),
@@ -262,9 +261,14 @@ fn serve(a: ServeArgs) -> Result<()> {
         max_steps: spec.max_steps,
         train_steps: a.train_steps,
     };
-    let zbus = ZenohServerBus::new(&session, &keys, &info, expect, tx)?;
+    let zbus = Arc::new(ZenohServerBus::new(&session, &keys, spec.agents)?);
+    let server = Arc::new(Server::new(&cfg, zbus.clone(), cancel)?);
+    let listening = {
+        let s = server.clone();
+        zbus.listen(&session, &keys, &info, expect, move |ev| s.handle(ev))?
+    };
     tracing::info!(run = %a.run, env = spec.name.as_str(), agents = spec.agents, copies = a.copies, "serving");
-    let report = server::run(&cfg, &zbus, &rx, &cancel)?;
+    let report = server.run()?;
     tracing::info!(
         steps = report.steps,
         episodes = report.counters.episodes,
@@ -274,6 +278,8 @@ fn serve(a: ServeArgs) -> Result<()> {
     );
     // Give the shutdown message time to leave before the session closes.
     std::thread::sleep(Duration::from_millis(200));
+    drop(listening);
+    drop(server);
     drop(zbus);
     bus::close(session, Duration::from_secs(2));
     Ok(())

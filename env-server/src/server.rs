@@ -1,16 +1,21 @@
 //! The lock-step server of DESIGN §4, independent of the transport.
 //!
-//! [`run`] steps a [`VecEnv`] for the agents that talk to it through a [`ServerBus`]
-//! (outgoing payloads) and a channel of [`Event`]s (incoming actions, statuses and
-//! presence changes, already decoded and validated by the receive path). It publishes each
-//! agent only its own observation, steps when every present agent has answered or its
-//! deadline passed (a missing action becomes the no-op and is counted), waits for agents
-//! that announced an update (bounded by the update timeout), and does not wait for agents
-//! that vanished from liveliness. The zenoh side lives in [`crate::zenoh_bus`].
+//! A [`Server`] steps a [`VecEnv`] for the agents that talk to it through a [`ServerBus`]
+//! (outgoing payloads) and [`Server::handle`] (incoming actions, statuses and presence
+//! changes as [`Event`]s, already decoded and validated by the receive path). It publishes
+//! each agent only its own observation, steps when every present agent has answered or
+//! its deadline passed (a missing action becomes the no-op and is counted), waits for
+//! agents that announced an update (bounded by the update timeout), and does not wait for
+//! agents that vanished from liveliness. The zenoh side lives in [`crate::zenoh_bus`].
+//!
+//! The state sits behind one lock. The action that completes an ordinary round closes it
+//! on the receive thread that delivered it (step, then the next observations), so the
+//! lock-step has no thread hand-off on the env side; [`Server::run`]'s step loop handles
+//! the rest: joining, deadlines, agents that update or vanish, the end of the run.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use protocol::{
@@ -194,324 +199,602 @@ struct Peer {
     since: Instant,
 }
 
-/// Runs the lock-step loop until the budget is spent or `cancel` is set.
-pub fn run(
-    cfg: &ServeConfig,
-    bus: &dyn ServerBus,
-    events: &Receiver<Event>,
-    cancel: &AtomicBool,
-) -> Result<ServeReport> {
-    let mut venv = VecEnv::new(&cfg.env, cfg.copies, cfg.seed)?;
-    let spec = venv.spec().clone();
-    let n = spec.agents;
-    let b = cfg.copies;
-    let noop = spec.noop_action;
-    if cfg.train_steps == 0 && cfg.eval_episodes == 0 {
-        return Err(Error::InvalidConfig(
-            "nothing to do: both the training budget and the evaluation episodes are 0".into(),
-        ));
-    }
-    let mut episodes_out = EpisodeWriter::open(cfg.run_dir.as_ref(), n)?;
+/// Where the server is in its run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Stage {
+    /// Waiting for every agent to be present.
+    Joining,
+    /// Lock-stepping: a round (observations out, actions coming in) is open.
+    Stepping,
+    /// The run ended (budget spent, interrupted or failed); events are ignored.
+    Done,
+}
 
-    let now = Instant::now();
-    let mut peers = vec![
-        Peer {
-            present: false,
-            state: AgentState::Acting,
-            since: now,
+/// The lock-step server of DESIGN §4. The receive path hands it each event with
+/// [`Server::handle`]; [`Server::run`] (the step loop, on the caller's thread) waits for the
+/// agents, handles deadlines, phase changes and the end. An ordinary round is closed by
+/// the event that completes it: the last action steps the copies and publishes the next
+/// observations on the receive thread, with no hand-off to the step loop.
+pub struct Server {
+    core: Mutex<Core>,
+    wake: Condvar,
+    bus: Arc<dyn ServerBus + Send + Sync>,
+    cancel: Arc<AtomicBool>,
+}
+
+impl Server {
+    /// Builds the environment and the run folder's `episodes.csv` for `cfg`, publishing
+    /// through `bus`; `cancel` ends the run early (as interrupted).
+    pub fn new(
+        cfg: &ServeConfig,
+        bus: Arc<dyn ServerBus + Send + Sync>,
+        cancel: Arc<AtomicBool>,
+    ) -> Result<Self> {
+        Ok(Self {
+            core: Mutex::new(Core::new(cfg)?),
+            wake: Condvar::new(),
+            bus,
+            cancel,
+        })
+    }
+
+    /// Takes one event from the receive path. An action that completes an ordinary round
+    /// closes it here (steps the copies, publishes the next observations); anything that
+    /// can change what the step loop waits for wakes it.
+    pub fn handle(&self, ev: Event) {
+        let Ok(mut c) = self.core.lock() else {
+            return;
         };
-        n
-    ];
-    wait_for_agents(cfg, events, &mut peers, cancel)?;
-
-    let mut counters = EnvCounters {
-        missed_actions: vec![0; n],
-        absent_steps: vec![0; n],
-        ..Default::default()
-    };
-    let mut report = ServeReport {
-        env: spec.name.as_str().to_owned(),
-        agents: n,
-        copies: b,
-        ..Default::default()
-    };
-
-    let train_lock_steps = cfg.train_steps.div_ceil(b as u64);
-    let mut phase = if train_lock_steps > 0 {
-        Phase::Train
-    } else {
-        Phase::Eval
-    };
-    venv.reset_all();
-    let mut dones = vec![phase == Phase::Eval; b];
-    // Whether the episode that ended in each copy at the last step was a success.
-    let mut successes = vec![false; b];
-    let mut rewards = vec![vec![0.0f32; b]; n];
-    let mut missed = vec![false; n];
-    let mut actions = vec![noop; b * n];
-    let mut answered = vec![false; n];
-    let mut buf = Vec::with_capacity(b * spec.obs_dim + 64);
-    let mut obs = Obs {
-        step: 0,
-        phase,
-        obs: Vec::with_capacity(b * spec.obs_dim),
-        rewards: Vec::with_capacity(b),
-        dones: Vec::with_capacity(b),
-        successes: Vec::with_capacity(b),
-        missed: false,
-    };
-    let mut train_acc = Acc::default();
-    // The last tenth of the training lock-steps, for `train_last`, and the very last
-    // episode in case none ended in it (constant memory, whatever the budget).
-    let tail_from = train_lock_steps - train_lock_steps / 10;
-    let mut train_tail = Acc::default();
-    let mut train_final: Option<(f64, bool, u32)> = None;
-    let mut eval_acc = Acc::default();
-    let mut eval_active: Vec<bool> = Vec::new();
-    let mut eval_started = 0u64;
-    let mut latencies = LatencyHist::default();
-    // Finished episodes not yet on the bus: they go out with the counters' cadence (or
-    // when a payload would be full, or at a phase change), not one payload per lock-step.
-    let mut outbox = EpisodeOutbox::new(phase);
-    let train_start = Instant::now();
-    // Set at the end of the first evaluation lock-step; the steps after it are counted.
-    let mut eval_clock: Option<Instant> = None;
-    let mut last_counters = Instant::now();
-    let mut step: u64 = 0;
-    let mut closing_rounds: u64 = 0;
-    if phase == Phase::Eval {
-        (eval_active, eval_started) = start_eval(b, cfg.eval_episodes);
+        let act = matches!(ev, Event::Act { .. });
+        c.absorb(ev);
+        if !act {
+            drop(c);
+            self.wake.notify_one();
+            return;
+        }
+        if c.stage != Stage::Stepping
+            || c.failed.is_some()
+            || self.cancel.load(Ordering::Relaxed)
+            || c.next_deadline(Instant::now()).is_some()
+        {
+            // Still waiting (the step loop's deadline stands), or not stepping.
+            return;
+        }
+        match c.close_round(&*self.bus) {
+            Ok(true) => {
+                c.fast_rounds += 1;
+                c.publish(&*self.bus);
+                return;
+            }
+            Ok(false) => c.stage = Stage::Done,
+            Err(e) => c.failed = Some(e),
+        }
+        drop(c);
+        self.wake.notify_one();
     }
 
-    loop {
-        if cancel.load(Ordering::Relaxed) {
-            report.interrupted = true;
-            break;
+    /// Runs the lock-step loop until the budget is spent or `cancel` is set, and returns
+    /// (and writes to the run folder) what the run did.
+    pub fn run(&self) -> Result<ServeReport> {
+        let bus = &*self.bus;
+        let mut c = self.lock()?;
+        let start = Instant::now();
+        let mut last_log = start;
+        while c.peers.iter().any(|p| !p.present) && !self.cancel.load(Ordering::Relaxed) {
+            let missing: Vec<usize> = (0..c.n).filter(|&k| !c.peers[k].present).collect();
+            if let Some(t) = c.cfg.join_timeout {
+                if start.elapsed() > t {
+                    return Err(Error::InvalidConfig(format!(
+                        "agents {missing:?} did not join within {t:?}"
+                    )));
+                }
+            }
+            if last_log.elapsed() > Duration::from_secs(5) {
+                tracing::info!(?missing, "waiting for agents to join");
+                last_log = Instant::now();
+            }
+            c = self.wait(c, Duration::from_millis(100))?;
         }
-        // 1. Publish each agent its own observation.
-        for k in 0..n {
-            obs.step = step;
-            obs.phase = phase;
-            obs.obs.clear();
-            obs.obs.extend_from_slice(venv.obs(k));
-            obs.rewards.clear();
-            obs.rewards.extend_from_slice(&rewards[k]);
-            obs.dones.clear();
-            obs.dones.extend_from_slice(&dones);
-            obs.successes.clear();
-            obs.successes.extend_from_slice(&successes);
-            obs.missed = missed[k];
-            encode_into(&obs, &mut buf);
-            bus.obs(k, &buf);
+        if !self.cancel.load(Ordering::Relaxed) {
+            tracing::info!(agents = c.n, "all agents present");
+            c.start(bus);
         }
-        let published = Instant::now();
-        if outbox.due(cfg.counters_every, b) {
-            outbox.flush(bus);
-        }
-        // 2. Collect actions until everyone present answered or their deadline passed.
-        answered.iter_mut().for_each(|a| *a = false);
-        actions.iter_mut().for_each(|a| *a = noop);
-        let mut anyone_updated = false;
         loop {
+            if let Some(e) = c.failed.take() {
+                c.stage = Stage::Done;
+                return Err(e);
+            }
+            if self.cancel.load(Ordering::Relaxed) {
+                c.report.interrupted = true;
+                break;
+            }
+            if c.stage == Stage::Done {
+                break;
+            }
             let now = Instant::now();
-            let mut next: Option<Instant> = None;
-            let mut waiting = false;
-            for (k, p) in peers.iter().enumerate() {
-                if answered[k] || !p.present {
-                    continue;
+            match c.next_deadline(now) {
+                Some(due) => c = self.wait(c, due.saturating_duration_since(now))?,
+                None => {
+                    if !c.close_round(bus)? {
+                        break;
+                    }
+                    c.slow_rounds += 1;
+                    c.publish(bus);
                 }
-                let due = match p.state {
-                    AgentState::Updating => p.since + cfg.update_timeout,
-                    AgentState::Acting => published.max(p.since) + cfg.step_deadline,
-                    AgentState::Leaving => continue,
-                };
-                if due > now {
-                    waiting = true;
-                    next = Some(next.map_or(due, |d: Instant| d.min(due)));
-                }
-            }
-            if !waiting {
-                break;
-            }
-            let timeout = next.map_or(Duration::ZERO, |d| d.saturating_duration_since(now));
-            match events.recv_timeout(timeout) {
-                Ok(ev) => handle_event(
-                    ev,
-                    step,
-                    &mut peers,
-                    &mut answered,
-                    &mut actions,
-                    n,
-                    &mut counters,
-                    &mut anyone_updated,
-                ),
-                Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => {
-                    return Err(Error::Zenoh("the receive path closed".into()))
-                }
-            }
-            if cancel.load(Ordering::Relaxed) {
-                break;
             }
         }
-        if !anyone_updated && peers.iter().all(|p| p.state == AgentState::Acting) {
-            latencies.record(published.elapsed().as_micros().min(u32::MAX as u128) as u32);
+        c.stage = Stage::Done;
+        tracing::debug!(
+            on_receive_thread = c.fast_rounds,
+            in_step_loop = c.slow_rounds,
+            "lock-steps closed"
+        );
+        c.finish(bus)
+    }
+
+    fn lock(&self) -> Result<MutexGuard<'_, Core>> {
+        self.core
+            .lock()
+            .map_err(|_| Error::Zenoh("a lock-step panicked on the receive thread".into()))
+    }
+
+    /// Waits up to `d` for [`Server::handle`] to wake the step loop (the cancel flag is
+    /// looked at at least every 100 ms).
+    fn wait<'a>(&self, c: MutexGuard<'a, Core>, d: Duration) -> Result<MutexGuard<'a, Core>> {
+        let d = d.min(Duration::from_millis(100));
+        match self.wake.wait_timeout(c, d) {
+            Ok((c, _)) => Ok(c),
+            Err(_) => Err(Error::Zenoh(
+                "a lock-step panicked on the receive thread".into(),
+            )),
+        }
+    }
+}
+
+/// The server's state: the copies, the agents' answers, the counters and the figures.
+struct Core {
+    cfg: ServeConfig,
+    stage: Stage,
+    venv: VecEnv,
+    n: usize,
+    b: usize,
+    noop: u8,
+    peers: Vec<Peer>,
+    counters: EnvCounters,
+    report: ServeReport,
+    train_lock_steps: u64,
+    phase: Phase,
+    dones: Vec<bool>,
+    /// Whether the episode that ended in each copy at the last step was a success.
+    successes: Vec<bool>,
+    rewards: Vec<Vec<f32>>,
+    missed: Vec<bool>,
+    actions: Vec<u8>,
+    answered: Vec<bool>,
+    anyone_updated: bool,
+    /// When the open round's observations went out.
+    published: Instant,
+    buf: Vec<u8>,
+    obs: Obs,
+    train_acc: Acc,
+    /// The last tenth of the training lock-steps, for `train_last`, and the very last
+    /// episode in case none ended in it (constant memory, whatever the budget).
+    tail_from: u64,
+    train_tail: Acc,
+    train_final: Option<(f64, bool, u32)>,
+    eval_acc: Acc,
+    eval_active: Vec<bool>,
+    eval_started: u64,
+    latencies: LatencyHist,
+    /// Finished episodes not yet on the bus: they go out with the counters' cadence (or
+    /// when a payload would be full, or at a phase change), not one payload per lock-step.
+    outbox: EpisodeOutbox,
+    train_start: Instant,
+    /// Set at the end of the first evaluation lock-step; the steps after it are counted.
+    eval_clock: Option<Instant>,
+    last_counters: Instant,
+    step: u64,
+    closing_rounds: u64,
+    episodes_out: EpisodeWriter,
+    /// A round closed on the receive thread failed; the step loop returns it.
+    failed: Option<Error>,
+    fast_rounds: u64,
+    slow_rounds: u64,
+}
+
+impl Core {
+    fn new(cfg: &ServeConfig) -> Result<Self> {
+        let venv = VecEnv::new(&cfg.env, cfg.copies, cfg.seed)?;
+        let spec = venv.spec().clone();
+        let n = spec.agents;
+        let b = cfg.copies;
+        if cfg.train_steps == 0 && cfg.eval_episodes == 0 {
+            return Err(Error::InvalidConfig(
+                "nothing to do: both the training budget and the evaluation episodes are 0".into(),
+            ));
+        }
+        let episodes_out = EpisodeWriter::open(cfg.run_dir.as_ref(), n)?;
+        let now = Instant::now();
+        let train_lock_steps = cfg.train_steps.div_ceil(b as u64);
+        let phase = if train_lock_steps > 0 {
+            Phase::Train
+        } else {
+            Phase::Eval
+        };
+        Ok(Self {
+            cfg: cfg.clone(),
+            stage: Stage::Joining,
+            n,
+            b,
+            noop: spec.noop_action,
+            peers: vec![
+                Peer {
+                    present: false,
+                    state: AgentState::Acting,
+                    since: now,
+                };
+                n
+            ],
+            counters: EnvCounters {
+                missed_actions: vec![0; n],
+                absent_steps: vec![0; n],
+                ..Default::default()
+            },
+            report: ServeReport {
+                env: spec.name.as_str().to_owned(),
+                agents: n,
+                copies: b,
+                ..Default::default()
+            },
+            train_lock_steps,
+            phase,
+            dones: vec![phase == Phase::Eval; b],
+            successes: vec![false; b],
+            rewards: vec![vec![0.0f32; b]; n],
+            missed: vec![false; n],
+            actions: vec![spec.noop_action; b * n],
+            answered: vec![false; n],
+            anyone_updated: false,
+            published: now,
+            buf: Vec::with_capacity(b * spec.obs_dim + 64),
+            obs: Obs {
+                step: 0,
+                phase,
+                obs: Vec::with_capacity(b * spec.obs_dim),
+                rewards: Vec::with_capacity(b),
+                dones: Vec::with_capacity(b),
+                successes: Vec::with_capacity(b),
+                missed: false,
+            },
+            train_acc: Acc::default(),
+            tail_from: train_lock_steps - train_lock_steps / 10,
+            train_tail: Acc::default(),
+            train_final: None,
+            eval_acc: Acc::default(),
+            eval_active: Vec::new(),
+            eval_started: 0,
+            latencies: LatencyHist::default(),
+            outbox: EpisodeOutbox::new(phase),
+            train_start: now,
+            eval_clock: None,
+            last_counters: now,
+            step: 0,
+            closing_rounds: 0,
+            episodes_out,
+            failed: None,
+            fast_rounds: 0,
+            slow_rounds: 0,
+            venv,
+        })
+    }
+
+    /// Everyone is present: the first observations go out.
+    fn start(&mut self, bus: &dyn ServerBus) {
+        self.stage = Stage::Stepping;
+        self.venv.reset_all();
+        if self.phase == Phase::Eval {
+            (self.eval_active, self.eval_started) = start_eval(self.b, self.cfg.eval_episodes);
+        }
+        self.train_start = Instant::now();
+        self.last_counters = Instant::now();
+        self.publish(bus);
+    }
+
+    /// Opens a round: publishes each agent its own observation.
+    fn publish(&mut self, bus: &dyn ServerBus) {
+        let obs = &mut self.obs;
+        for k in 0..self.n {
+            obs.step = self.step;
+            obs.phase = self.phase;
+            obs.obs.clear();
+            obs.obs.extend_from_slice(self.venv.obs(k));
+            obs.rewards.clear();
+            obs.rewards.extend_from_slice(&self.rewards[k]);
+            obs.dones.clear();
+            obs.dones.extend_from_slice(&self.dones);
+            obs.successes.clear();
+            obs.successes.extend_from_slice(&self.successes);
+            obs.missed = self.missed[k];
+            encode_into(obs, &mut self.buf);
+            bus.obs(k, &self.buf);
+        }
+        self.published = Instant::now();
+        if self.outbox.due(self.cfg.counters_every, self.b) {
+            self.outbox.flush(bus);
+        }
+        self.answered.iter_mut().for_each(|a| *a = false);
+        let noop = self.noop;
+        self.actions.iter_mut().for_each(|a| *a = noop);
+        self.anyone_updated = false;
+    }
+
+    /// When the open round must be closed at the latest if some agent present has not
+    /// answered (its deadline); `None` once everyone present answered or every deadline
+    /// passed.
+    fn next_deadline(&self, now: Instant) -> Option<Instant> {
+        let mut next: Option<Instant> = None;
+        for (k, p) in self.peers.iter().enumerate() {
+            if self.answered[k] || !p.present {
+                continue;
+            }
+            let due = match p.state {
+                AgentState::Updating => p.since + self.cfg.update_timeout,
+                AgentState::Acting => self.published.max(p.since) + self.cfg.step_deadline,
+                AgentState::Leaving => continue,
+            };
+            if due > now {
+                next = Some(next.map_or(due, |d: Instant| d.min(due)));
+            }
+        }
+        next
+    }
+
+    /// Applies an event of the receive path.
+    fn absorb(&mut self, ev: Event) {
+        match self.stage {
+            Stage::Done => {}
+            Stage::Joining => match ev {
+                Event::Presence { agent, alive } => {
+                    if let Some(p) = self.peers.get_mut(agent) {
+                        p.present = alive;
+                    }
+                }
+                Event::Status { agent, state } => {
+                    if let Some(p) = self.peers.get_mut(agent) {
+                        p.state = state;
+                    }
+                }
+                Event::Act { .. } => {}
+            },
+            Stage::Stepping => self.absorb_stepping(ev),
+        }
+    }
+
+    fn absorb_stepping(&mut self, ev: Event) {
+        let n = self.n;
+        match ev {
+            Event::Act {
+                agent,
+                step: s,
+                actions: a,
+            } => {
+                if s != self.step {
+                    self.counters.late_actions += 1;
+                    return;
+                }
+                if agent >= n || self.answered[agent] {
+                    return;
+                }
+                for (c, &x) in a.iter().enumerate() {
+                    self.actions[c * n + agent] = x;
+                }
+                self.answered[agent] = true;
+                // An answer proves presence, even before the liveliness token arrives.
+                let p = &mut self.peers[agent];
+                if !p.present {
+                    p.present = true;
+                    p.state = AgentState::Acting;
+                    p.since = Instant::now();
+                }
+            }
+            Event::Status { agent, state } => {
+                if let Some(p) = self.peers.get_mut(agent) {
+                    if state == AgentState::Updating {
+                        self.anyone_updated = true;
+                    }
+                    p.state = state;
+                    p.since = Instant::now();
+                }
+            }
+            Event::Presence { agent, alive } => {
+                if let Some(p) = self.peers.get_mut(agent) {
+                    if p.present != alive {
+                        tracing::info!(agent, alive, step = self.step, "agent presence changed");
+                    }
+                    p.present = alive;
+                    p.state = AgentState::Acting;
+                    p.since = Instant::now();
+                }
+            }
+        }
+    }
+
+    /// Closes the open round (everyone answered or their deadlines passed): counts the
+    /// missing actions, steps every copy, switches to evaluation at the end of the
+    /// training budget. Returns whether the run goes on (the caller then publishes).
+    fn close_round(&mut self, bus: &dyn ServerBus) -> Result<bool> {
+        let n = self.n;
+        let b = self.b;
+        if !self.anyone_updated && self.peers.iter().all(|p| p.state == AgentState::Acting) {
+            self.latencies
+                .record(self.published.elapsed().as_micros().min(u32::MAX as u128) as u32);
         }
         for k in 0..n {
-            missed[k] = false;
-            if !answered[k] {
-                if peers[k].present && peers[k].state != AgentState::Leaving {
-                    counters.missed_actions[k] += 1;
-                    missed[k] = true;
-                    tracing::debug!(agent = k, step, "action missed the deadline; no-op");
+            self.missed[k] = false;
+            if !self.answered[k] {
+                if self.peers[k].present && self.peers[k].state != AgentState::Leaving {
+                    self.counters.missed_actions[k] += 1;
+                    self.missed[k] = true;
+                    tracing::debug!(
+                        agent = k,
+                        step = self.step,
+                        "action missed the deadline; no-op"
+                    );
                 } else {
-                    counters.absent_steps[k] += 1;
+                    self.counters.absent_steps[k] += 1;
                 }
             }
         }
         // The observation after the last training step closes the agents' last rollout
         // (its rewards and dones complete the final transition and trigger the update);
         // the actions that answer it are not applied.
-        if phase == Phase::Train && step >= train_lock_steps {
-            report.train_seconds = train_start.elapsed().as_secs_f64();
-            report.train_env_steps = counters.env_steps;
+        if self.phase == Phase::Train && self.step >= self.train_lock_steps {
+            self.report.train_seconds = self.train_start.elapsed().as_secs_f64();
+            self.report.train_env_steps = self.counters.env_steps;
             // Step numbers stay monotonic on the bus; the counters count env steps only.
-            step += 1;
-            closing_rounds += 1;
-            if cfg.eval_episodes == 0 {
-                break;
+            self.step += 1;
+            self.closing_rounds += 1;
+            if self.cfg.eval_episodes == 0 {
+                return Ok(false);
             }
-            tracing::info!(step, "training budget spent; evaluating");
-            phase = Phase::Eval;
-            venv.reset_all();
-            dones.iter_mut().for_each(|d| *d = true);
-            successes.iter_mut().for_each(|s| *s = false);
-            rewards
+            tracing::info!(step = self.step, "training budget spent; evaluating");
+            self.phase = Phase::Eval;
+            self.venv.reset_all();
+            self.dones.iter_mut().for_each(|d| *d = true);
+            self.successes.iter_mut().for_each(|s| *s = false);
+            self.rewards
                 .iter_mut()
                 .for_each(|r| r.iter_mut().for_each(|x| *x = 0.0));
-            missed.iter_mut().for_each(|m| *m = false);
-            (eval_active, eval_started) = start_eval(b, cfg.eval_episodes);
-            continue;
+            self.missed.iter_mut().for_each(|m| *m = false);
+            (self.eval_active, self.eval_started) = start_eval(b, self.cfg.eval_episodes);
+            return Ok(true);
         }
-        // 3. Step every copy.
-        let records = venv.step(&actions);
+        // Step every copy.
+        let records = self.venv.step(&self.actions);
         let mut finished = Vec::new();
-        successes.iter_mut().for_each(|s| *s = false);
+        self.successes.iter_mut().for_each(|s| *s = false);
         for r in records {
-            successes[r.copy] = r.success;
+            self.successes[r.copy] = r.success;
             let ep = Episode {
                 copy: r.copy as u32,
                 returns: r.returns.clone(),
                 success: r.success,
                 steps: r.steps,
             };
-            match phase {
+            match self.phase {
                 Phase::Train => {
-                    train_acc.add(&r.returns, r.success, r.steps);
-                    if step >= tail_from {
-                        train_tail.add(&r.returns, r.success, r.steps);
+                    self.train_acc.add(&r.returns, r.success, r.steps);
+                    if self.step >= self.tail_from {
+                        self.train_tail.add(&r.returns, r.success, r.steps);
                     }
                     let mean = r.returns.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
-                    train_final = Some((mean, r.success, r.steps));
+                    self.train_final = Some((mean, r.success, r.steps));
                     finished.push(ep);
                 }
                 Phase::Eval => {
-                    if eval_active[r.copy] {
-                        eval_acc.add(&r.returns, r.success, r.steps);
+                    if self.eval_active[r.copy] {
+                        self.eval_acc.add(&r.returns, r.success, r.steps);
                         finished.push(ep);
-                        if eval_started < cfg.eval_episodes {
-                            eval_started += 1;
+                        if self.eval_started < self.cfg.eval_episodes {
+                            self.eval_started += 1;
                         } else {
-                            eval_active[r.copy] = false;
+                            self.eval_active[r.copy] = false;
                         }
                     }
                 }
             }
         }
-        counters.episodes += finished.len() as u64;
+        self.counters.episodes += finished.len() as u64;
         if !finished.is_empty() {
-            episodes_out.write(step, phase, &finished)?;
+            self.episodes_out.write(self.step, self.phase, &finished)?;
             // For the launcher and other observers (the agents read the outcomes from
             // their observations' flags), batched and sent after the next observations,
             // off the lock-step's critical path.
-            outbox.add(bus, step, phase, finished);
+            self.outbox.add(bus, self.step, self.phase, finished);
         }
-        let r = venv.rewards();
-        for (k, rk) in rewards.iter_mut().enumerate() {
+        let r = self.venv.rewards();
+        for (k, rk) in self.rewards.iter_mut().enumerate() {
             for (c, x) in rk.iter_mut().enumerate() {
                 *x = r[c * n + k];
             }
         }
-        dones.copy_from_slice(venv.dones());
-        step += 1;
-        counters.step = step - closing_rounds;
-        if phase == Phase::Train {
-            counters.env_steps += b as u64;
+        self.dones.copy_from_slice(self.venv.dones());
+        self.step += 1;
+        self.counters.step = self.step - self.closing_rounds;
+        if self.phase == Phase::Train {
+            self.counters.env_steps += b as u64;
         }
-        counters.malformed = bus.malformed();
-        if last_counters.elapsed() >= cfg.counters_every {
-            bus.counters(&encode(&counters));
-            last_counters = Instant::now();
-            episodes_out.flush()?;
+        self.counters.malformed = bus.malformed();
+        if self.last_counters.elapsed() >= self.cfg.counters_every {
+            bus.counters(&encode(&self.counters));
+            self.last_counters = Instant::now();
+            self.episodes_out.flush()?;
         }
-        // 4. The end of the evaluation.
-        if phase == Phase::Eval {
-            match eval_clock {
-                None => eval_clock = Some(Instant::now()),
-                Some(_) => report.eval_lock_steps += 1,
+        // The end of the evaluation.
+        if self.phase == Phase::Eval {
+            match self.eval_clock {
+                None => self.eval_clock = Some(Instant::now()),
+                Some(_) => self.report.eval_lock_steps += 1,
             }
-            let out_of_time = cfg
+            let out_of_time = self
+                .cfg
                 .eval_time_limit
-                .zip(eval_clock)
+                .zip(self.eval_clock)
                 .is_some_and(|(limit, t)| t.elapsed() >= limit);
-            if eval_acc.n >= cfg.eval_episodes || out_of_time {
-                break;
+            if self.eval_acc.n >= self.cfg.eval_episodes || out_of_time {
+                return Ok(false);
             }
         }
+        Ok(true)
     }
-    outbox.flush(bus);
-    if phase == Phase::Train && report.train_seconds == 0.0 {
-        report.train_seconds = train_start.elapsed().as_secs_f64();
-        report.train_env_steps = counters.env_steps;
-    }
-    if let Some(t) = eval_clock {
-        report.eval_seconds = t.elapsed().as_secs_f64();
-    }
-    report.steps = step - closing_rounds;
-    report.train = train_acc.summary();
-    report.train_last = match train_final {
-        Some((r, s, t)) if train_tail.n == 0 => {
-            let mut last = Acc::default();
-            last.add(&[r as f32], s, t);
-            last.summary()
+
+    /// The end of the run: the last episodes and counters, the shutdown, `env-stats.json`.
+    fn finish(&mut self, bus: &dyn ServerBus) -> Result<ServeReport> {
+        self.outbox.flush(bus);
+        let report = &mut self.report;
+        if self.phase == Phase::Train && report.train_seconds == 0.0 {
+            report.train_seconds = self.train_start.elapsed().as_secs_f64();
+            report.train_env_steps = self.counters.env_steps;
         }
-        _ => train_tail.summary(),
-    };
-    if phase == Phase::Eval && !report.interrupted {
-        report.eval = Some(eval_acc.summary());
+        if let Some(t) = self.eval_clock {
+            report.eval_seconds = t.elapsed().as_secs_f64();
+        }
+        report.steps = self.step - self.closing_rounds;
+        report.train = self.train_acc.summary();
+        report.train_last = match self.train_final {
+            Some((r, s, t)) if self.train_tail.n == 0 => {
+                let mut last = Acc::default();
+                last.add(&[r as f32], s, t);
+                last.summary()
+            }
+            _ => self.train_tail.summary(),
+        };
+        if self.phase == Phase::Eval && !report.interrupted {
+            report.eval = Some(self.eval_acc.summary());
+        }
+        self.counters.malformed = bus.malformed();
+        report.counters = self.counters.clone();
+        report.lockstep = Latency {
+            samples: self.latencies.len(),
+            p50_us: self.latencies.quantile(0.5).unwrap_or(0.0),
+            p99_us: self.latencies.quantile(0.99).unwrap_or(0.0),
+        };
+        report.peak_rss_kb = peak_rss_kb();
+        bus.counters(&encode(&self.counters));
+        let reason = if report.interrupted {
+            "interrupted"
+        } else {
+            "done"
+        };
+        bus.control(&encode(&Control::Shutdown {
+            reason: reason.into(),
+        }));
+        self.episodes_out.flush()?;
+        if let Some(dir) = &self.cfg.run_dir {
+            write_json_atomic(&dir.join("env-stats.json"), &*report)?;
+        }
+        Ok(report.clone())
     }
-    counters.malformed = bus.malformed();
-    report.counters = counters.clone();
-    report.lockstep = Latency {
-        samples: latencies.len(),
-        p50_us: latencies.quantile(0.5).unwrap_or(0.0),
-        p99_us: latencies.quantile(0.99).unwrap_or(0.0),
-    };
-    report.peak_rss_kb = peak_rss_kb();
-    bus.counters(&encode(&counters));
-    let reason = if report.interrupted {
-        "interrupted"
-    } else {
-        "done"
-    };
-    bus.control(&encode(&Control::Shutdown {
-        reason: reason.into(),
-    }));
-    episodes_out.flush()?;
-    if let Some(dir) = &cfg.run_dir {
-        write_json_atomic(&dir.join("env-stats.json"), &report)?;
-    }
-    Ok(report)
 }
 
 /// Finished episodes waiting to go on the bus as one [`EpisodeStats`] (one phase each).
@@ -571,111 +854,6 @@ fn start_eval(copies: usize, episodes: u64) -> (Vec<bool>, u64) {
     let active: Vec<bool> = (0..copies).map(|c| (c as u64) < episodes).collect();
     let started = (copies as u64).min(episodes);
     (active, started)
-}
-
-#[allow(clippy::too_many_arguments)]
-fn handle_event(
-    ev: Event,
-    step: u64,
-    peers: &mut [Peer],
-    answered: &mut [bool],
-    actions: &mut [u8],
-    n: usize,
-    counters: &mut EnvCounters,
-    anyone_updated: &mut bool,
-) {
-    match ev {
-        Event::Act {
-            agent,
-            step: s,
-            actions: a,
-        } => {
-            if s != step {
-                counters.late_actions += 1;
-                return;
-            }
-            if agent >= n || answered[agent] {
-                return;
-            }
-            for (c, &x) in a.iter().enumerate() {
-                actions[c * n + agent] = x;
-            }
-            answered[agent] = true;
-            // An answer proves presence, even before the liveliness token arrives.
-            if !peers[agent].present {
-                peers[agent].present = true;
-                peers[agent].state = AgentState::Acting;
-                peers[agent].since = Instant::now();
-            }
-        }
-        Event::Status { agent, state } => {
-            if let Some(p) = peers.get_mut(agent) {
-                if state == AgentState::Updating {
-                    *anyone_updated = true;
-                }
-                p.state = state;
-                p.since = Instant::now();
-            }
-        }
-        Event::Presence { agent, alive } => {
-            if let Some(p) = peers.get_mut(agent) {
-                if p.present != alive {
-                    tracing::info!(agent, alive, step, "agent presence changed");
-                }
-                p.present = alive;
-                p.state = AgentState::Acting;
-                p.since = Instant::now();
-            }
-        }
-    }
-}
-
-fn wait_for_agents(
-    cfg: &ServeConfig,
-    events: &Receiver<Event>,
-    peers: &mut [Peer],
-    cancel: &AtomicBool,
-) -> Result<()> {
-    let start = Instant::now();
-    let mut last_log = Instant::now();
-    let missing = |peers: &[Peer]| -> Vec<usize> {
-        (0..peers.len()).filter(|&k| !peers[k].present).collect()
-    };
-    while !peers.iter().all(|p| p.present) {
-        if cancel.load(Ordering::Relaxed) {
-            return Ok(());
-        }
-        if let Some(t) = cfg.join_timeout {
-            if start.elapsed() > t {
-                return Err(Error::InvalidConfig(format!(
-                    "agents {:?} did not join within {t:?}",
-                    missing(peers)
-                )));
-            }
-        }
-        if last_log.elapsed() > Duration::from_secs(5) {
-            tracing::info!(missing = ?missing(peers), "waiting for agents to join");
-            last_log = Instant::now();
-        }
-        match events.recv_timeout(Duration::from_millis(100)) {
-            Ok(Event::Presence { agent, alive }) => {
-                if let Some(p) = peers.get_mut(agent) {
-                    p.present = alive;
-                }
-            }
-            Ok(Event::Status { agent, state }) => {
-                if let Some(p) = peers.get_mut(agent) {
-                    p.state = state;
-                }
-            }
-            Ok(Event::Act { .. }) | Err(RecvTimeoutError::Timeout) => {}
-            Err(RecvTimeoutError::Disconnected) => {
-                return Err(Error::Zenoh("the receive path closed".into()))
-            }
-        }
-    }
-    tracing::info!(agents = peers.len(), "all agents present");
-    Ok(())
 }
 
 /// Peak resident memory of this process (`VmHWM` in `/proc/self/status`), KiB; 0 where
@@ -794,6 +972,110 @@ mod tests {
                 steps: 3,
             })
             .collect()
+    }
+
+    /// Hands every observation, with the thread that published it, to the test.
+    struct Wire(Mutex<std::sync::mpsc::Sender<(usize, Obs, std::thread::ThreadId)>>);
+
+    impl ServerBus for Wire {
+        fn obs(&self, agent: usize, payload: &[u8]) {
+            let o = decode::<Obs>(payload, &Expect::default())
+                .unwrap_or_else(|e| panic!("the server sent a bad observation: {e}"));
+            if let Ok(tx) = self.0.lock() {
+                let _ = tx.send((agent, o, std::thread::current().id()));
+            }
+        }
+        fn episodes(&self, _: &[u8]) {}
+        fn counters(&self, _: &[u8]) {}
+        fn control(&self, _: &[u8]) {}
+        fn malformed(&self) -> u64 {
+            0
+        }
+    }
+
+    /// The action that completes a round closes it on the thread that handed it in (the
+    /// next observations go out from there); a missing action is closed by the step
+    /// loop at its deadline, becomes the no-op and is counted.
+    #[test]
+    fn the_last_action_steps_on_its_own_thread_and_deadlines_on_the_step_loop() {
+        use crate::envs::EnvName;
+        let cfg = ServeConfig {
+            env: EnvConfig::new(EnvName::Bottleneck, Some(2)).unwrap(),
+            copies: 2,
+            seed: 3,
+            train_steps: 2 * 4,
+            eval_episodes: 0,
+            step_deadline: Duration::from_millis(50),
+            update_timeout: Duration::from_secs(5),
+            join_timeout: Some(Duration::from_secs(10)),
+            run_dir: None,
+            counters_every: Duration::from_millis(250),
+            eval_time_limit: None,
+        };
+        let (tx, rx) = std::sync::mpsc::channel();
+        let server = Arc::new(
+            Server::new(
+                &cfg,
+                Arc::new(Wire(Mutex::new(tx))),
+                Arc::new(AtomicBool::new(false)),
+            )
+            .unwrap(),
+        );
+        let looping = {
+            let s = server.clone();
+            std::thread::spawn(move || (std::thread::current().id(), s.run()))
+        };
+        for agent in 0..2 {
+            server.handle(Event::Presence { agent, alive: true });
+        }
+        let me = std::thread::current().id();
+        let next = || {
+            let mut got: Vec<(usize, Obs, std::thread::ThreadId)> = (0..2)
+                .map(|_| rx.recv_timeout(Duration::from_secs(5)).unwrap())
+                .collect();
+            got.sort_by_key(|g| g.0);
+            assert_eq!(got[0].1.step, got[1].1.step, "one round at a time");
+            got
+        };
+        let act = |agent: usize, step: u64| Event::Act {
+            agent,
+            step,
+            actions: vec![0, 0],
+        };
+        // Step 0: published by the step loop once both agents are present.
+        let r0 = next();
+        assert_ne!(r0[0].2, me);
+        // Both answer: the second action closes the round here.
+        server.handle(act(0, 0));
+        server.handle(act(1, 0));
+        let r1 = next();
+        assert_eq!((r1[0].1.step, r1[0].2, r1[1].2), (1, me, me));
+        assert!(!r1[1].1.missed);
+        // Agent 1 is silent: the step loop closes the round at the deadline.
+        server.handle(act(0, 1));
+        let r2 = next();
+        assert_eq!(r2[0].1.step, 2);
+        assert_ne!(r2[0].2, me, "a deadline is the step loop's");
+        assert!(r2[1].1.missed && !r2[0].1.missed);
+        // A late answer to step 1 is counted, not applied.
+        server.handle(act(1, 1));
+        for step in 2..4 {
+            server.handle(act(0, step));
+            server.handle(act(1, step));
+            assert_eq!(next()[0].1.step, step + 1);
+        }
+        // The observation after the last training step closes the rollouts; its answers
+        // end the run.
+        server.handle(act(0, 4));
+        server.handle(act(1, 4));
+        let (loop_thread, report) = looping.join().unwrap();
+        let report = report.unwrap();
+        assert_ne!(loop_thread, me);
+        assert_eq!(report.steps, 4);
+        assert_eq!(report.train_env_steps, 8);
+        assert_eq!(report.counters.missed_actions, vec![0, 1]);
+        assert_eq!(report.counters.late_actions, 1);
+        assert!(!report.interrupted);
     }
 
     #[test]

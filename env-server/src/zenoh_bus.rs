@@ -1,7 +1,7 @@
 //! The zenoh edge of the env server: publishers for [`ServerBus`] and the receive path
-//! that decodes, validates and forwards actions, statuses and presence as [`Event`]s.
+//! that decodes, validates and hands actions, statuses and presence as [`Event`]s to the
+//! [`crate::server::Server`].
 
-use std::sync::mpsc::Sender;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -13,13 +13,18 @@ use protocol::{encode, Act, Expect, Keys, Role, RunInfo, Status};
 use crate::server::{Event, ServerBus};
 use crate::{Error, Result};
 
-/// Publishers and subscriptions of one env server on a zenoh session.
+/// The publishers of one env server on a zenoh session (its [`ServerBus`]).
 pub struct ZenohServerBus {
     obs: Vec<Publisher<'static>>,
     episodes: Publisher<'static>,
     counters: Publisher<'static>,
     control: Publisher<'static>,
     faults: Arc<FaultLog>,
+}
+
+/// The receive side, live while held: subscriptions, the run-info queryable and the env
+/// server's liveliness token (declared last, so that an agent that sees it is heard).
+pub struct Listening {
     _subs: Vec<Subscriber<()>>,
     _info: bus::zenoh::query::Queryable<()>,
     _token: bus::zenoh::liveliness::LivelinessToken,
@@ -30,22 +35,36 @@ fn z(e: impl std::fmt::Display) -> Error {
 }
 
 impl ZenohServerBus {
-    /// Declares everything for `agents` agents, answers the info queryable with `info`, and
-    /// starts forwarding their payloads (validated against `expect`) to `events`.
-    pub fn new(
-        session: &Session,
-        keys: &Keys,
-        info: &RunInfo,
-        expect: Expect,
-        events: Sender<Event>,
-    ) -> Result<Self> {
-        let agents = expect.agents.unwrap_or(0);
+    /// Declares the publishers for `agents` agents.
+    pub fn new(session: &Session, keys: &Keys, agents: usize) -> Result<Self> {
         let pubr = |key: String| bus::publisher(session, key).map_err(z);
         let obs = (0..agents)
             .map(|k| pubr(keys.obs(k)))
             .collect::<Result<Vec<_>>>()?;
-        let faults = Arc::new(FaultLog::new("env-server", Duration::from_secs(2)));
-        let (t0, t1, t2) = (events.clone(), events.clone(), events);
+        Ok(Self {
+            obs,
+            episodes: pubr(keys.episodes())?,
+            counters: pubr(keys.env_counters())?,
+            control: pubr(keys.control())?,
+            faults: Arc::new(FaultLog::new("env-server", Duration::from_secs(2))),
+        })
+    }
+
+    /// Answers the info queryable with `info`, and hands every action, status and
+    /// presence change of the agents (payloads validated against `expect`; bad ones are
+    /// counted in [`ServerBus::malformed`]) to `sink`, on zenoh's receive threads.
+    pub fn listen(
+        &self,
+        session: &Session,
+        keys: &Keys,
+        info: &RunInfo,
+        expect: Expect,
+        sink: impl Fn(Event) + Send + Sync + 'static,
+    ) -> Result<Listening> {
+        let agents = expect.agents.unwrap_or(0);
+        let sink = Arc::new(sink);
+        let faults = &self.faults;
+        let (t0, t1, t2) = (sink.clone(), sink.clone(), sink);
         let subs = vec![
             bus::subscribe_agents(
                 session,
@@ -55,11 +74,11 @@ impl ZenohServerBus {
                 expect.clone(),
                 faults.clone(),
                 move |agent, a: Act| {
-                    let _ = t0.send(Event::Act {
+                    t0(Event::Act {
                         agent,
                         step: a.step,
                         actions: a.actions,
-                    });
+                    })
                 },
             )
             .map_err(z)?,
@@ -74,7 +93,7 @@ impl ZenohServerBus {
                     faults.clone(),
                     move |agent, s: Status| {
                         if s.agent as usize == agent {
-                            let _ = t1.send(Event::Status {
+                            t1(Event::Status {
                                 agent,
                                 state: s.state,
                             });
@@ -90,7 +109,7 @@ impl ZenohServerBus {
                 .map_err(z)?
             },
             bus::watch_agents(session, keys, agents, move |agent, alive| {
-                let _ = t2.send(Event::Presence { agent, alive });
+                t2(Event::Presence { agent, alive })
             })
             .map_err(z)?,
         ];
@@ -108,12 +127,7 @@ impl ZenohServerBus {
             .wait()
             .map_err(z)?;
         let token = bus::alive(session, keys.alive(Role::Env)).map_err(z)?;
-        Ok(Self {
-            obs,
-            episodes: pubr(keys.episodes())?,
-            counters: pubr(keys.env_counters())?,
-            control: pubr(keys.control())?,
-            faults,
+        Ok(Listening {
             _subs: subs,
             _info: info,
             _token: token,
