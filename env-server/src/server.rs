@@ -295,7 +295,9 @@ impl Server {
             }
             c = self.wait(c, Duration::from_millis(100))?;
         }
-        if !self.cancel.load(Ordering::Relaxed) {
+        if self.cancel.load(Ordering::Relaxed) {
+            c.train_start = Instant::now();
+        } else {
             tracing::info!(agents = c.n, "all agents present");
             c.start(bus);
         }
@@ -315,11 +317,22 @@ impl Server {
             match c.next_deadline(now) {
                 Some(due) => c = self.wait(c, due.saturating_duration_since(now))?,
                 None => {
-                    if !c.close_round(bus)? {
-                        break;
+                    match c.close_round(bus) {
+                        Ok(true) => {}
+                        Ok(false) => break,
+                        Err(e) => {
+                            // No receive thread may close a round after this one failed.
+                            c.stage = Stage::Done;
+                            return Err(e);
+                        }
                     }
                     c.slow_rounds += 1;
                     c.publish(bus);
+                    // Let the receive path in between rounds that wait for nobody (every
+                    // agent gone): a returning agent is seen at once.
+                    drop(c);
+                    std::thread::yield_now();
+                    c = self.lock()?;
                 }
             }
         }
