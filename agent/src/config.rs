@@ -131,6 +131,33 @@ pub struct AgentConfig {
     /// Sample actions in evaluation (false: take the most likely action).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub eval_sample: bool,
+    /// Where the PPO update runs: cpu, or cuda / cuda:N (needs a CUDA libtorch, installed
+    /// by `CLUSTERCOMM_TORCH=cuda ./run.sh …`, and a GPU it can see). Acting always runs
+    /// on the CPU, in the agent's plain-f32 copy of the network.
+    #[arg(long, default_value = "cpu")]
+    #[serde(default = "cpu")]
+    pub device: String,
+}
+
+fn cpu() -> String {
+    "cpu".into()
+}
+
+/// Reads a `--device` value: `cpu`, `cuda` (GPU 0) or `cuda:N`.
+pub fn parse_device(s: &str) -> crate::Result<tch::Device> {
+    let bad = || {
+        crate::Error::Config(format!(
+            "--device must be cpu, cuda or cuda:N (N a GPU index), got {s:?}"
+        ))
+    };
+    match s {
+        "cpu" => Ok(tch::Device::Cpu),
+        "cuda" => Ok(tch::Device::Cuda(0)),
+        _ => {
+            let n = s.strip_prefix("cuda:").ok_or_else(bad)?;
+            n.parse::<usize>().map(tch::Device::Cuda).map_err(|_| bad())
+        }
+    }
 }
 
 impl Default for AgentConfig {
@@ -190,6 +217,7 @@ impl AgentConfig {
                 self.kmeans_decay
             )));
         }
+        parse_device(&self.device)?;
         if self.frames == 0 || self.hidden == 0 {
             return Err(crate::Error::Config(
                 "--frames and --hidden must be at least 1".into(),

@@ -159,6 +159,27 @@ pub struct LearnerState {
     pub codebook: Option<Codebook>,
 }
 
+/// The libtorch device of a `--device` value, if this libtorch can use it here.
+fn usable_device(s: &str) -> Result<Device> {
+    let device = crate::config::parse_device(s)?;
+    if let Device::Cuda(i) = device {
+        let n = tch::Cuda::device_count();
+        if !tch::Cuda::is_available() || i as i64 >= n {
+            return Err(Error::Config(format!(
+                "--device {s}: libtorch sees {n} CUDA device(s) here{}; use --device cpu (the \
+                 default), or install a CUDA libtorch with CLUSTERCOMM_TORCH=cuda ./run.sh … \
+                 on a machine with a GPU",
+                if tch::Cuda::is_available() {
+                    ""
+                } else {
+                    " (a CPU-only libtorch, or no GPU or driver)"
+                }
+            )));
+        }
+    }
+    Ok(device)
+}
+
 /// One agent's learner.
 pub struct Learner {
     cfg: Resolved,
@@ -167,6 +188,8 @@ pub struct Learner {
     obs_in: usize,
     msg_in: usize,
     vs: nn::VarStore,
+    /// Where the network's parameters live and the PPO update runs (`--device`).
+    device: Device,
     net: Policy,
     /// The acting copy of `net`, refreshed after every update and restore.
     fast: ActNet,
@@ -195,7 +218,8 @@ pub struct Learner {
 }
 
 impl Learner {
-    /// A fresh learner (libtorch on CPU, one thread: N agent processes share the cores).
+    /// A fresh learner (libtorch with one thread: N agent processes share the cores; the
+    /// update on `--device`, the CPU by default).
     pub fn new(cfg: Resolved, spec: LearnerSpec) -> Result<Self> {
         if spec.agent >= spec.agents
             || spec.copies == 0
@@ -206,11 +230,12 @@ impl Learner {
             return Err(Error::Config(format!("impossible learner spec {spec:?}")));
         }
         tch::set_num_threads(1);
+        let device = usable_device(&cfg.base.device)?;
         let mode = cfg.base.comm;
         let hidden = cfg.base.hidden;
         let obs_in = cfg.base.frames * spec.obs_dim;
         let msg_in = msg_in_dim(mode, spec.agents, cfg.k, hidden);
-        let vs = nn::VarStore::new(Device::Cpu);
+        let mut vs = nn::VarStore::new(Device::Cpu);
         let shape = NetShape {
             obs_in: obs_in as i64,
             msg_in: msg_in as i64,
@@ -218,7 +243,12 @@ impl Learner {
             actions: spec.actions as i64,
             spherical: mode == CommMode::ClusterSpherical,
         };
+        // Initialised on the CPU whatever the device, so that a seed gives the same
+        // network everywhere; then moved.
         let net = with_torch_rng(spec.seed as i64, || Policy::new(&vs.root(), shape));
+        if device != Device::Cpu {
+            vs.set_device(device);
+        }
         let fast = ActNet::from_vars(&vs.variables(), shape)?;
         let opt = Adam::new(vs.variables().into_iter().collect());
         let codebook = mode.uses_codebook().then(|| {
@@ -254,6 +284,7 @@ impl Learner {
             obs_in,
             msg_in,
             vs,
+            device,
             net,
             fast,
             opt,
@@ -402,9 +433,15 @@ impl Learner {
         self.started = true;
         // 3. Update when the rollout is full.
         let stats = if self.will_update(train) {
-            let obs = Tensor::from_slice(&self.frames).view([b as i64, self.obs_in as i64]);
-            let msg_t = (self.msg_in > 0)
-                .then(|| Tensor::from_slice(msg).view([b as i64, self.msg_in as i64]));
+            let dev = self.device;
+            let obs = Tensor::from_slice(&self.frames)
+                .view([b as i64, self.obs_in as i64])
+                .to_device(dev);
+            let msg_t = (self.msg_in > 0).then(|| {
+                Tensor::from_slice(msg)
+                    .view([b as i64, self.msg_in as i64])
+                    .to_device(dev)
+            });
             Some(self.update(&obs, msg_t.as_ref())?)
         } else {
             None
@@ -540,14 +577,21 @@ impl Learner {
         };
         let lr = c.learning_rate * frac.max(0.02);
         // Flatten.
-        let b_obs = Tensor::from_slice(&self.rollout.obs).view([n as i64, self.obs_in as i64]);
-        let b_msg = (self.msg_in > 0)
-            .then(|| Tensor::from_slice(&self.rollout.msg).view([n as i64, self.msg_in as i64]));
-        let b_actions = Tensor::from_slice(&self.rollout.actions);
-        let b_logprobs = Tensor::from_slice(&self.rollout.logprobs);
-        let b_adv = Tensor::from_slice(&adv);
-        let b_ret = Tensor::from_slice(&ret);
-        let b_values = Tensor::from_slice(&self.rollout.values);
+        // On the update's device (`to_device` is a no-op on the CPU).
+        let dev = self.device;
+        let b_obs = Tensor::from_slice(&self.rollout.obs)
+            .view([n as i64, self.obs_in as i64])
+            .to_device(dev);
+        let b_msg = (self.msg_in > 0).then(|| {
+            Tensor::from_slice(&self.rollout.msg)
+                .view([n as i64, self.msg_in as i64])
+                .to_device(dev)
+        });
+        let b_actions = Tensor::from_slice(&self.rollout.actions).to_device(dev);
+        let b_logprobs = Tensor::from_slice(&self.rollout.logprobs).to_device(dev);
+        let b_adv = Tensor::from_slice(&adv).to_device(dev);
+        let b_ret = Tensor::from_slice(&ret).to_device(dev);
+        let b_values = Tensor::from_slice(&self.rollout.values).to_device(dev);
         if self.probe.is_none() && self.codebook.is_some() {
             let k = n.min(c.base.churn_probe.max(1)) as i64;
             self.probe = Some(b_obs.narrow(0, 0, k).copy());
@@ -569,7 +613,7 @@ impl Learner {
                 order.swap(i, self.rng.random_range(0..=i));
             }
             for mb in order.chunks(mb_size) {
-                let idx = Tensor::from_slice(mb);
+                let idx = Tensor::from_slice(mb).to_device(dev);
                 let mb_obs = b_obs.index_select(0, &idx);
                 let mb_msg = b_msg.as_ref().map(|m| m.index_select(0, &idx));
                 let z = self.net.encode_obs(&mb_obs);
@@ -671,6 +715,10 @@ impl Learner {
         if let Some(p) = &self.probe {
             tensors.push(("probe".into(), p.shallow_clone()));
         }
+        // Checkpoints hold CPU tensors whatever the device (a no-op on the CPU).
+        for (_, t) in tensors.iter_mut() {
+            *t = t.to_device(Device::Cpu);
+        }
         tensors.sort_by(|a, b| a.0.cmp(&b.0));
         let state = LearnerState {
             update: self.update,
@@ -707,7 +755,7 @@ impl Learner {
         self.probe = tensors
             .iter()
             .find(|(n, _)| n == "probe")
-            .map(|(_, t)| t.shallow_clone());
+            .map(|(_, t)| t.to_device(self.device));
         if let (Some(cb), Some(saved)) = (&self.codebook, &state.codebook) {
             if cb.k != saved.k || cb.dim != saved.dim {
                 return Err(Error::Checkpoint(format!(
@@ -824,6 +872,80 @@ mod tests {
             v0.iter().zip(&want).any(|(a, b)| (a - b).abs() > 1e-4),
             "the updates changed nothing: {v0:?} vs {want:?}"
         );
+    }
+
+    #[test]
+    fn device_values_are_read_or_refused() {
+        use crate::config::parse_device;
+        assert_eq!(parse_device("cpu").unwrap(), Device::Cpu);
+        assert_eq!(parse_device("cuda").unwrap(), Device::Cuda(0));
+        assert_eq!(parse_device("cuda:1").unwrap(), Device::Cuda(1));
+        for bad in ["gpu", "cuda:", "cuda:x", "CUDA", ""] {
+            let e = parse_device(bad).unwrap_err().to_string();
+            assert!(
+                e.contains("--device must be cpu, cuda or cuda:N"),
+                "{bad:?}: {e}"
+            );
+        }
+        let cfg = AgentConfig {
+            device: "gpu".into(),
+            ..AgentConfig::default()
+        };
+        assert!(cfg.resolve("closedrooms", 2).is_err());
+    }
+
+    /// Where libtorch sees no GPU (the CPU build here and in CI), `--device cuda` is a
+    /// clear error. Where it sees one, the update runs there and learns what the CPU
+    /// update learns from the same rollout, up to float rounding.
+    #[test]
+    fn the_update_runs_on_cuda_where_there_is_one_and_says_why_not_elsewhere() {
+        let cfg = |device: &str| AgentConfig {
+            comm: CommMode::Cluster,
+            num_steps: Some(4),
+            device: device.into(),
+            ..AgentConfig::default()
+        };
+        if !tch::Cuda::is_available() {
+            let spec = LearnerSpec {
+                agent: 0,
+                agents: 2,
+                copies: 3,
+                obs_dim: 4,
+                actions: 5,
+                noop: 0,
+                total_steps: 1000,
+                seed: 5,
+            };
+            let resolved = cfg("cuda").resolve("closedrooms", 2).unwrap();
+            let e = Learner::new(resolved, spec).err().map(|e| e.to_string());
+            let e = e.unwrap_or_default();
+            assert!(
+                e.contains("--device cuda") && e.contains("CLUSTERCOMM_TORCH=cuda"),
+                "{e}"
+            );
+            return;
+        }
+        let mut runs = Vec::new();
+        for device in ["cpu", "cuda"] {
+            let mut l = learner_with(cfg(device), 0, 5);
+            let mut msg = vec![0.0f32; 3 * l.msg_in()];
+            for t in 0..5u8 {
+                let frame: Vec<u8> = (0..12).map(|i| (i + t) % 3).collect();
+                for (i, m) in msg.iter_mut().enumerate() {
+                    *m = (i + t as usize).is_multiple_of(9) as u8 as f32;
+                }
+                l.step(&frame, &[1.0, 0.0, -1.0], &[false; 3], false, &msg, true)
+                    .unwrap();
+            }
+            assert_eq!(l.updates(), 1);
+            let (mut z, mut p, mut v) = (vec![0.0; 3 * 32], vec![0.0; 15], vec![0.0; 3]);
+            l.fast.forward(&l.frames, &msg, 3, &mut z, &mut p, &mut v);
+            runs.push((p, v));
+        }
+        let ((p_cpu, v_cpu), (p_gpu, v_gpu)) = (&runs[0], &runs[1]);
+        for (a, b) in p_cpu.iter().zip(p_gpu).chain(v_cpu.iter().zip(v_gpu)) {
+            assert!((a - b).abs() < 1e-3, "cpu {runs:?}");
+        }
     }
 
     #[test]

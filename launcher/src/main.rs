@@ -77,6 +77,11 @@ struct UpArgs {
     /// Folder of the env-server and agent binaries [default: the launcher's own folder].
     #[arg(long)]
     bin_dir: Option<PathBuf>,
+    /// Where the agents run their PPO updates: cpu, or cuda / cuda:N (a CUDA libtorch,
+    /// `CLUSTERCOMM_TORCH=cuda ./run.sh …`, on a machine with a GPU). Acting stays on the
+    /// CPU.
+    #[arg(long, default_value = "cpu")]
+    device: String,
     #[command(flatten)]
     extra: ExtraArgs,
     #[command(flatten)]
@@ -320,7 +325,9 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
             .map(|_| endpoint())
             .collect::<Result<_>>()?,
         run_dir: run_dir.clone(),
-        agent_args: a.extra.agent_args.clone(),
+        agent_args: std::iter::once(format!("--device={}", a.device))
+            .chain(a.extra.agent_args.iter().cloned())
+            .collect(),
         env_args: a.extra.env_args.clone(),
         resume: false,
         bin_dir: match &a.bin_dir {

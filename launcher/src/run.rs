@@ -152,8 +152,32 @@ pub fn tail(path: &Path, lines: usize) -> String {
     let _ = f.seek(SeekFrom::Start(len.saturating_sub(16 * 1024)));
     let mut s = String::new();
     let _ = f.read_to_string(&mut s);
+    last_lines(&s, lines)
+}
+
+/// The last `lines` lines of a child's log, ending at its error: a backtrace after the
+/// last `Error: …` (anyhow's report, printed when `RUST_BACKTRACE` is set) is left out,
+/// so that the message itself is what the user sees.
+fn last_lines(s: &str, lines: usize) -> String {
     let v: Vec<&str> = s.lines().collect();
-    v[v.len().saturating_sub(lines)..].join("\n")
+    let end = v
+        .iter()
+        .rposition(|l| l.starts_with("Error: "))
+        .and_then(|e| {
+            v[e..]
+                .iter()
+                .position(|l| l.starts_with("Stack backtrace:"))
+                .map(|b| e + b)
+        })
+        .unwrap_or(v.len());
+    let end = v[..end]
+        .iter()
+        .rposition(|l| !l.trim().is_empty())
+        .map_or(0, |i| i + 1);
+    v[end.saturating_sub(lines)..end]
+        .join("\n")
+        .trim_end()
+        .to_owned()
 }
 
 /// How a launched run ended.
@@ -464,5 +488,23 @@ fn stop_all(procs: &mut [Proc]) {
             let _ = p.child.kill();
             let _ = p.child.wait();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::last_lines;
+
+    #[test]
+    fn a_childs_error_is_shown_without_its_backtrace() {
+        let log = "starting\nError: invalid configuration: --device cuda: no GPU\n\nStack backtrace:\n   0: anyhow::x\n   1: main\n";
+        assert_eq!(
+            last_lines(log, 2),
+            "starting\nError: invalid configuration: --device cuda: no GPU"
+        );
+        // Without an error (or a backtrace) it is the plain tail.
+        assert_eq!(last_lines("a\nb\nc\n", 2), "b\nc");
+        assert_eq!(last_lines("a\nError: x\nb\n", 5), "a\nError: x\nb");
+        assert_eq!(last_lines("", 3), "");
     }
 }
