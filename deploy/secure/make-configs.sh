@@ -41,7 +41,8 @@
 # The access control list (default deny) lets agent k publish only on its own keys
 # (cc/<run>/{act,msg,latent,centroids,status}/k and cc/<run>/stats/train/k), declare
 # only its own liveliness token (cc/<run>/alive/agent/k), subscribe only to its own
-# observations and to the shared topics, and query only the run info. A session that
+# observations, the others' messages and the control topic (not the episode stats, which
+# are the launcher's), and query only the run info. A session that
 # does not authenticate cannot open a session at all. Needs openssl.
 #
 # Start the run with
@@ -208,7 +209,7 @@ END
       { id: "agent-$k-listen", permission: "allow", flows: ["ingress"],
         messages: ["declare_subscriber"],
         key_exprs: ["$r/obs/$k", "$r/msg/*", "$r/latent/*", "$r/centroids/*",
-                    "$r/stats/episodes", "$r/control"] },
+                    "$r/control"] },
       { id: "agent-$k-alive", permission: "allow", flows: ["ingress"],
         messages: ["liveliness_token"], key_exprs: ["$r/alive/agent/$k"] },
 END

@@ -276,6 +276,7 @@ fn a_session_without_the_credentials_cannot_inject_into_a_run() {
     let ep = format!("tcp/127.0.0.1:{}", s.port);
     let acts = s.observer.record(&keys.all("act"));
     let msgs = s.observer.record(&keys.all("msg"));
+    let episodes = s.observer.record(&keys.episodes());
 
     // Without the right credentials a client cannot open a session at all.
     let wrong = usrpwd("agent-1", &format!("{}x", password(&s.dir, "agent-1")));
@@ -344,6 +345,8 @@ fn a_session_without_the_credentials_cannot_inject_into_a_run() {
     );
     let insider = Bus::open(&with_config(&s.dir.join("agent-0.json5")))
         .expect("agent 0's credentials open a session");
+    // The episode stats are the launcher's: an agent's user may not subscribe to them.
+    let episodes_to_agent = insider.record(&keys.episodes());
     let denied = [
         keys.act(1),
         keys.msg(1),
@@ -430,6 +433,15 @@ fn a_session_without_the_credentials_cannot_inject_into_a_run() {
     assert!(
         msgs.snapshot().iter().all(|r| r.bytes != GARBAGE),
         "a forged payload on the msg topic reached the observer"
+    );
+    assert!(
+        !episodes.is_empty(),
+        "the observer saw no episode stats: the check below would prove nothing"
+    );
+    assert!(
+        episodes_to_agent.is_empty(),
+        "agent 0's credentials received {} episode-stats payloads",
+        episodes_to_agent.len()
     );
     drop(insider);
 }
