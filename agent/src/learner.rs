@@ -810,6 +810,21 @@ mod tests {
         Learner::new(cfg, spec).unwrap()
     }
 
+    /// `steps` training steps of made-up frames and messages (3 copies of 4 cells);
+    /// returns the last message input.
+    fn drive(l: &mut Learner, steps: u8) -> Vec<f32> {
+        let mut msg = vec![0.0f32; 3 * l.msg_in()];
+        for t in 0..steps {
+            let frame: Vec<u8> = (0..12).map(|i| (i + t) % 3).collect();
+            for (i, m) in msg.iter_mut().enumerate() {
+                *m = (i + t as usize).is_multiple_of(9) as u8 as f32;
+            }
+            l.step(&frame, &[1.0, 0.0, -1.0], &[false; 3], false, &msg, true)
+                .unwrap();
+        }
+        msg
+    }
+
     #[test]
     fn a_missed_step_is_stored_as_the_noop_that_the_env_applied() {
         let mut l = learner(2);
@@ -842,16 +857,8 @@ mod tests {
         };
         let mut l = learner_with(cfg, 0, 5);
         let msg_in = l.msg_in();
-        let mut msg = vec![0.0f32; 3 * msg_in];
         let before = l.fast.clone();
-        for t in 0..9u8 {
-            let frame: Vec<u8> = (0..12).map(|i| (i + t) % 3).collect();
-            for (i, m) in msg.iter_mut().enumerate() {
-                *m = (i + t as usize).is_multiple_of(9) as u8 as f32;
-            }
-            l.step(&frame, &[1.0, 0.0, -1.0], &[false; 3], false, &msg, true)
-                .unwrap();
-        }
+        let msg = drive(&mut l, 9);
         assert_eq!(l.updates(), 2);
         // The learned weights moved, and the acting copy moved with them.
         let (mut z0, mut p0, mut v0) = (vec![0.0; 3 * 32], vec![0.0; 15], vec![0.0; 3]);
@@ -928,15 +935,7 @@ mod tests {
         let mut runs = Vec::new();
         for device in ["cpu", "cuda"] {
             let mut l = learner_with(cfg(device), 0, 5);
-            let mut msg = vec![0.0f32; 3 * l.msg_in()];
-            for t in 0..5u8 {
-                let frame: Vec<u8> = (0..12).map(|i| (i + t) % 3).collect();
-                for (i, m) in msg.iter_mut().enumerate() {
-                    *m = (i + t as usize).is_multiple_of(9) as u8 as f32;
-                }
-                l.step(&frame, &[1.0, 0.0, -1.0], &[false; 3], false, &msg, true)
-                    .unwrap();
-            }
+            let msg = drive(&mut l, 5);
             assert_eq!(l.updates(), 1);
             let (mut z, mut p, mut v) = (vec![0.0; 3 * 32], vec![0.0; 15], vec![0.0; 3]);
             l.fast.forward(&l.frames, &msg, 3, &mut z, &mut p, &mut v);
