@@ -134,7 +134,9 @@ pub struct AgentConfig {
     /// Where the PPO update runs: cpu, or cuda / cuda:N (needs a CUDA libtorch, installed
     /// by `CLUSTERCOMM_TORCH=cuda ./run.sh …`, and a GPU it can see). Acting always runs
     /// on the CPU, in the agent's plain-f32 copy of the network.
-    #[arg(long, default_value = "cpu")]
+    ///
+    /// Given twice, the last one counts (the launcher's own, then a user's `--agent-arg`).
+    #[arg(long, default_value = "cpu", overrides_with = "device")]
     #[serde(default = "cpu")]
     pub device: String,
 }
@@ -245,5 +247,25 @@ impl AgentConfig {
                 0.02
             }),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::AgentConfig;
+    use clap::Parser;
+
+    #[derive(clap::Parser)]
+    struct P {
+        #[command(flatten)]
+        c: AgentConfig,
+    }
+
+    /// The launcher passes its own `--device` first and a user's `--agent-arg` after it.
+    #[test]
+    fn a_repeated_device_takes_the_last_value() {
+        let c = P::try_parse_from(["agent", "--device=cuda", "--device", "cpu"]).unwrap();
+        assert_eq!(c.c.device, "cpu");
+        assert_eq!(P::parse_from(["agent"]).c.device, "cpu");
     }
 }

@@ -164,16 +164,17 @@ fn usable_device(s: &str) -> Result<Device> {
     let device = crate::config::parse_device(s)?;
     if let Device::Cuda(i) = device {
         let n = tch::Cuda::device_count();
-        if !tch::Cuda::is_available() || i as i64 >= n {
+        if tch::Cuda::is_available() && i as i64 >= n {
             return Err(Error::Config(format!(
-                "--device {s}: libtorch sees {n} CUDA device(s) here{}; use --device cpu (the \
-                 default), or install a CUDA libtorch with CLUSTERCOMM_TORCH=cuda ./run.sh … \
-                 on a machine with a GPU",
-                if tch::Cuda::is_available() {
-                    ""
-                } else {
-                    " (a CPU-only libtorch, or no GPU or driver)"
-                }
+                "--device {s}: libtorch sees {n} CUDA device(s) here: use cuda:0 to cuda:{}",
+                n - 1
+            )));
+        }
+        if !tch::Cuda::is_available() {
+            return Err(Error::Config(format!(
+                "--device {s}: libtorch sees no CUDA device here (a CPU-only libtorch, or no \
+                 GPU or driver); use --device cpu (the default), or install a CUDA libtorch \
+                 with CLUSTERCOMM_TORCH=cuda ./run.sh … on a machine with a GPU"
             )));
         }
     }

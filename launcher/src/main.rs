@@ -80,7 +80,7 @@ struct UpArgs {
     /// Where the agents run their PPO updates: cpu, or cuda / cuda:N (a CUDA libtorch,
     /// `CLUSTERCOMM_TORCH=cuda ./run.sh …`, on a machine with a GPU). Acting stays on the
     /// CPU.
-    #[arg(long, default_value = "cpu")]
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
     device: String,
     #[command(flatten)]
     extra: ExtraArgs,
@@ -325,7 +325,8 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
             .map(|_| endpoint())
             .collect::<Result<_>>()?,
         run_dir: run_dir.clone(),
-        agent_args: std::iter::once(format!("--device={}", a.device))
+        agent_args: device_arg(&a.device)
+            .into_iter()
             .chain(a.extra.agent_args.iter().cloned())
             .collect(),
         env_args: a.extra.env_args.clone(),
@@ -472,6 +473,9 @@ fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     cfg.steps = 0;
     cfg.eval_episodes = a.episodes;
     cfg.resume = true;
+    // Evaluation never updates: its agents need no GPU, whatever the training used (a
+    // user's own --agent-arg=--device=… after this one still wins).
+    cfg.agent_args.push("--device=cpu".into());
     cfg.agent_args.extend(a.agent_args.iter().cloned());
     // Faults belong to the training run, not to its evaluation.
     cfg.faults = Default::default();
@@ -530,4 +534,38 @@ fn chrono_like_now() -> String {
     let mo = if mp < 10 { mp + 3 } else { mp - 9 };
     let y = if mo <= 2 { y + 1 } else { y };
     format!("{y:04}{mo:02}{d:02}-{h:02}{m:02}{s:02}")
+}
+
+/// `--device`: `cpu`, `cuda` or `cuda:N` (the agents check that libtorch sees that GPU).
+fn parse_device(s: &str) -> Result<String, String> {
+    let gpu = s.strip_prefix("cuda:").map(|n| n.parse::<usize>().is_ok());
+    if s == "cpu" || s == "cuda" || gpu == Some(true) {
+        Ok(s.to_owned())
+    } else {
+        Err(format!(
+            "expected cpu, cuda or cuda:N (N a GPU index), got {s:?}"
+        ))
+    }
+}
+
+/// The agents' `--device` flag, if not the default.
+fn device_arg(device: &str) -> Option<String> {
+    (device != "cpu").then(|| format!("--device={device}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{device_arg, parse_device};
+
+    #[test]
+    fn device_values_are_checked_and_the_default_is_not_passed_on() {
+        for ok in ["cpu", "cuda", "cuda:0", "cuda:3"] {
+            assert_eq!(parse_device(ok).as_deref(), Ok(ok));
+        }
+        for bad in ["gpu", "cuda:", "cuda:-1", "CPU", ""] {
+            assert!(parse_device(bad).is_err(), "{bad:?}");
+        }
+        assert_eq!(device_arg("cpu"), None);
+        assert_eq!(device_arg("cuda:1").as_deref(), Some("--device=cuda:1"));
+    }
 }

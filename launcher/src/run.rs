@@ -150,9 +150,10 @@ pub fn tail(path: &Path, lines: usize) -> String {
     };
     let len = f.metadata().map(|m| m.len()).unwrap_or(0);
     let _ = f.seek(SeekFrom::Start(len.saturating_sub(16 * 1024)));
-    let mut s = String::new();
-    let _ = f.read_to_string(&mut s);
-    last_lines(&s, lines)
+    let mut bytes = Vec::new();
+    let _ = f.read_to_end(&mut bytes);
+    // The cut may fall inside a character.
+    last_lines(&String::from_utf8_lossy(&bytes), lines)
 }
 
 /// The last `lines` lines of a child's log, ending at its error: a backtrace after the

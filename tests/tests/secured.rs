@@ -347,6 +347,7 @@ fn a_session_without_the_credentials_cannot_inject_into_a_run() {
         .expect("agent 0's credentials open a session");
     // The episode stats are the launcher's: an agent's user may not subscribe to them.
     let episodes_to_agent = insider.record(&keys.episodes());
+    let episodes_before = episodes.len();
     let denied = [
         keys.act(1),
         keys.msg(1),
@@ -435,8 +436,8 @@ fn a_session_without_the_credentials_cannot_inject_into_a_run() {
         "a forged payload on the msg topic reached the observer"
     );
     assert!(
-        !episodes.is_empty(),
-        "the observer saw no episode stats: the check below would prove nothing"
+        episodes.len() > episodes_before,
+        "the observer saw no episode stats after agent 0's user subscribed: the check below would prove nothing"
     );
     assert!(
         episodes_to_agent.is_empty(),
