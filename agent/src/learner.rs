@@ -163,13 +163,6 @@ pub struct LearnerState {
 fn usable_device(s: &str) -> Result<Device> {
     let device = crate::config::parse_device(s)?;
     if let Device::Cuda(i) = device {
-        let n = tch::Cuda::device_count();
-        if tch::Cuda::is_available() && i as i64 >= n {
-            return Err(Error::Config(format!(
-                "--device {s}: libtorch sees {n} CUDA device(s) here: use cuda:0 to cuda:{}",
-                n - 1
-            )));
-        }
         if !tch::Cuda::is_available() {
             return Err(Error::Config(format!(
                 "--device {s}: libtorch sees no CUDA device here (a CPU-only libtorch, or no \
@@ -177,8 +170,22 @@ fn usable_device(s: &str) -> Result<Device> {
                  with CLUSTERCOMM_TORCH=cuda ./run.sh … on a machine with a GPU"
             )));
         }
+        let n = tch::Cuda::device_count();
+        if i as i64 >= n {
+            return Err(Error::Config(format!(
+                "--device {s}: libtorch sees {n} CUDA device(s) here: use cuda:0 to cuda:{}",
+                n - 1
+            )));
+        }
     }
     Ok(device)
+}
+
+/// `data` as a `rows × cols` tensor on `device` (`to_device` is a no-op on the CPU).
+fn matrix(data: &[f32], rows: usize, cols: usize, device: Device) -> Tensor {
+    Tensor::from_slice(data)
+        .view([rows as i64, cols as i64])
+        .to_device(device)
 }
 
 /// One agent's learner.
@@ -434,15 +441,8 @@ impl Learner {
         self.started = true;
         // 3. Update when the rollout is full.
         let stats = if self.will_update(train) {
-            let dev = self.device;
-            let obs = Tensor::from_slice(&self.frames)
-                .view([b as i64, self.obs_in as i64])
-                .to_device(dev);
-            let msg_t = (self.msg_in > 0).then(|| {
-                Tensor::from_slice(msg)
-                    .view([b as i64, self.msg_in as i64])
-                    .to_device(dev)
-            });
+            let obs = matrix(&self.frames, b, self.obs_in, self.device);
+            let msg_t = (self.msg_in > 0).then(|| matrix(msg, b, self.msg_in, self.device));
             Some(self.update(&obs, msg_t.as_ref())?)
         } else {
             None
@@ -580,14 +580,8 @@ impl Learner {
         // Flatten.
         // On the update's device (`to_device` is a no-op on the CPU).
         let dev = self.device;
-        let b_obs = Tensor::from_slice(&self.rollout.obs)
-            .view([n as i64, self.obs_in as i64])
-            .to_device(dev);
-        let b_msg = (self.msg_in > 0).then(|| {
-            Tensor::from_slice(&self.rollout.msg)
-                .view([n as i64, self.msg_in as i64])
-                .to_device(dev)
-        });
+        let b_obs = matrix(&self.rollout.obs, n, self.obs_in, dev);
+        let b_msg = (self.msg_in > 0).then(|| matrix(&self.rollout.msg, n, self.msg_in, dev));
         let b_actions = Tensor::from_slice(&self.rollout.actions).to_device(dev);
         let b_logprobs = Tensor::from_slice(&self.rollout.logprobs).to_device(dev);
         let b_adv = Tensor::from_slice(&adv).to_device(dev);
@@ -797,8 +791,12 @@ mod tests {
 
     /// A learner of agent 0 of 2, with 3 copies of 4 cells and 5 actions.
     fn learner_with(cfg: AgentConfig, noop: u8, seed: u64) -> Learner {
-        let cfg = cfg.resolve("closedrooms", 2).unwrap();
-        let spec = LearnerSpec {
+        Learner::new(cfg.resolve("closedrooms", 2).unwrap(), spec(noop, seed)).unwrap()
+    }
+
+    /// Agent 0 of 2, 3 copies of 4 cells, 5 actions.
+    fn spec(noop: u8, seed: u64) -> LearnerSpec {
+        LearnerSpec {
             agent: 0,
             agents: 2,
             copies: 3,
@@ -807,8 +805,7 @@ mod tests {
             noop,
             total_steps: 1000,
             seed,
-        };
-        Learner::new(cfg, spec).unwrap()
+        }
     }
 
     /// `steps` training steps of made-up frames and messages (3 copies of 4 cells);
@@ -914,18 +911,10 @@ mod tests {
             ..AgentConfig::default()
         };
         if !tch::Cuda::is_available() {
-            let spec = LearnerSpec {
-                agent: 0,
-                agents: 2,
-                copies: 3,
-                obs_dim: 4,
-                actions: 5,
-                noop: 0,
-                total_steps: 1000,
-                seed: 5,
-            };
             let resolved = cfg("cuda").resolve("closedrooms", 2).unwrap();
-            let e = Learner::new(resolved, spec).err().map(|e| e.to_string());
+            let e = Learner::new(resolved, spec(0, 5))
+                .err()
+                .map(|e| e.to_string());
             let e = e.unwrap_or_default();
             assert!(
                 e.contains("--device cuda") && e.contains("CLUSTERCOMM_TORCH=cuda"),

@@ -282,12 +282,11 @@ fn subscribe(
             faults.clone(),
             move |_, o: Obs| s0.on_obs(o, &step_faults),
         )?,
-        bus::subscribe_agents_from(
+        bus::subscribe_agents(
             session,
             keys.all("msg"),
             keys,
             n,
-            bus::Locality::Remote,
             expect.clone(),
             faults.clone(),
             move |from, msg: Msg| {
@@ -296,12 +295,11 @@ fn subscribe(
                 }
             },
         )?,
-        bus::subscribe_agents_from(
+        bus::subscribe_agents(
             session,
             keys.all("latent"),
             keys,
             n,
-            bus::Locality::Remote,
             expect.clone(),
             faults.clone(),
             move |from, msg: Latent| {
@@ -310,12 +308,11 @@ fn subscribe(
                 }
             },
         )?,
-        bus::subscribe_agents_from(
+        bus::subscribe_agents(
             session,
             keys.all("centroids"),
             keys,
             n,
-            bus::Locality::Remote,
             expect.clone(),
             faults.clone(),
             move |from, c: Centroids| {

@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 use protocol::{decode, Expect, Keys, Payload};
 use zenoh::pubsub::Subscriber;
 use zenoh::qos::CongestionControl;
-pub use zenoh::sample::Locality;
+use zenoh::sample::Locality;
 use zenoh::{Session, Wait};
 
 pub use zenoh;
@@ -259,6 +259,9 @@ pub fn close(session: Session, timeout: Duration) {
 
 /// Subscribes to `key` and hands every payload that decodes and validates against
 /// `expect` to `handler` with its key; the others are counted and logged by `faults`.
+/// Only other sessions' publications arrive (`Locality::Remote`): no process wants its
+/// own lock-step traffic back, and an agent that listens to every agent's messages would
+/// otherwise decode and drop its own at each of its puts.
 pub fn subscribe<T, F>(
     session: &Session,
     key: String,
@@ -270,27 +273,9 @@ where
     T: Payload,
     F: Fn(&str, T) + Send + Sync + 'static,
 {
-    subscribe_from(session, key, Locality::Any, expect, faults, handler)
-}
-
-/// [`subscribe`], taking only what comes from `origin` (`Locality::Remote`: not this
-/// session's own publications, which a subscriber of every agent's topic would otherwise
-/// decode and drop at each of its own puts).
-pub fn subscribe_from<T, F>(
-    session: &Session,
-    key: String,
-    origin: Locality,
-    expect: Expect,
-    faults: std::sync::Arc<FaultLog>,
-    handler: F,
-) -> Result<Subscriber<()>>
-where
-    T: Payload,
-    F: Fn(&str, T) + Send + Sync + 'static,
-{
     session
         .declare_subscriber(key)
-        .allowed_origin(origin)
+        .allowed_origin(Locality::Remote)
         .callback(move |sample| {
             let key = sample.key_expr().as_str();
             match decode::<T>(&sample.payload().to_bytes(), &expect) {
@@ -318,47 +303,14 @@ where
     T: Payload,
     F: Fn(usize, T) + Send + Sync + 'static,
 {
-    subscribe_agents_from(
-        session,
-        key,
-        keys,
-        agents,
-        Locality::Any,
-        expect,
-        faults,
-        handler,
-    )
-}
-
-/// [`subscribe_agents`], taking only what comes from `origin` (see [`subscribe_from`]).
-#[allow(clippy::too_many_arguments)]
-pub fn subscribe_agents_from<T, F>(
-    session: &Session,
-    key: String,
-    keys: &Keys,
-    agents: usize,
-    origin: Locality,
-    expect: Expect,
-    faults: std::sync::Arc<FaultLog>,
-    handler: F,
-) -> Result<Subscriber<()>>
-where
-    T: Payload,
-    F: Fn(usize, T) + Send + Sync + 'static,
-{
     let keys = keys.clone();
     let f = faults.clone();
-    subscribe_from(
-        session,
-        key,
-        origin,
-        expect,
-        faults,
-        move |key, v: T| match keys.agent_of(key, agents) {
+    subscribe(session, key, expect, faults, move |key, v: T| {
+        match keys.agent_of(key, agents) {
             Some(k) => handler(k, v),
             None => f.record(key, &"key names no agent of this run"),
-        },
-    )
+        }
+    })
 }
 
 /// Follows the agents' liveliness tokens (`cc/<run>/alive/agent/*`, history included):

@@ -260,10 +260,9 @@ impl Server {
             // Still waiting (the step loop's deadline stands), or not stepping.
             return;
         }
-        match c.close_round(&*self.bus) {
+        match c.advance(&*self.bus) {
             Ok(true) => {
                 c.fast_rounds += 1;
-                c.publish(&*self.bus);
                 return;
             }
             Ok(false) => c.stage = Stage::Done,
@@ -317,7 +316,7 @@ impl Server {
             match c.next_deadline(now) {
                 Some(due) => c = self.wait(c, due.saturating_duration_since(now))?,
                 None => {
-                    match c.close_round(bus) {
+                    match c.advance(bus) {
                         Ok(true) => {}
                         Ok(false) => break,
                         Err(e) => {
@@ -327,7 +326,6 @@ impl Server {
                         }
                     }
                     c.slow_rounds += 1;
-                    c.publish(bus);
                     // Let the receive path in between rounds that wait for nobody (every
                     // agent gone): a returning agent is seen at once.
                     drop(c);
@@ -630,6 +628,16 @@ impl Core {
                 }
             }
         }
+    }
+
+    /// Closes the open round and, if the run goes on, opens the next (publishes). Returns
+    /// whether it goes on.
+    fn advance(&mut self, bus: &dyn ServerBus) -> Result<bool> {
+        let on = self.close_round(bus)?;
+        if on {
+            self.publish(bus);
+        }
+        Ok(on)
     }
 
     /// Closes the open round (everyone answered or their deadlines passed): counts the
