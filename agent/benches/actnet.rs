@@ -1,11 +1,12 @@
 //! `cargo bench -p agent --bench actnet`: time of the acting forward pass
 //! ([`agent::fastnet::ActNet::forward`]) of a Bottleneck agent's network (3 frames of a
 //! 5 × 5 × 11 view, discrete messages from one peer with K = 8, hidden 32, 5 actions) at
-//! B = 16 and 64 rows, in the SSE2 build and, where the CPU has it, the AVX2 build.
+//! B = 16 and 64 rows, in the SSE2 build and, where the CPU has them, the AVX2 + FMA build.
 //! Inputs are one-hot like the real ones. Prints the median of 15 batches of 2000 passes.
 //!
 //! Under `cargo test` (no `--bench` argument) it only checks, in a few passes, that both
-//! builds give finite probabilities that sum to one and agree bit for bit.
+//! builds give finite probabilities that sum to one and agree up to the rounding of the
+//! fused multiply-adds.
 
 use std::time::Instant;
 
@@ -58,14 +59,24 @@ fn main() {
                 }
                 outs.push((z.clone(), p.clone(), v.clone()));
             }
-            assert_eq!(outs[0], outs[1], "B = {b}: the two builds differ");
+            let near = |x: &[f32], y: &[f32]| {
+                x.len() == y.len()
+                    && x.iter()
+                        .zip(y)
+                        .all(|(a, b)| (a - b).abs() <= 1e-5 * (1.0 + b.abs()))
+            };
+            let (n, w) = (&outs[0], &outs[1]);
+            assert!(
+                near(&n.0, &w.0) && near(&n.1, &w.1) && near(&n.2, &w.2),
+                "B = {b}: the two builds differ by more than rounding"
+            );
             println!("  B = {b:>2}: ok (run `cargo bench -p agent --bench actnet` for timings)");
             continue;
         }
         for wide in [false, true] {
             net.set_wide(wide);
             if wide && !net.wide() {
-                println!("  B = {b:>2}: no AVX2 on this CPU");
+                println!("  B = {b:>2}: no AVX2 and FMA on this CPU");
                 continue;
             }
             let mut batches = Vec::new();
@@ -80,7 +91,7 @@ fn main() {
             let med = batches[batches.len() / 2];
             println!(
                 "  B = {b:>2}, {}: {med:.2} µs per pass, {:.3} µs per row",
-                if wide { "AVX2" } else { "SSE2" },
+                if wide { "AVX2+FMA" } else { "SSE2" },
                 med / b as f64
             );
         }

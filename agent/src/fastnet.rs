@@ -9,8 +9,9 @@
 //! The observation and the discrete message input are mostly zeros (one-hot grid
 //! channels, one-hot indices), so each dense layer runs as a sum of the weight rows of the
 //! non-zero inputs, with the weights stored input-major. The results equal libtorch's up to
-//! the order of float additions (≈1e-6 relative; checked in the tests below), so the
-//! log-probabilities stored in the rollout agree with the ones the PPO update recomputes.
+//! the order of float additions and the fused multiply-adds of the AVX2 build (≈1e-6
+//! relative; checked in the tests below), so the log-probabilities stored in the rollout
+//! agree with the ones the PPO update recomputes.
 
 use std::collections::HashMap;
 
@@ -51,21 +52,63 @@ pub fn tanh_approx(x: f32) -> f32 {
     p / q
 }
 
-/// Writes the positions of the non-zero entries of `x` to the front of `nz` and returns
-/// how many there are. Sixteen entries at a time become a bit mask (a vector compare, no
-/// branch per entry, which would mispredict on one-hot data); only the set bits are
-/// visited.
+/// `a + x · w`: one fused multiply-add (one rounding) in the AVX2 build, which is compiled
+/// with FMA; a multiply and an add in the portable build (where `mul_add` would be a call
+/// to libm's software `fmaf`).
 #[inline(always)]
-fn nonzeros(x: &[f32], nz: &mut [u32]) -> usize {
-    const W: usize = 16;
-    let mut n = 0;
-    let chunks = x.chunks_exact(W);
-    let tail = chunks.remainder();
-    for (ci, ch) in chunks.enumerate() {
+fn madd<const FMA: bool>(a: f32, x: f32, w: f32) -> f32 {
+    if FMA {
+        x.mul_add(w, a)
+    } else {
+        a + x * w
+    }
+}
+
+/// Bit `j` of the result is set iff `ch[j] != 0.0` (so also for NaN), for 16 entries.
+/// On x86_64: four SSE compares, their all-ones or all-zeros lanes packed down to bytes
+/// (signed saturation keeps -1 and 0) and one `pmovmskb`, 8 instructions in all. SSE2 is
+/// in the baseline of every x86_64 CPU, so both builds of the passes use it; LLVM finds
+/// nothing like it for the portable loop, about three instructions per entry.
+#[inline(always)]
+fn mask16(ch: &[f32; 16]) -> u32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{
+            _mm_castps_si128, _mm_cmpneq_ps, _mm_loadu_ps, _mm_movemask_epi8, _mm_packs_epi16,
+            _mm_packs_epi32, _mm_setzero_ps,
+        };
+        let p = ch.as_ptr();
+        // SAFETY: SSE2 is part of the x86_64 baseline; the four unaligned loads read
+        // ch[0..4], ch[4..8], ch[8..12] and ch[12..16], all inside the array.
+        unsafe {
+            let z = _mm_setzero_ps();
+            let ne = |k: usize| _mm_castps_si128(_mm_cmpneq_ps(_mm_loadu_ps(p.add(k)), z));
+            let lo = _mm_packs_epi32(ne(0), ne(4));
+            let hi = _mm_packs_epi32(ne(8), ne(12));
+            _mm_movemask_epi8(_mm_packs_epi16(lo, hi)) as u32
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
         let mut m = 0u32;
         for (j, &v) in ch.iter().enumerate() {
             m |= ((v != 0.0) as u32) << j;
         }
+        m
+    }
+}
+
+/// Writes the positions of the non-zero entries of `x` to the front of `nz` and returns
+/// how many there are. Sixteen entries at a time become a bit mask ([`mask16`]: a vector
+/// compare, no branch per entry, which would mispredict on one-hot data); only the set
+/// bits are visited.
+#[inline(always)]
+fn nonzeros(x: &[f32], nz: &mut [u32]) -> usize {
+    const W: usize = 16;
+    let mut n = 0;
+    let (chunks, tail) = x.as_chunks::<W>();
+    for (ci, ch) in chunks.iter().enumerate() {
+        let mut m = mask16(ch);
         while m != 0 {
             nz[n] = (ci * W) as u32 + m.trailing_zeros();
             n += 1;
@@ -138,7 +181,7 @@ impl Dense {
     /// non-zero inputs are listed first ([`nonzeros`]), then only their weight rows are
     /// added.
     #[inline(always)]
-    fn forward(&self, x: &[f32], nz: &mut [u32], out: &mut [f32]) {
+    fn forward<const FMA: bool>(&self, x: &[f32], nz: &mut [u32], out: &mut [f32]) {
         debug_assert_eq!(x.len(), self.n_in);
         debug_assert_eq!(out.len(), self.n_out);
         let n = nonzeros(x, nz);
@@ -146,8 +189,8 @@ impl Dense {
         // The usual widths get a fixed-size accumulator, which stays in registers instead
         // of being loaded and stored for every input row (2–3× on this loop).
         match self.n_out {
-            32 => self.rows_fixed::<32>(x, rows, out),
-            64 => self.rows_fixed::<64>(x, rows, out),
+            32 => self.rows_fixed::<32, FMA>(x, rows, out),
+            64 => self.rows_fixed::<64, FMA>(x, rows, out),
             _ => {
                 out.copy_from_slice(&self.bias);
                 for &i in rows {
@@ -155,23 +198,31 @@ impl Dense {
                     let xi = x[i];
                     let w = &self.wt[i * self.n_out..(i + 1) * self.n_out];
                     for (o, &wo) in out.iter_mut().zip(w) {
-                        *o += xi * wo;
+                        *o = madd::<FMA>(*o, xi, wo);
                     }
                 }
             }
         }
     }
 
-    /// [`Dense::forward`]'s sum for `n_out == N`.
+    /// [`Dense::forward`]'s sum for `n_out == N`. The weights as rows of `N`: one bounds
+    /// check per input row, none per weight.
     #[inline(always)]
-    fn rows_fixed<const N: usize>(&self, x: &[f32], rows: &[u32], out: &mut [f32]) {
+    fn rows_fixed<const N: usize, const FMA: bool>(
+        &self,
+        x: &[f32],
+        rows: &[u32],
+        out: &mut [f32],
+    ) {
         let mut acc = [0.0f32; N];
         acc.copy_from_slice(&self.bias[..N]);
+        let (wt, _) = self.wt.as_chunks::<N>();
         for &i in rows {
             let i = i as usize;
             let xi = x[i];
-            for (a, &wo) in acc.iter_mut().zip(&self.wt[i * N..(i + 1) * N]) {
-                *a += xi * wo;
+            let w = &wt[i];
+            for o in 0..N {
+                acc[o] = madd::<FMA>(acc[o], xi, w[o]);
             }
         }
         out[..N].copy_from_slice(&acc);
@@ -204,14 +255,14 @@ impl Head {
 
     /// `out = W x + b`.
     #[inline(always)]
-    fn forward(&self, x: &[f32], out: &mut [f32]) {
+    fn forward<const FMA: bool>(&self, x: &[f32], out: &mut [f32]) {
         debug_assert_eq!(x.len(), self.n_in);
         for ((o, row), &b) in out
             .iter_mut()
             .zip(self.w.chunks_exact(self.n_in))
             .zip(&self.bias)
         {
-            *o = b + dot(row, x);
+            *o = b + dot::<FMA>(row, x);
         }
     }
 }
@@ -219,19 +270,18 @@ impl Head {
 /// Dot product in eight independent lanes (so the compiler vectorises it without
 /// reassociating floats itself).
 #[inline(always)]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
+fn dot<const FMA: bool>(a: &[f32], b: &[f32]) -> f32 {
     const L: usize = 8;
     let mut acc = [0.0f32; L];
-    let (ca, cb) = (a.chunks_exact(L), b.chunks_exact(L));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
+    let ((ca, ra), (cb, rb)) = (a.as_chunks::<L>(), b.as_chunks::<L>());
+    for (x, y) in ca.iter().zip(cb) {
         for j in 0..L {
-            acc[j] += x[j] * y[j];
+            acc[j] = madd::<FMA>(acc[j], x[j], y[j]);
         }
     }
     let mut s: f32 = acc.iter().sum();
     for (x, y) in ra.iter().zip(rb) {
-        s += x * y;
+        s = madd::<FMA>(s, *x, *y);
     }
     s
 }
@@ -259,10 +309,16 @@ impl Mlp {
     /// `out = tanh(W2 tanh(W1 x + b1) + b2)`; `tmp` holds the first layer's output, `nz`
     /// is [`Dense::forward`]'s scratch.
     #[inline(always)]
-    fn forward(&self, x: &[f32], nz: &mut [u32], tmp: &mut [f32], out: &mut [f32]) {
-        self.l1.forward(x, nz, tmp);
+    fn forward<const FMA: bool>(
+        &self,
+        x: &[f32],
+        nz: &mut [u32],
+        tmp: &mut [f32],
+        out: &mut [f32],
+    ) {
+        self.l1.forward::<FMA>(x, nz, tmp);
         tmp.iter_mut().for_each(|v| *v = tanh_approx(*v));
-        self.l2.forward(tmp, nz, out);
+        self.l2.forward::<FMA>(tmp, nz, out);
         out.iter_mut().for_each(|v| *v = tanh_approx(*v));
     }
 }
@@ -282,39 +338,24 @@ pub struct ActNet {
     joint: Vec<f32>,
     logits: Vec<f32>,
     value: Vec<f32>,
-    /// Run the passes compiled for AVX2 (8 floats per instruction instead of SSE2's 4):
-    /// set when the CPU has it. Both compile the same code, and every sum keeps its
-    /// order (no float is reassociated), so the results are bit for bit the same.
+    /// Run the passes compiled for AVX2 and FMA (8 floats per instruction instead of
+    /// SSE2's 4, a fused multiply-add instead of a multiply and an add): set when the CPU
+    /// has both. Both builds compile the same code and keep the order of every sum (no
+    /// float is reassociated); they differ only in the rounding of the fused
+    /// multiply-adds (≈1e-7 relative; tested).
     wide: bool,
 }
 
-/// Whether this CPU runs the AVX2 build of the passes.
-fn has_avx2() -> bool {
+/// Whether this CPU runs the AVX2 + FMA build of the passes.
+fn has_avx2_fma() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx2")
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
         false
     }
-}
-
-/// Runs `f` (whose callees are all `#[inline(always)]`) compiled for AVX2 when `wide`,
-/// else in the portable build.
-#[inline(always)]
-fn in_build<R>(wide: bool, f: impl FnOnce() -> R) -> R {
-    #[cfg(target_arch = "x86_64")]
-    if wide {
-        #[target_feature(enable = "avx2")]
-        unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
-            f()
-        }
-        // SAFETY: `wide` is only ever true where the CPU has AVX2 (`has_avx2`).
-        return unsafe { avx2(f) };
-    }
-    let _ = wide;
-    f()
 }
 
 impl ActNet {
@@ -350,19 +391,20 @@ impl ActNet {
             joint: vec![0.0; joint],
             logits: vec![0.0; a],
             value: vec![0.0; 1],
-            wide: has_avx2(),
+            wide: has_avx2_fma(),
         })
     }
 
-    /// Whether the passes run in their AVX2 build (the CPU has it and it is allowed).
+    /// Whether the passes run in their AVX2 + FMA build (the CPU has both and it is
+    /// allowed).
     pub fn wide(&self) -> bool {
         self.wide
     }
 
-    /// Allows (the default, where the CPU has it) or forbids the AVX2 build of the
+    /// Allows (the default, where the CPU has them) or forbids the AVX2 + FMA build of the
     /// passes; for benchmarks and tests. It cannot be switched on where the CPU lacks it.
     pub fn set_wide(&mut self, allowed: bool) {
-        self.wide = allowed && has_avx2();
+        self.wide = allowed && has_avx2_fma();
     }
 
     /// The shape it was built for.
@@ -374,19 +416,35 @@ impl ActNet {
     /// (rows × obs_in) into `z` (rows × hidden): the representations a codebook refit
     /// clusters.
     pub fn encode(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
-        let wide = self.wide;
-        in_build(wide, || self.encode_rows(obs, rows, z))
+        #[cfg(target_arch = "x86_64")]
+        if self.wide {
+            // SAFETY: `wide` is only ever true where the CPU has AVX2 and FMA (`has_avx2_fma`).
+            return unsafe { self.encode_wide(obs, rows, z) };
+        }
+        self.encode_rows::<false>(obs, rows, z)
+    }
+
+    /// [`ActNet::encode`] compiled for AVX2 and FMA (its callees are all
+    /// `#[inline(always)]`), with fused multiply-adds.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn encode_wide(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
+        self.encode_rows::<true>(obs, rows, z)
     }
 
     #[inline(always)]
-    fn encode_rows(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
+    fn encode_rows<const FMA: bool>(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
         let h = self.shape.hidden as usize;
         let oi = self.shape.obs_in as usize;
         debug_assert_eq!(obs.len(), rows * oi);
         for c in 0..rows {
             let zc = &mut z[c * h..(c + 1) * h];
-            self.obs_enc
-                .forward(&obs[c * oi..(c + 1) * oi], &mut self.nz, &mut self.tmp, zc);
+            self.obs_enc.forward::<FMA>(
+                &obs[c * oi..(c + 1) * oi],
+                &mut self.nz,
+                &mut self.tmp,
+                zc,
+            );
             if let Some(r) = self.radius {
                 scale_row(zc, r);
             }
@@ -406,14 +464,31 @@ impl ActNet {
         probs: &mut [f32],
         values: &mut [f32],
     ) {
-        let wide = self.wide;
-        in_build(wide, || {
-            self.forward_rows(obs, msg, copies, z, probs, values)
-        })
+        #[cfg(target_arch = "x86_64")]
+        if self.wide {
+            // SAFETY: `wide` is only ever true where the CPU has AVX2 and FMA (`has_avx2_fma`).
+            return unsafe { self.forward_wide(obs, msg, copies, z, probs, values) };
+        }
+        self.forward_rows::<false>(obs, msg, copies, z, probs, values)
+    }
+
+    /// [`ActNet::forward`] compiled for AVX2 and FMA, like [`ActNet::encode_wide`].
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn forward_wide(
+        &mut self,
+        obs: &[f32],
+        msg: &[f32],
+        copies: usize,
+        z: &mut [f32],
+        probs: &mut [f32],
+        values: &mut [f32],
+    ) {
+        self.forward_rows::<true>(obs, msg, copies, z, probs, values)
     }
 
     #[inline(always)]
-    fn forward_rows(
+    fn forward_rows<const FMA: bool>(
         &mut self,
         obs: &[f32],
         msg: &[f32],
@@ -428,20 +503,20 @@ impl ActNet {
         let mi = self.shape.msg_in as usize;
         debug_assert_eq!(obs.len(), copies * oi);
         debug_assert_eq!(msg.len(), copies * mi);
-        self.encode_rows(obs, copies, z);
+        self.encode_rows::<FMA>(obs, copies, z);
         for c in 0..copies {
             self.joint[..h].copy_from_slice(&z[c * h..(c + 1) * h]);
             if let Some(enc) = &self.msg_enc {
                 let (_, m_out) = self.joint.split_at_mut(h);
-                enc.forward(
+                enc.forward::<FMA>(
                     &msg[c * mi..(c + 1) * mi],
                     &mut self.nz,
                     &mut self.tmp,
                     m_out,
                 );
             }
-            self.actor.forward(&self.joint, &mut self.logits);
-            self.critic.forward(&self.joint, &mut self.value);
+            self.actor.forward::<FMA>(&self.joint, &mut self.logits);
+            self.critic.forward::<FMA>(&self.joint, &mut self.value);
             values[c] = self.value[0];
             let max = self
                 .logits
@@ -526,17 +601,18 @@ mod tests {
         let mut z_only = vec![0.0; b * h];
         net.encode(&obs_v, b, &mut z_only);
         assert_eq!(z_only, z, "encode and forward give the same representation");
-        // The AVX2 and the SSE2 builds agree bit for bit (where this CPU has AVX2; else
-        // both calls take the same path).
+        // The AVX2 + FMA and the SSE2 builds agree up to the rounding of the fused
+        // multiply-adds (where this CPU has both; else both calls take the same path).
         let wide = net.wide();
         net.set_wide(false);
         let (mut z2, mut p2, mut v2) = (vec![0.0; b * h], vec![0.0; b * a], vec![0.0; b]);
         net.forward(&obs_v, &msg_v, b, &mut z2, &mut p2, &mut v2);
-        assert_eq!(
-            (&z2, &p2, &v2),
-            (&z, &p, &v),
-            "narrow vs wide (wide: {wide})"
-        );
+        close(&z2, &z, "narrow vs wide z");
+        close(&p2, &p, "narrow vs wide probs");
+        close(&v2, &v, "narrow vs wide values");
+        if !wide {
+            assert_eq!((&z2, &p2, &v2), (&z, &p, &v), "one build, one result");
+        }
         net.set_wide(true);
         assert_eq!(net.wide(), wide, "set_wide(true) restores what the CPU has");
         close(&p, &want_p, "probs");
@@ -620,10 +696,20 @@ mod tests {
             let n = nonzeros(&x, &mut nz);
             assert_eq!(&nz[..n], &want[..], "len {len}");
         }
-        // -0.0 is zero; NaN is not.
+        // -0.0 is zero; NaN, infinity and subnormals are not: in the tail and in the
+        // vector compares of the 16-entry chunks alike.
         let mut nz = vec![0u32; 3];
         assert_eq!(nonzeros(&[-0.0, f32::NAN, 0.0], &mut nz), 1);
         assert_eq!(nz[0], 1);
+        let mut x = vec![0.0f32; 32];
+        x[2] = -0.0;
+        x[5] = f32::NAN;
+        x[12] = 1e-40;
+        x[20] = f32::NEG_INFINITY;
+        x[31] = 1.0;
+        let mut nz = vec![0u32; 32];
+        let n = nonzeros(&x, &mut nz);
+        assert_eq!(&nz[..n], &[5, 12, 20, 31]);
     }
 
     #[test]

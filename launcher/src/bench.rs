@@ -71,7 +71,9 @@ pub struct BenchArgs {
     /// Env steps of each training measurement [default: 100000; --quick: 20000].
     #[arg(long, value_name = "STEPS", value_parser = bus::parse_steps)]
     pub train_steps: Option<u64>,
-    /// Timed round trips of the raw zenoh figure [default: 5000; --quick: 1000].
+    /// Timed round trips of the raw zenoh figure, the reference of the lock-step target
+    /// [default: 5000, also with --quick: a shorter sample gives this machine a lower
+    /// median, 33–39 µs for 1000 against 42–45 µs for 5000 in the same minutes].
     #[arg(long, value_name = "N")]
     pub pings: Option<usize>,
     /// Keep the run folders of the measurements and bench.json in this new or empty
@@ -290,6 +292,11 @@ pub struct BenchReport {
     pub wall_seconds: f64,
 }
 
+/// Lock-steps of a Bottleneck agent's rollout: the agent's default `--num-steps` for
+/// Bottleneck (`agent/src/config.rs`), which the training runs keep. A training phase
+/// shorter than one rollout has no update to time.
+const BOTTLENECK_ROLLOUT: u64 = 64;
+
 /// What one bench measures: the grids and the lengths of the phases.
 #[derive(Clone, Debug, PartialEq)]
 struct Plan {
@@ -315,7 +322,7 @@ impl Plan {
             )
         };
         let p = Self {
-            pings: a.pings.unwrap_or(if a.quick { 1000 } else { 5000 }),
+            pings: a.pings.unwrap_or(5000),
             acting,
             acting_seconds: a.acting_seconds.unwrap_or(if a.quick { 1.5 } else { 4.0 }),
             training,
@@ -332,8 +339,16 @@ impl Plan {
                 p.acting_seconds
             );
         }
-        if p.train_steps == 0 {
-            bail!("--train-steps must be at least 1");
+        let copies = p.training.iter().map(|t| t.1 as u64).max().unwrap_or(1);
+        let rollout = BOTTLENECK_ROLLOUT * copies;
+        if p.train_steps < rollout {
+            bail!(
+                "--train-steps {} ends before the first PPO update at {copies} copies (a \
+                 Bottleneck rollout is {BOTTLENECK_ROLLOUT} lock-steps × {copies} copies = \
+                 {rollout} env steps), so no update time could be measured: give at least \
+                 {rollout}, better several rollouts",
+                p.train_steps
+            );
         }
         Ok(p)
     }
@@ -1604,7 +1619,22 @@ mod tests {
             comm: "cluster".into(),
         };
         let p = Plan::new(&a).expect("defaults are valid");
+        assert_eq!(
+            p.pings, 5000,
+            "the reference round trip is as long as the full bench's"
+        );
         assert!(p.acting.contains(&(2, 16)) && p.acting.contains(&(2, 64)));
+        let err = Plan::new(&BenchArgs {
+            train_steps: Some(4095),
+            ..a.clone()
+        })
+        .expect_err("a training phase shorter than one rollout times no update");
+        assert!(err.to_string().contains("at least 4096"), "{err}");
+        assert!(Plan::new(&BenchArgs {
+            train_steps: Some(4096),
+            ..a.clone()
+        })
+        .is_ok());
         assert!(p.training.iter().any(|&(n, _)| n == 2));
         let full = Plan::new(&BenchArgs {
             quick: false,

@@ -179,6 +179,20 @@ fn bench_refuses_an_empty_measurement_and_a_used_folder() {
         "{}",
         out.stderr
     );
+    // A training phase too short for one PPO update, refused before anything starts.
+    let out = run_cli(
+        &launcher_bin(),
+        &["bench", "--quick", "--train-steps", "2k"],
+        scratch.path(),
+        "bench-short",
+    );
+    assert!(!out.status.success());
+    assert!(
+        out.stderr.contains("ends before the first PPO update")
+            && out.stderr.contains("at least 4096"),
+        "{}",
+        out.stderr
+    );
     // A folder with files in it (an earlier bench's metrics.csv would be appended to).
     let used = scratch.join("used");
     std::fs::create_dir_all(used.join("train-2a-64c")).expect("a folder");
