@@ -369,12 +369,55 @@ impl Learner {
         msg: &[f32],
         train: bool,
     ) -> Result<Option<UpdateStats>> {
+        self.check_sizes(frame, rewards, dones, msg.len())?;
+        self.observe(frame, rewards, dones, missed, train);
+        // 3. Update when the rollout is full.
+        let b = self.spec.copies;
+        let stats = if self.will_update(train) {
+            let obs = matrix(&self.frames, b, self.obs_in, self.device);
+            let msg_t = (self.msg_in > 0).then(|| matrix(msg, b, self.msg_in, self.device));
+            Some(self.update(&obs, msg_t.as_ref())?)
+        } else {
+            None
+        };
+        // 4. Act and speak.
+        self.act(msg, train);
+        Ok(stats)
+    }
+
+    /// An observation this agent does not act on: a newer one came while it waited for
+    /// this one's messages, so the env server has already applied the no-op for it. Its
+    /// rewards and done flags finish the previous action's transition and count towards
+    /// the episodes, and its frames go on the stack, as in [`Learner::step`]; no action
+    /// is stored, so the next observation's rewards (those of the no-op) count towards
+    /// the episodes but not the rollout. An update that falls due waits for the next
+    /// step, which bootstraps from that step's frames.
+    pub fn absorb(
+        &mut self,
+        frame: &[u8],
+        rewards: &[f32],
+        dones: &[bool],
+        missed: bool,
+        train: bool,
+    ) -> Result<()> {
+        self.check_sizes(frame, rewards, dones, self.spec.copies * self.msg_in)?;
+        self.observe(frame, rewards, dones, missed, train);
+        Ok(())
+    }
+
+    fn check_sizes(
+        &self,
+        frame: &[u8],
+        rewards: &[f32],
+        dones: &[bool],
+        msg_len: usize,
+    ) -> Result<()> {
         let b = self.spec.copies;
         let d = self.spec.obs_dim;
         if frame.len() != b * d
             || rewards.len() != b
             || dones.len() != b
-            || msg.len() != b * self.msg_in
+            || msg_len != b * self.msg_in
         {
             return Err(Error::Config(format!(
                 "step input sizes: frame {} (want {}), rewards {}, dones {} (want {b}), msg {} (want {})",
@@ -382,10 +425,25 @@ impl Learner {
                 b * d,
                 rewards.len(),
                 dones.len(),
-                msg.len(),
+                msg_len,
                 b * self.msg_in
             )));
         }
+        Ok(())
+    }
+
+    /// Steps 1 and 2 of a lock-step: the rewards and done flags of the previous step, and
+    /// the frame stack.
+    fn observe(
+        &mut self,
+        frame: &[u8],
+        rewards: &[f32],
+        dones: &[bool],
+        missed: bool,
+        train: bool,
+    ) {
+        let b = self.spec.copies;
+        let d = self.spec.obs_dim;
         // 1. Finish the previous transition.
         if self.pending {
             if missed {
@@ -401,24 +459,13 @@ impl Learner {
             self.rollout.rewards.extend_from_slice(rewards);
             self.rollout.terminal.extend_from_slice(dones);
             debug_assert_eq!(base + b, self.rollout.steps * b);
-            for c in 0..b {
-                self.ep_return[c] += rewards[c];
-                self.ep_len[c] += 1;
-                if dones[c] {
-                    self.finished.push((self.ep_return[c], self.ep_len[c]));
-                    self.episodes += 1;
-                    self.ep_return[c] = 0.0;
-                    self.ep_len[c] = 0;
-                }
-            }
             self.pending = false;
-        } else if !train {
-            for ((&done, ret), len) in dones.iter().zip(&mut self.ep_return).zip(&mut self.ep_len) {
-                if done {
-                    *ret = 0.0;
-                    *len = 0;
-                }
-            }
+            self.tally(rewards, dones, true);
+        } else {
+            // No stored action waits for these rewards: the first observation, evaluation,
+            // or the one after an absorbed observation (the env applied the no-op). In
+            // training after the first they still count towards the episodes.
+            self.tally(rewards, dones, train && self.started);
         }
         // 2. Stack frames (a new episode repeats its first frame).
         let f = self.cfg.base.frames;
@@ -439,17 +486,25 @@ impl Learner {
             }
         }
         self.started = true;
-        // 3. Update when the rollout is full.
-        let stats = if self.will_update(train) {
-            let obs = matrix(&self.frames, b, self.obs_in, self.device);
-            let msg_t = (self.msg_in > 0).then(|| matrix(msg, b, self.msg_in, self.device));
-            Some(self.update(&obs, msg_t.as_ref())?)
-        } else {
-            None
-        };
-        // 4. Act and speak.
-        self.act(msg, train);
-        Ok(stats)
+    }
+
+    /// Episode returns and lengths: adds the step's rewards when `count`, and at a done
+    /// flag records the episode (when `count`) and starts the copy's next one.
+    fn tally(&mut self, rewards: &[f32], dones: &[bool], count: bool) {
+        for c in 0..self.spec.copies {
+            if count {
+                self.ep_return[c] += rewards[c];
+                self.ep_len[c] += 1;
+            }
+            if dones[c] {
+                if count {
+                    self.finished.push((self.ep_return[c], self.ep_len[c]));
+                    self.episodes += 1;
+                }
+                self.ep_return[c] = 0.0;
+                self.ep_len[c] = 0;
+            }
+        }
     }
 
     /// Picks the actions and the message of this step from the stacked frames and `msg`,
@@ -844,6 +899,53 @@ mod tests {
             .unwrap();
         assert_eq!(&l.rollout.actions[3..6], &second[..]);
         assert_eq!(&l.rollout.logprobs[3..6], &lp[..]);
+    }
+
+    #[test]
+    fn an_absorbed_observation_finishes_the_transition_and_keeps_its_episodes() {
+        let mut l = learner(2);
+        let frame = [1u8; 12];
+        // Step 0 acts: a transition waits for its rewards.
+        l.step(&frame, &[0.0; 3], &[false; 3], false, &[], true)
+            .unwrap();
+        let acted = l.rollout.actions.clone();
+        // Step 1 is skipped for a newer one: its rewards finish step 0's transition, and
+        // copy 0's episode ended there.
+        l.absorb(&frame, &[1.0, 2.0, 3.0], &[true, false, false], false, true)
+            .unwrap();
+        assert_eq!(l.rollout.rewards, [1.0, 2.0, 3.0]);
+        assert_eq!(l.rollout.terminal, [true, false, false]);
+        assert_eq!(l.finished, [(1.0, 1)]);
+        // Step 2's rewards are those of the no-op the env applied at step 1: in the
+        // episodes, not in the rollout; its missed flag is about step 1, not step 0.
+        l.step(
+            &frame,
+            &[10.0, 20.0, 30.0],
+            &[false, true, false],
+            true,
+            &[],
+            true,
+        )
+        .unwrap();
+        assert_eq!(
+            l.rollout.rewards.len(),
+            3,
+            "no transition for the skipped step"
+        );
+        assert_eq!(l.rollout.actions.len(), 6, "the actions of steps 0 and 2");
+        assert_eq!(&l.rollout.actions[..3], &acted[..]);
+        assert_eq!(l.finished, [(1.0, 1), (22.0, 2)]);
+        assert_eq!(l.episodes, 2);
+        // Step 3 finishes step 2's transition as usual.
+        l.step(&frame, &[0.5; 3], &[false; 3], false, &[], true)
+            .unwrap();
+        assert_eq!(l.rollout.rewards.len(), 6);
+        assert_eq!((l.ep_return[2], l.ep_len[2]), (33.5, 3));
+        assert_eq!((l.ep_return[0], l.ep_len[0]), (10.5, 2));
+        // Wrong sizes are refused, as by step.
+        assert!(l
+            .absorb(&frame[..4], &[0.0; 3], &[false; 3], false, true)
+            .is_err());
     }
 
     #[test]

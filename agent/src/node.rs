@@ -491,18 +491,21 @@ fn run_loop(
             match ev {
                 Event::Obs(o) => {
                     shared.queued.fetch_sub(1, Ordering::AcqRel);
-                    match &pending {
-                        Some((p, _)) if p.step > o.step => {}
-                        held => {
-                            if let Some((p, _)) = held {
-                                tracing::debug!(
-                                    agent = c.node.me,
-                                    skipped = p.step,
-                                    "fell behind; skipping an observation"
-                                );
+                    // An older observation than the held one is ignored; a newer one
+                    // replaces it, and the held one's rewards and episodes are kept.
+                    if pending.as_ref().is_none_or(|(p, _)| p.step <= o.step) {
+                        if let Some((p, _)) = pending.take().filter(|(p, _)| p.step < o.step) {
+                            tracing::debug!(
+                                agent = c.node.me,
+                                skipped = p.step,
+                                "fell behind; skipping an observation"
+                            );
+                            if let Err(e) = c.node.skip(&p, &mut c.pubs) {
+                                c.stopped = true;
+                                return Err(e);
                             }
-                            pending = Some((o, Instant::now() + c.node.msg_deadline));
                         }
+                        pending = Some((o, Instant::now() + c.node.msg_deadline));
                     }
                 }
                 Event::Failed(e) => bail!("{e}"),
@@ -935,6 +938,30 @@ impl Node {
             && !self.learner.will_update(train)
             && !self.delayed(obs)
             && lock(&self.mailbox).ready(obs)
+    }
+
+    /// An observation not acted on because a newer one came while it waited for its
+    /// messages (the env server applied the no-op for it): its missed flag is counted, its
+    /// finished training episodes go into the next metrics row, and the learner takes its
+    /// rewards and frames ([`Learner::absorb`]). An evaluation observation, or one from
+    /// before the switch to evaluation, is only dropped (the env server counts evaluation
+    /// episodes; the switch discards the rollout).
+    fn skip(&mut self, obs: &Obs, pubs: &mut Pubs) -> Result<()> {
+        let train = obs.phase == Phase::Train;
+        if !train || self.in_eval {
+            return Ok(());
+        }
+        if obs.missed {
+            self.missed += 1;
+            pubs.counters[phase_ix(obs.phase)].missed_actions += 1;
+        }
+        for (&done, &success) in obs.dones.iter().zip(&obs.successes) {
+            self.episode_tally.episodes += done as u64;
+            self.episode_tally.successes += success as u64;
+        }
+        self.learner
+            .absorb(&obs.obs, &obs.rewards, &obs.dones, obs.missed, train)?;
+        Ok(())
     }
 
     /// Whether the injected delay applies to this step (training env steps only:

@@ -699,9 +699,13 @@ impl Bus {
     }
 }
 
-/// The repository's `deploy/` folder (scripts and configurations the tests exercise).
+/// The repository's `deploy/` folder (scripts and configurations the tests exercise), in
+/// the checkout that runs the tests: `cargo test` sets `CARGO_MANIFEST_DIR` for the test
+/// process, which wins over the path compiled in (a build cache shared between checkouts
+/// can hand this checkout test binaries compiled in another, whose path may be gone).
 pub fn deploy_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
         .parent()
         .expect("tests/ lives in the workspace root")
         .join("deploy")

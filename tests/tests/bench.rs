@@ -86,7 +86,7 @@ fn quick_bench_reports_every_figure() {
     let rtt50 = positive(&v, "/zenoh_rtt_us_p50");
     let rtt99 = positive(&v, "/zenoh_rtt_us_p99");
     assert!(rtt99 >= rtt50, "p99 {rtt99} < p50 {rtt50}");
-    assert_eq!(json_u64(&v, "/zenoh_rtt/samples"), 1000);
+    assert_eq!(json_u64(&v, "/zenoh_rtt/samples"), 5000);
     assert!(json_u64(&v, "/zenoh_rtt/ping_bytes") > json_u64(&v, "/zenoh_rtt/pong_bytes"));
     assert_eq!(json_u64(&v, "/zenoh_rtt/echoes"), 1);
     // The fan-out round trip: one ping to each of 2 echoes, until both replied.
@@ -94,7 +94,7 @@ fn quick_bench_reports_every_figure() {
     let fan99 = positive(&v, "/zenoh_fanout_us_p99");
     assert!(fan99 >= fan50, "fan-out p99 {fan99} < p50 {fan50}");
     assert_eq!(json_u64(&v, "/zenoh_fanout/echoes"), 2);
-    assert_eq!(json_u64(&v, "/zenoh_fanout/samples"), 1000);
+    assert_eq!(json_u64(&v, "/zenoh_fanout/samples"), 5000);
 
     let acting = array(&v, "/acting");
     let grid: Vec<(u64, u64)> = acting

@@ -921,7 +921,10 @@ const TIMING: [&str; 4] = [
 fn hostile_traffic_on_every_key_is_counted_dropped_and_changes_nothing() {
     let _serial = heavy_lock();
     let scratch = Scratch::new("hostile");
-    const TRAIN: u64 = 40 * ROLLOUT; // 20480 env steps, 40 updates
+    // 40960 env steps, 80 updates: the bursts go in at updates 2, 10 and 18, and the run
+    // must still be short of its end when the last one is in. With 40 updates, a fast
+    // hour of this machine once had the agents at update 38 by then.
+    const TRAIN: u64 = 80 * ROLLOUT;
     const EVAL: u64 = 100;
     // Run A gets the hostile traffic; run B, with the same seeds, on the same bus, is the
     // clean reference. The hub is the outside session: every process of both runs is
