@@ -6,7 +6,9 @@
 //! the previous transition, runs a PPO update when the rollout is full (CleanRL's order:
 //! bootstrap value → GAE in reverse → flatten → epochs over shuffled minibatches → debug
 //! statistics), refits the codebook with that rollout's representations, and finally
-//! picks the actions and the message of this step.
+//! picks the actions and the message of this step. An observation the binary does not act
+//! on (a newer one overtook it) goes to [`Learner::skip`] instead, which keeps its
+//! rewards, done flags and frames.
 
 use std::time::Instant;
 
@@ -208,6 +210,9 @@ pub struct Learner {
     started: bool,
     rollout: Rollout,
     pending: bool,
+    /// The last observation was skipped after a stored transition: the next one's rewards
+    /// (of the no-op the env applied) fold into that transition.
+    skipped: bool,
     ep_return: Vec<f32>,
     ep_len: Vec<u32>,
     finished: Vec<(f32, u32)>,
@@ -273,6 +278,7 @@ impl Learner {
             started: false,
             rollout: Rollout::default(),
             pending: false,
+            skipped: false,
             ep_return: vec![0.0; b],
             ep_len: vec![0; b],
             finished: Vec::new(),
@@ -353,6 +359,7 @@ impl Learner {
     pub fn discard_rollout(&mut self) {
         self.rollout.clear();
         self.pending = false;
+        self.skipped = false;
     }
 
     /// One lock-step. `frame`: B × obs_dim cells; `rewards`/`dones`: of the previous step;
@@ -369,7 +376,7 @@ impl Learner {
         msg: &[f32],
         train: bool,
     ) -> Result<Option<UpdateStats>> {
-        self.check_sizes(frame, rewards, dones, msg.len())?;
+        self.check_sizes(frame, rewards, dones, Some(msg.len()))?;
         self.observe(frame, rewards, dones, missed, train);
         // 3. Update when the rollout is full.
         let b = self.spec.copies;
@@ -388,11 +395,14 @@ impl Learner {
     /// An observation this agent does not act on: a newer one came while it waited for
     /// this one's messages, so the env server has already applied the no-op for it. Its
     /// rewards and done flags finish the previous action's transition and count towards
-    /// the episodes, and its frames go on the stack, as in [`Learner::step`]; no action
-    /// is stored, so the next observation's rewards (those of the no-op) count towards
-    /// the episodes but not the rollout. An update that falls due waits for the next
-    /// step, which bootstraps from that step's frames.
-    pub fn absorb(
+    /// the episodes, and its frames go on the stack, as in [`Learner::step`]. No action is
+    /// stored: the next observation's rewards and done flags (those of the no-op) fold
+    /// into that same transition, discounted once, for the copies whose episode had not
+    /// ended (so a transition spans the skipped step, and its value bootstrap is the next
+    /// acted state's), and count towards the episodes. An update that falls due waits for
+    /// the next step (lost if that step is the switch to evaluation, which discards the
+    /// rollout).
+    pub fn skip(
         &mut self,
         frame: &[u8],
         rewards: &[f32],
@@ -400,8 +410,12 @@ impl Learner {
         missed: bool,
         train: bool,
     ) -> Result<()> {
-        self.check_sizes(frame, rewards, dones, self.spec.copies * self.msg_in)?;
+        self.check_sizes(frame, rewards, dones, None)?;
+        // Only where a stored transition is (or was) waiting: never in evaluation nor in
+        // the modes that store no rollout.
+        let chain = train && (self.pending || self.skipped);
         self.observe(frame, rewards, dones, missed, train);
+        self.skipped = chain;
         Ok(())
     }
 
@@ -410,10 +424,11 @@ impl Learner {
         frame: &[u8],
         rewards: &[f32],
         dones: &[bool],
-        msg_len: usize,
+        msg_len: Option<usize>,
     ) -> Result<()> {
         let b = self.spec.copies;
         let d = self.spec.obs_dim;
+        let msg_len = msg_len.unwrap_or(b * self.msg_in);
         if frame.len() != b * d
             || rewards.len() != b
             || dones.len() != b
@@ -461,11 +476,27 @@ impl Learner {
             debug_assert_eq!(base + b, self.rollout.steps * b);
             self.pending = false;
             self.tally(rewards, dones, true);
+        } else if self.skipped && train {
+            // The observation after a skipped one: these are the rewards and done flags of
+            // the no-op the env applied, the second env step of the last transition.
+            self.skipped = false;
+            let gamma = self.cfg.base.gamma as f32;
+            let n = self.rollout.rewards.len();
+            if n >= b && self.rollout.terminal.len() == n {
+                for c in 0..b {
+                    let i = n - b + c;
+                    if !self.rollout.terminal[i] {
+                        self.rollout.rewards[i] += gamma * rewards[c];
+                        self.rollout.terminal[i] = dones[c];
+                    }
+                }
+            }
+            self.tally(rewards, dones, true);
         } else {
             // No stored action waits for these rewards: the first observation, evaluation,
-            // or the one after an absorbed observation (the env applied the no-op). In
-            // training after the first they still count towards the episodes.
-            self.tally(rewards, dones, train && self.started);
+            // or a mode that stores no rollout.
+            self.skipped = false;
+            self.tally(rewards, dones, false);
         }
         // 2. Stack frames (a new episode repeats its first frame).
         let f = self.cfg.base.frames;
@@ -821,6 +852,7 @@ impl Learner {
         self.rng = state.rng;
         self.rollout.clear();
         self.pending = false;
+        self.skipped = false;
         self.started = false;
         self.refresh_fast()
     }
@@ -902,8 +934,9 @@ mod tests {
     }
 
     #[test]
-    fn an_absorbed_observation_finishes_the_transition_and_keeps_its_episodes() {
+    fn a_skipped_observation_finishes_the_transition_and_keeps_its_episodes() {
         let mut l = learner(2);
+        let gamma = l.cfg.base.gamma as f32;
         let frame = [1u8; 12];
         // Step 0 acts: a transition waits for its rewards.
         l.step(&frame, &[0.0; 3], &[false; 3], false, &[], true)
@@ -911,13 +944,15 @@ mod tests {
         let acted = l.rollout.actions.clone();
         // Step 1 is skipped for a newer one: its rewards finish step 0's transition, and
         // copy 0's episode ended there.
-        l.absorb(&frame, &[1.0, 2.0, 3.0], &[true, false, false], false, true)
+        l.skip(&frame, &[1.0, 2.0, 3.0], &[true, false, false], false, true)
             .unwrap();
         assert_eq!(l.rollout.rewards, [1.0, 2.0, 3.0]);
         assert_eq!(l.rollout.terminal, [true, false, false]);
         assert_eq!(l.finished, [(1.0, 1)]);
-        // Step 2's rewards are those of the no-op the env applied at step 1: in the
-        // episodes, not in the rollout; its missed flag is about step 1, not step 0.
+        // Step 2's rewards and done flags are those of the no-op the env applied at step
+        // 1: they fold into step 0's transition where its episode had not ended (copy 1's
+        // ends on the no-op, so its transition is terminal), and count in the episodes;
+        // the missed flag is about step 1, not step 0's action.
         l.step(
             &frame,
             &[10.0, 20.0, 30.0],
@@ -928,10 +963,10 @@ mod tests {
         )
         .unwrap();
         assert_eq!(
-            l.rollout.rewards.len(),
-            3,
-            "no transition for the skipped step"
+            l.rollout.rewards,
+            [1.0, 2.0 + gamma * 20.0, 3.0 + gamma * 30.0]
         );
+        assert_eq!(l.rollout.terminal, [true, true, false]);
         assert_eq!(l.rollout.actions.len(), 6, "the actions of steps 0 and 2");
         assert_eq!(&l.rollout.actions[..3], &acted[..]);
         assert_eq!(l.finished, [(1.0, 1), (22.0, 2)]);
@@ -939,13 +974,32 @@ mod tests {
         // Step 3 finishes step 2's transition as usual.
         l.step(&frame, &[0.5; 3], &[false; 3], false, &[], true)
             .unwrap();
-        assert_eq!(l.rollout.rewards.len(), 6);
+        assert_eq!(&l.rollout.rewards[3..], &[0.5; 3]);
         assert_eq!((l.ep_return[2], l.ep_len[2]), (33.5, 3));
         assert_eq!((l.ep_return[0], l.ep_len[0]), (10.5, 2));
         // Wrong sizes are refused, as by step.
         assert!(l
-            .absorb(&frame[..4], &[0.0; 3], &[false; 3], false, true)
+            .skip(&frame[..4], &[0.0; 3], &[false; 3], false, true)
             .is_err());
+    }
+
+    #[test]
+    fn a_mode_without_a_rollout_counts_no_episodes_even_after_a_skip() {
+        let cfg = AgentConfig {
+            comm: CommMode::Random,
+            ..AgentConfig::default()
+        };
+        let mut l = learner_with(cfg, 2, 1);
+        let frame = [1u8; 12];
+        for done in [false, true, false] {
+            l.step(&frame, &[1.0; 3], &[done; 3], false, &[], true)
+                .unwrap();
+        }
+        l.skip(&frame, &[1.0; 3], &[true; 3], false, true).unwrap();
+        l.step(&frame, &[1.0; 3], &[true; 3], false, &[], true)
+            .unwrap();
+        assert!(l.finished.is_empty() && l.episodes == 0);
+        assert!(l.rollout.rewards.is_empty());
     }
 
     #[test]

@@ -942,25 +942,27 @@ impl Node {
 
     /// An observation not acted on because a newer one came while it waited for its
     /// messages (the env server applied the no-op for it): its missed flag is counted, its
-    /// finished training episodes go into the next metrics row, and the learner takes its
-    /// rewards and frames ([`Learner::absorb`]). An evaluation observation, or one from
-    /// before the switch to evaluation, is only dropped (the env server counts evaluation
-    /// episodes; the switch discards the rollout).
+    /// finished training episodes go into the next metrics row, and the learner keeps its
+    /// rewards, done flags and frames ([`Learner::skip`]; in evaluation only the frames
+    /// and the episode resets matter). A training observation that arrives after the
+    /// switch to evaluation is dropped: nothing of it is needed any more.
     fn skip(&mut self, obs: &Obs, pubs: &mut Pubs) -> Result<()> {
         let train = obs.phase == Phase::Train;
-        if !train || self.in_eval {
+        if train && self.in_eval {
             return Ok(());
         }
         if obs.missed {
             self.missed += 1;
             pubs.counters[phase_ix(obs.phase)].missed_actions += 1;
         }
-        for (&done, &success) in obs.dones.iter().zip(&obs.successes) {
-            self.episode_tally.episodes += done as u64;
-            self.episode_tally.successes += success as u64;
+        if train {
+            for (&done, &success) in obs.dones.iter().zip(&obs.successes) {
+                self.episode_tally.episodes += done as u64;
+                self.episode_tally.successes += success as u64;
+            }
         }
         self.learner
-            .absorb(&obs.obs, &obs.rewards, &obs.dones, obs.missed, train)?;
+            .skip(&obs.obs, &obs.rewards, &obs.dones, obs.missed, train)?;
         Ok(())
     }
 
