@@ -428,11 +428,10 @@ impl Learner {
     ) -> Result<()> {
         let b = self.spec.copies;
         let d = self.spec.obs_dim;
-        let msg_len = msg_len.unwrap_or(b * self.msg_in);
         if frame.len() != b * d
             || rewards.len() != b
             || dones.len() != b
-            || msg_len != b * self.msg_in
+            || msg_len.is_some_and(|m| m != b * self.msg_in)
         {
             return Err(Error::Config(format!(
                 "step input sizes: frame {} (want {}), rewards {}, dones {} (want {b}), msg {} (want {})",
@@ -440,7 +439,7 @@ impl Learner {
                 b * d,
                 rewards.len(),
                 dones.len(),
-                msg_len,
+                msg_len.map_or("not given".into(), |m| m.to_string()),
                 b * self.msg_in
             )));
         }

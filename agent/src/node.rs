@@ -951,19 +951,26 @@ impl Node {
         if train && self.in_eval {
             return Ok(());
         }
+        self.count_outcomes(obs, pubs);
+        self.learner
+            .skip(&obs.obs, &obs.rewards, &obs.dones, obs.missed, train)?;
+        Ok(())
+    }
+
+    /// What an observation reports, whether this agent acts on it or skips it: a missed
+    /// action (counted per phase), and the training episodes that ended (for the next
+    /// metrics row).
+    fn count_outcomes(&mut self, obs: &Obs, pubs: &mut Pubs) {
         if obs.missed {
             self.missed += 1;
             pubs.counters[phase_ix(obs.phase)].missed_actions += 1;
         }
-        if train {
+        if obs.phase == Phase::Train {
             for (&done, &success) in obs.dones.iter().zip(&obs.successes) {
                 self.episode_tally.episodes += done as u64;
                 self.episode_tally.successes += success as u64;
             }
         }
-        self.learner
-            .skip(&obs.obs, &obs.rewards, &obs.dones, obs.missed, train)?;
-        Ok(())
     }
 
     /// Whether the injected delay applies to this step (training env steps only:
@@ -999,10 +1006,7 @@ impl Node {
         let ph = phase_ix(obs.phase);
         pubs.counters[ph].steps += 1;
         pubs.counters[ph].env_steps += b as u64;
-        if obs.missed {
-            self.missed += 1;
-            pubs.counters[ph].missed_actions += 1;
-        }
+        self.count_outcomes(obs, pubs);
         // Message input from the others' messages of step t−1.
         let prev = t.checked_sub(1);
         let mut silent = 0;
@@ -1051,12 +1055,6 @@ impl Node {
         let train = obs.phase == Phase::Train;
         self.trained |= train;
         let updating = self.learner.will_update(train);
-        if train {
-            for (&done, &success) in obs.dones.iter().zip(&obs.successes) {
-                self.episode_tally.episodes += done as u64;
-                self.episode_tally.successes += success as u64;
-            }
-        }
         // The episodes of this update's row: those that ended up to this observation.
         let tally = if updating {
             std::mem::take(&mut self.episode_tally)

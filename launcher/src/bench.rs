@@ -72,8 +72,8 @@ pub struct BenchArgs {
     #[arg(long, value_name = "STEPS", value_parser = bus::parse_steps)]
     pub train_steps: Option<u64>,
     /// Timed round trips of the raw zenoh figure, the reference of the lock-step target
-    /// [default: 5000, also with --quick: a shorter sample gives this machine a lower
-    /// median, 33–39 µs for 1000 against 42–45 µs for 5000 in the same minutes].
+    /// [default: 5000, also with --quick: on a noisy machine a shorter sample can give a
+    /// lower median, see docs/PERFORMANCE.md].
     #[arg(long, value_name = "N")]
     pub pings: Option<usize>,
     /// Keep the run folders of the measurements and bench.json in this new or empty
