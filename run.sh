@@ -21,19 +21,20 @@ cmd=${1:-help}
 [ $# -gt 0 ] && shift
 case "$cmd" in
     launcher|env-server|agent)
-        cargo build --release --quiet -p launcher -p env-server -p agent
+        cargo build --release --quiet --workspace --bins
         exec "$CARGO_TARGET_DIR/release/$cmd" "$@"
         ;;
     build)
-        cargo build --release -p launcher -p env-server -p agent
+        cargo build --release --workspace --bins
         ;;
     test)
-        # The end-to-end tests start the real binaries, so build them first.
-        cargo build --workspace --bins
+        # The end-to-end tests start the real binaries, so build them first. Binaries and
+        # tests share the release profile: a fresh machine compiles the dependencies once.
+        cargo build --release --workspace --bins
         log=$(mktemp)
         trap 'rm -f "$log"' EXIT
         set +e
-        cargo test --workspace --all-targets --no-fail-fast "$@" 2>&1 | tee "$log"
+        cargo test --release --workspace --all-targets --no-fail-fast "$@" 2>&1 | tee "$log"
         status=${PIPESTATUS[0]}
         set -e
         read -r passed failed < <(grep -E '^test result:' "$log" |
