@@ -378,6 +378,11 @@ struct Core {
     dones: Vec<bool>,
     /// Whether the episode that ended in each copy at the last step was a success.
     successes: Vec<bool>,
+    /// Whether the episode that ended in each copy at the last step was cut by the step
+    /// limit (or by the end of the training budget).
+    truncated: Vec<bool>,
+    /// Per agent: the final frames of the truncated episodes, in copy order.
+    final_obs: Vec<Vec<u8>>,
     rewards: Vec<Vec<f32>>,
     missed: Vec<bool>,
     actions: Vec<u8>,
@@ -461,6 +466,8 @@ impl Core {
             phase,
             dones: vec![phase == Phase::Eval; b],
             successes: vec![false; b],
+            truncated: vec![false; b],
+            final_obs: vec![Vec::with_capacity(b * spec.obs_dim); n],
             rewards: vec![vec![0.0f32; b]; n],
             missed: vec![false; n],
             actions: vec![spec.noop_action; b * n],
@@ -475,6 +482,8 @@ impl Core {
                 rewards: Vec::with_capacity(b),
                 dones: Vec::with_capacity(b),
                 successes: Vec::with_capacity(b),
+                truncated: Vec::with_capacity(b),
+                final_obs: Vec::with_capacity(b * spec.obs_dim),
                 missed: false,
             },
             train_acc: Acc::default(),
@@ -525,6 +534,10 @@ impl Core {
             obs.dones.extend_from_slice(&self.dones);
             obs.successes.clear();
             obs.successes.extend_from_slice(&self.successes);
+            obs.truncated.clear();
+            obs.truncated.extend_from_slice(&self.truncated);
+            obs.final_obs.clear();
+            obs.final_obs.extend_from_slice(&self.final_obs[k]);
             obs.missed = self.missed[k];
             encode_into(obs, &mut self.buf);
             bus.obs(k, &self.buf);
@@ -680,6 +693,13 @@ impl Core {
             }
             tracing::info!(step = self.step, "training budget spent; evaluating");
             self.phase = Phase::Eval;
+            // The end of the budget cuts every training episode: the agents bootstrap
+            // their last transition from the state it was in (its actions are not applied).
+            for (k, fin) in self.final_obs.iter_mut().enumerate() {
+                fin.clear();
+                fin.extend_from_slice(self.venv.obs(k));
+            }
+            self.truncated.iter_mut().for_each(|t| *t = true);
             self.venv.reset_all();
             self.dones.iter_mut().for_each(|d| *d = true);
             self.successes.iter_mut().for_each(|s| *s = false);
@@ -740,6 +760,11 @@ impl Core {
             }
         }
         self.dones.copy_from_slice(self.venv.dones());
+        self.truncated.copy_from_slice(self.venv.truncated());
+        for (k, fin) in self.final_obs.iter_mut().enumerate() {
+            fin.clear();
+            fin.extend_from_slice(self.venv.final_obs(k));
+        }
         self.step += 1;
         self.counters.step = self.step - self.closing_rounds;
         if self.phase == Phase::Train {

@@ -46,6 +46,11 @@ pub struct VecEnv {
     obs: Vec<Vec<u8>>,
     rewards: Vec<f32>,
     dones: Vec<bool>,
+    /// Per copy: whether its episode was cut by the step limit at the last step.
+    truncated: Vec<bool>,
+    /// Per agent: the last observation of each episode truncated at the last step, before
+    /// its reset, one frame per truncated copy in copy order.
+    final_obs: Vec<Vec<u8>>,
     /// Running returns of the current episodes, `B * agents`.
     returns: Vec<f32>,
     /// Records of the last step's finished episodes, `finished[..n_finished]`; the
@@ -72,6 +77,8 @@ impl VecEnv {
             obs: vec![vec![0u8; copies * spec.obs_dim]; n],
             rewards: vec![0.0; copies * n],
             dones: vec![false; copies],
+            truncated: vec![false; copies],
+            final_obs: vec![Vec::new(); n],
             returns: vec![0.0; copies * n],
             finished: Vec::new(),
             n_finished: 0,
@@ -108,6 +115,8 @@ impl VecEnv {
         self.rewards.fill(0.0);
         self.returns.fill(0.0);
         self.dones.fill(false);
+        self.truncated.fill(false);
+        self.final_obs.iter_mut().for_each(Vec::clear);
         self.n_finished = 0;
     }
 
@@ -115,7 +124,8 @@ impl VecEnv {
     /// entries and values `>= actions` act as the no-op) and returns the episodes that
     /// ended in this step. A copy whose episode ended is reset at once: its observation
     /// is then the first one of its new episode, while its rewards and done flag are
-    /// those of the step that ended the old one.
+    /// those of the step that ended the old one; where the step limit cut the episode,
+    /// the observation it ended in is kept in [`VecEnv::final_obs`] first.
     pub fn step(&mut self, actions: &[u8]) -> &[EpisodeRecord] {
         let n = self.spec.agents;
         let d = self.spec.obs_dim;
@@ -128,6 +138,7 @@ impl VecEnv {
             &self.scratch
         };
         self.n_finished = 0;
+        self.final_obs.iter_mut().for_each(Vec::clear);
         for (b, (env, rng)) in self.envs.iter_mut().zip(self.rngs.iter_mut()).enumerate() {
             let span = b * n..(b + 1) * n;
             let rewards = &mut self.rewards[span.clone()];
@@ -137,6 +148,14 @@ impl VecEnv {
                 *ret += *r;
             }
             self.dones[b] = res.done;
+            self.truncated[b] = res.truncated;
+            if res.truncated {
+                for (k, fin) in self.final_obs.iter_mut().enumerate().take(n) {
+                    let at = fin.len();
+                    fin.resize(at + d, 0);
+                    env.observe(k, &mut fin[at..]);
+                }
+            }
             if res.done {
                 let steps = env.steps();
                 if let Some(rec) = self.finished.get_mut(self.n_finished) {
@@ -178,6 +197,19 @@ impl VecEnv {
     /// Per copy: whether its episode ended at the last step.
     pub fn dones(&self) -> &[bool] {
         &self.dones
+    }
+
+    /// Per copy: whether its episode was cut by the step limit at the last step (a
+    /// truncation; implies the done flag).
+    pub fn truncated(&self) -> &[bool] {
+        &self.truncated
+    }
+
+    /// Agent `agent`'s last observation of each episode truncated at the last step, one
+    /// frame of `obs_dim` bytes per truncated copy, in copy order (empty for an agent that
+    /// does not exist).
+    pub fn final_obs(&self, agent: usize) -> &[u8] {
+        self.final_obs.get(agent).map(|v| v.as_slice()).unwrap_or(&[])
     }
 
     /// Running returns of the current episodes, `B * agents`, copy-major.
@@ -253,10 +285,19 @@ mod tests {
                     .map(|_| arng.random_range(0..c.spec().actions as u8))
                     .collect();
                 v.step(&acts);
+                let mut cut = 0;
                 for i in 0..b {
                     let res = envs[i].step(&acts[i * n..(i + 1) * n], &mut rngs[i], &mut rew);
                     assert_eq!(&v.rewards()[i * n..(i + 1) * n], &rew[..]);
                     assert_eq!(v.dones()[i], res.done);
+                    assert_eq!(v.truncated()[i], res.truncated);
+                    if res.truncated {
+                        for k in 0..n {
+                            envs[i].observe(k, &mut o);
+                            assert_eq!(&v.final_obs(k)[cut * d..(cut + 1) * d], &o[..]);
+                        }
+                        cut += 1;
+                    }
                     if res.done {
                         envs[i].reset(&mut rngs[i]);
                     }
@@ -296,6 +337,50 @@ mod tests {
         assert_eq!(v.obs(1), &first[..]);
         assert!(v.step(&acts).is_empty());
         assert_eq!(v.dones(), &[false; 4]);
+    }
+
+    #[test]
+    fn the_step_limit_truncates_and_keeps_the_final_observation() {
+        // Every environment, everyone doing nothing: nothing ends the task, so every copy
+        // is cut by the limit, and the final frame is the view the episode ended in.
+        for name in EnvName::ALL {
+            let c = EnvConfig {
+                max_steps: Some(4),
+                ..cfg(name)
+            };
+            let n = c.agents;
+            let noop = c.spec().noop_action;
+            let mut v = VecEnv::new(&c, 3, 2).unwrap();
+            let d = v.spec().obs_dim;
+            let acts = vec![noop; 3 * n];
+            let mut before = Vec::new();
+            for t in 1..=4 {
+                before = (0..n).map(|k| v.obs(k).to_vec()).collect::<Vec<_>>();
+                v.step(&acts);
+                assert_eq!(v.truncated(), &[t == 4; 3], "{name} step {t}");
+                assert_eq!(v.dones(), v.truncated());
+            }
+            // Doing nothing changes no view, so the final frames are the last ones seen.
+            for (k, seen) in before.iter().enumerate() {
+                assert_eq!(v.final_obs(k).len(), 3 * d);
+                assert_eq!(v.final_obs(k), &seen[..], "{name} agent {k}");
+            }
+            assert!(v.final_obs(n).is_empty());
+            v.step(&acts);
+            assert_eq!(v.truncated(), &[false; 3]);
+            assert!(v.final_obs(0).is_empty());
+        }
+        // A success is a termination, not a truncation, even on the last step.
+        let c = cfg(EnvName::Lbf);
+        assert_eq!(
+            crate::envs::StepResult::new(true, true, true),
+            crate::envs::StepResult {
+                done: true,
+                success: true,
+                truncated: false
+            }
+        );
+        assert!(VecEnv::new(&c, 1, 0).unwrap().truncated().iter().all(|&t| !t));
     }
 
     #[test]

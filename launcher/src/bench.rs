@@ -625,6 +625,8 @@ fn payload_sizes(agents: usize, copies: usize) -> Result<(usize, usize)> {
         rewards: vec![0.0; copies],
         dones: vec![false; copies],
         successes: vec![false; copies],
+        truncated: vec![false; copies],
+        final_obs: Vec::new(),
         missed: false,
     };
     let act = Act {

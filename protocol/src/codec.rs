@@ -143,6 +143,10 @@ pub enum DecodeError {
     /// A success flag on a copy whose episode did not end.
     #[error("successes[{0}] is set but that copy's episode did not end")]
     SuccessWithoutDone(usize),
+    /// A truncation flag on a copy whose episode did not end, or ended in success (a
+    /// success terminates the episode).
+    #[error("truncated[{0}] is set but that copy's episode did not end, or ended in success")]
+    TruncatedWithoutDone(usize),
     /// A NaN or infinite float where a finite one is required.
     #[error("{0}: non-finite value")]
     NonFinite(&'static str),

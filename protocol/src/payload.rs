@@ -30,6 +30,16 @@ pub struct Obs {
     pub rewards: Vec<f32>,
     /// Whether copy b's episode ended at step t−1 (so `obs` of b starts a new episode).
     pub dones: Vec<bool>,
+    /// Whether copy b's episode that ended at step t−1 was cut by the step limit (a
+    /// truncation: the episode could have gone on) rather than terminated by the task
+    /// (goal reached, all food eaten, a failure). False where `dones[b]` is false. A
+    /// learner bootstraps a truncated step with the value of [`Obs::final_obs`].
+    pub truncated: Vec<bool>,
+    /// The last observation of every truncated episode, before the auto-reset replaced it
+    /// in `obs` (as Gymnasium's vector environments hand over the final observation): one
+    /// frame of obs_dim cells per truncated copy, in copy order.
+    #[serde(with = "serde_bytes")]
+    pub final_obs: Vec<u8>,
     /// Whether copy b's episode that ended at step t−1 was a success (false where
     /// `dones[b]` is false). The agents count their training success rate from these, so
     /// that they need no second subscription (and no second wake-up) per lock-step.
@@ -50,6 +60,7 @@ impl Payload for Obs {
             check_len("dones", b, self.dones.len())?;
         }
         check_len("successes", self.dones.len(), self.successes.len())?;
+        check_len("truncated", self.dones.len(), self.truncated.len())?;
         if let Some(c) = self
             .successes
             .iter()
@@ -58,7 +69,31 @@ impl Payload for Obs {
         {
             return Err(DecodeError::SuccessWithoutDone(c));
         }
+        if let Some(c) = self
+            .truncated
+            .iter()
+            .zip(&self.dones)
+            .zip(&self.successes)
+            .position(|((&t, &d), &s)| t && (!d || s))
+        {
+            return Err(DecodeError::TruncatedWithoutDone(c));
+        }
+        let cut = self.truncated.iter().filter(|&&t| t).count();
+        match e.obs_dim {
+            Some(d) => check_len("final_obs", cut * d, self.final_obs.len())?,
+            None if cut == 0 => check_len("final_obs", 0, self.final_obs.len())?,
+            None => {
+                if !self.final_obs.len().is_multiple_of(cut) {
+                    return Err(DecodeError::BatchLength {
+                        field: "final_obs",
+                        expected: self.final_obs.len().next_multiple_of(cut),
+                        got: self.final_obs.len(),
+                    });
+                }
+            }
+        }
         check_bounded("obs", self.obs.len(), MAX_COPIES * 4096)?;
+        check_bounded("final_obs", self.final_obs.len(), MAX_COPIES * 4096)?;
         check_bounded("rewards", self.rewards.len(), MAX_COPIES)?;
         check_finite("rewards", &self.rewards)
     }

@@ -22,8 +22,10 @@ fn obs() -> Obs {
         phase: Phase::Train,
         obs: vec![1; 12],
         rewards: vec![0.5, -0.1, 0.0],
-        dones: vec![false, true, false],
+        dones: vec![false, true, true],
         successes: vec![false, true, false],
+        truncated: vec![false, false, true],
+        final_obs: vec![0, 1, 1, 0],
         missed: false,
     }
 }
@@ -299,8 +301,39 @@ fn each_invalid_field_is_rejected() {
     ));
     // A success where no episode ended.
     let mut o = obs();
-    o.successes[2] = true;
-    assert_eq!(bad(encode(&o)), DecodeError::SuccessWithoutDone(2));
+    o.successes[0] = true;
+    assert_eq!(bad(encode(&o)), DecodeError::SuccessWithoutDone(0));
+    // A truncation where no episode ended, or on a success.
+    let mut o = obs();
+    o.truncated[0] = true;
+    assert_eq!(bad(encode(&o)), DecodeError::TruncatedWithoutDone(0));
+    let mut o = obs();
+    o.truncated[1] = true;
+    assert_eq!(bad(encode(&o)), DecodeError::TruncatedWithoutDone(1));
+    let mut o = obs();
+    o.truncated.pop();
+    assert!(matches!(
+        bad(encode(&o)),
+        DecodeError::BatchLength {
+            field: "truncated",
+            ..
+        }
+    ));
+    // One final frame per truncated copy, no more, no less.
+    for len in [0, 3, 5, 8] {
+        let mut o = obs();
+        o.final_obs = vec![0; len];
+        assert!(
+            matches!(
+                bad(encode(&o)),
+                DecodeError::BatchLength {
+                    field: "final_obs",
+                    ..
+                }
+            ),
+            "{len} final cells"
+        );
+    }
     let mut o = obs();
     o.rewards[0] = f32::NAN;
     assert_eq!(bad(encode(&o)), DecodeError::NonFinite("rewards"));
@@ -511,9 +544,11 @@ proptest! {
     fn obs_roundtrips(step in 0u64..1000, cells in proptest::collection::vec(0u8..2, 12),
                       rewards in proptest::collection::vec(-1.0f32..1.0, 3),
                       dones in proptest::collection::vec(any::<bool>(), 3), wins in proptest::collection::vec(any::<bool>(), 3),
-                      missed in any::<bool>()) {
-        let successes = dones.iter().zip(&wins).map(|(&d, &w)| d && w).collect();
-        let o = Obs { step, phase: Phase::Train, obs: cells, rewards, dones, successes, missed };
+                      missed in any::<bool>(), cuts in proptest::collection::vec(any::<bool>(), 3)) {
+        let successes: Vec<bool> = dones.iter().zip(&wins).map(|(&d, &w)| d && w).collect();
+        let truncated: Vec<bool> = (0..3).map(|c| dones[c] && !successes[c] && cuts[c]).collect();
+        let final_obs = truncated.iter().flat_map(|&t| if t { vec![1, 0, 0, 1] } else { vec![] }).collect();
+        let o = Obs { step, phase: Phase::Train, obs: cells, rewards, dones, successes, truncated, final_obs, missed };
         prop_assert_eq!(decode::<Obs>(&encode(&o), &expect()).unwrap(), o);
     }
 
@@ -623,16 +658,20 @@ fn any_obs() -> impl Strategy<Value = Obs> {
         vec_of(any_f32(), 3),
         vec_of(any::<bool>(), 3),
         vec_of(any::<bool>(), 3),
+        vec_of(any::<bool>(), 3),
+        vec_of(any::<u8>(), 4),
         any::<bool>(),
     )
         .prop_map(
-            |(step, phase, obs, rewards, dones, successes, missed)| Obs {
+            |(step, phase, obs, rewards, dones, successes, truncated, final_obs, missed)| Obs {
                 step,
                 phase,
                 obs,
                 rewards,
                 dones,
                 successes,
+                truncated,
+                final_obs,
                 missed,
             },
         )

@@ -348,6 +348,8 @@ fn hostile_shots(
         rewards: vec![0.0; b],
         dones: vec![false; b],
         successes: vec![false; b],
+        truncated: vec![false; b],
+        final_obs: Vec::new(),
         missed: false,
     };
     let act = Act {

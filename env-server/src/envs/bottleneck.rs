@@ -137,10 +137,7 @@ impl Env for Bottleneck {
                 all = false;
             }
         }
-        StepResult {
-            done: all || self.steps >= self.spec.max_steps,
-            success: all,
-        }
+        StepResult::new(all, all, self.steps >= self.spec.max_steps)
     }
 
     fn observe(&self, agent: usize, out: &mut [u8]) {

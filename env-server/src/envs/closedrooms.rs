@@ -111,24 +111,15 @@ impl Env for ClosedRooms {
         let speaker_on_goal = (sx, sy) == (self.goal_x, 1);
         let timeout = self.steps >= self.spec.max_steps;
         if listener_on_corner && lx != self.goal_x {
-            return StepResult {
-                done: true,
-                success: false,
-            };
+            return StepResult::terminated(false);
         }
         if listener_on_corner && speaker_on_goal {
             let r = 1.0 - 0.9 * self.steps as f32 / self.spec.max_steps as f32;
             rewards[0] = r;
             rewards[1] = r;
-            return StepResult {
-                done: true,
-                success: true,
-            };
+            return StepResult::terminated(true);
         }
-        StepResult {
-            done: timeout,
-            success: false,
-        }
+        StepResult::new(false, false, timeout)
     }
 
     fn observe(&self, agent: usize, out: &mut [u8]) {
@@ -205,10 +196,7 @@ mod tests {
         let res = e.step(&[0, R], &mut r, &mut rew);
         assert_eq!(
             res,
-            StepResult {
-                done: true,
-                success: true
-            }
+            StepResult::terminated(true)
         );
         let want = 1.0 - 0.9 * 3.0 / 16.0;
         assert_eq!(rew, [want, want]);
@@ -227,10 +215,7 @@ mod tests {
         let res = e.step(&[L, 0], &mut r, &mut rew);
         assert_eq!(
             res,
-            StepResult {
-                done: true,
-                success: true
-            }
+            StepResult::terminated(true)
         );
         assert_eq!(rew[0], 1.0 - 0.9 * 6.0 / 16.0);
     }
@@ -246,10 +231,7 @@ mod tests {
         assert_eq!(e.grid.agent_pos(0), (1, 1));
         assert_eq!(
             res,
-            StepResult {
-                done: true,
-                success: false
-            }
+            StepResult::terminated(false)
         );
         assert_eq!(rew, [0.0, 0.0]);
     }

@@ -193,10 +193,7 @@ impl Env for Lbf {
             *x = r;
         }
         let success = self.food_left == 0;
-        StepResult {
-            done: success || self.steps >= self.spec.max_steps,
-            success,
-        }
+        StepResult::new(success, success, self.steps >= self.spec.max_steps)
     }
 
     fn observe(&self, agent: usize, out: &mut [u8]) {
@@ -310,10 +307,7 @@ mod tests {
         let res = e.step(&[LOAD, LOAD], &mut r, &mut rew);
         assert_eq!(
             res,
-            StepResult {
-                done: true,
-                success: true
-            }
+            StepResult::terminated(true)
         );
         assert_eq!(rew, [0.5 - 1.0 / 128.0; 2]);
         assert_eq!(e.steps(), 8);
@@ -353,6 +347,7 @@ mod tests {
             let res = e.step(&[0, 0], &mut r, &mut rew);
             ret += rew[0];
             assert_eq!(res.done, i == 128);
+            assert_eq!(res.truncated, i == 128, "the step limit truncates");
             assert!(!res.success);
         }
         assert!((ret + 1.0).abs() < 1e-5);

@@ -287,6 +287,27 @@ pub struct StepResult {
     pub done: bool,
     /// The episode ended in success at this step.
     pub success: bool,
+    /// The episode was cut by the step limit alone: the task had not ended it (no success,
+    /// no failure), so its last state still has a future a learner should bootstrap.
+    pub truncated: bool,
+}
+
+impl StepResult {
+    /// The outcome of a step: `terminated` when the task ended the episode (in success when
+    /// `success`), `at_limit` when the episode reached its step limit. A step that does
+    /// both is a termination.
+    pub fn new(terminated: bool, success: bool, at_limit: bool) -> Self {
+        StepResult {
+            done: terminated || at_limit,
+            success: terminated && success,
+            truncated: at_limit && !terminated,
+        }
+    }
+
+    /// The task ended the episode (in success or not).
+    pub fn terminated(success: bool) -> Self {
+        Self::new(true, success, false)
+    }
 }
 
 /// One copy of an environment.

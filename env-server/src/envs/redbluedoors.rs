@@ -177,10 +177,11 @@ impl Env for RedBlueDoors {
         for x in rewards.iter_mut().take(n) {
             *x = r;
         }
-        StepResult {
-            done: outcome.is_some() || self.steps >= self.spec.max_steps,
-            success: matches!(outcome, Some(Outcome::Success)),
-        }
+        StepResult::new(
+            outcome.is_some(),
+            matches!(outcome, Some(Outcome::Success)),
+            self.steps >= self.spec.max_steps,
+        )
     }
 
     fn observe(&self, agent: usize, out: &mut [u8]) {
@@ -266,10 +267,7 @@ mod tests {
         let res = e.step(&[0, TOGGLE], &mut r, &mut rew);
         assert_eq!(
             res,
-            StepResult {
-                done: true,
-                success: true
-            }
+            StepResult::terminated(true)
         );
         let want = 1.0 - 0.9 * 3.0 / 512.0;
         assert_eq!(rew, [want, want]);
@@ -283,10 +281,7 @@ mod tests {
         let res = e.step(&[0, TOGGLE], &mut r, &mut rew);
         assert_eq!(
             res,
-            StepResult {
-                done: true,
-                success: false
-            }
+            StepResult::terminated(false)
         );
         assert_eq!(rew, [0.0, 0.0]);
     }
@@ -302,10 +297,7 @@ mod tests {
         let res = e.step(&[0, TOGGLE], &mut r, &mut rew);
         assert_eq!(
             res,
-            StepResult {
-                done: true,
-                success: false
-            }
+            StepResult::terminated(false)
         );
     }
 
