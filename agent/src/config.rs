@@ -55,6 +55,20 @@ impl CommMode {
     }
 }
 
+/// How rewards are rescaled for learning (the returns that are reported stay raw).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RewardNorm {
+    /// Learn from the rewards as the environment gives them.
+    #[default]
+    None,
+    /// Divide by the running standard deviation of the rewards seen (no shift).
+    Scale,
+    /// Subtract the running mean and divide by the running standard deviation of the
+    /// rewards seen, as EPyMARL's `standardise_rewards`.
+    Standardise,
+}
+
 /// Hyperparameters of one agent.
 #[derive(clap::Args, Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct AgentConfig {
@@ -92,6 +106,11 @@ pub struct AgentConfig {
     /// Epochs per update.
     #[arg(long, default_value_t = 4)]
     pub update_epochs: usize,
+    /// Rescale rewards for learning by running statistics of the rewards this agent saw
+    /// [default: standardise for lbf, none otherwise].
+    #[arg(long, value_enum)]
+    #[serde(default)]
+    pub reward_norm: Option<RewardNorm>,
     /// Normalise advantages per minibatch.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub norm_adv: bool,
@@ -187,6 +206,9 @@ pub struct Resolved {
     pub num_steps: usize,
     /// Entropy coefficient.
     pub ent_coef: f64,
+    /// Reward rescaling for learning.
+    #[serde(default)]
+    pub reward_norm: RewardNorm,
 }
 
 impl AgentConfig {
@@ -227,6 +249,11 @@ impl AgentConfig {
         }
         Ok(Resolved {
             base: self.clone(),
+            reward_norm: self.reward_norm.unwrap_or(if env == "lbf" {
+                RewardNorm::Standardise
+            } else {
+                RewardNorm::None
+            }),
             k,
             learning_rate: self.learning_rate.unwrap_or(if small && !crowded {
                 2.5e-3

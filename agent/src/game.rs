@@ -10,7 +10,7 @@ use rand_pcg::Pcg64Mcg;
 
 use crate::comm::{discrete_input, latent_input, Heard};
 use crate::config::{AgentConfig, CommMode};
-use crate::learner::{Learner, LearnerSpec};
+use crate::learner::{Learner, LearnerSpec, Observed};
 use crate::Result;
 
 /// Trains a speaker and a listener for `updates` PPO updates with `copies` copies, then
@@ -99,8 +99,17 @@ pub fn referential_game(
             }
         }
         let mut actions = [vec![], vec![]];
+        let no_cut = vec![false; copies];
         for k in 0..2 {
-            agents[k].step(&frames[k], &rewards, &dones, false, &msg[k], train)?;
+            let o = Observed {
+                frame: &frames[k],
+                rewards: &rewards,
+                dones: &dones,
+                truncated: &no_cut,
+                final_obs: &[],
+                missed: false,
+            };
+            agents[k].step(&o, &msg[k], &msg[k], train)?;
             actions[k] = agents[k].actions().to_vec();
         }
         for k in 0..2 {

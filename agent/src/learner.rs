@@ -19,11 +19,11 @@ use tch::{nn, Device, Tensor};
 
 use crate::adam::Adam;
 use crate::comm::msg_in_dim;
-use crate::config::{CommMode, Resolved};
+use crate::config::{CommMode, Resolved, RewardNorm};
 use crate::fastnet::ActNet;
 use crate::kmeans::{churn, Codebook};
 use crate::net::{logprob_entropy, with_torch_rng, NetShape, Policy};
-use crate::ppo::{explained_variance, gae, ppo_losses, LossCoefs};
+use crate::ppo::{explained_variance, gae, ppo_losses, LossCoefs, Minibatch, Transitions};
 use crate::{Error, Result};
 
 /// What the learner must know about its place in the run.
@@ -87,12 +87,30 @@ pub struct UpdateStats {
     pub codebook_reseeds: f64,
     /// Wall time of the update (PPO epochs and codebook).
     pub update_ms: f64,
+    /// Mean entropy (nats) of the policy over the states of this rollout, when it acted.
+    pub policy_entropy: f64,
+    /// Share of each action among those the policy picked in this rollout.
+    pub action_share: Vec<f64>,
+    /// Running mean and standard deviation of the rewards used by `--reward-norm`.
+    pub reward_mean: f64,
+    /// See `reward_mean`.
+    pub reward_std: f64,
 }
 
 impl UpdateStats {
-    /// The statistics as `(name, value)` with CleanRL's metric names.
-    pub fn named(&self) -> Vec<(&'static str, f64)> {
-        vec![
+    /// The column names of [`UpdateStats::named`] for a policy over `actions` actions.
+    pub fn columns(actions: usize) -> Vec<String> {
+        let placeholder = UpdateStats {
+            action_share: vec![f64::NAN; actions],
+            ..UpdateStats::default()
+        };
+        placeholder.named().into_iter().map(|(k, _)| k).collect()
+    }
+
+    /// The statistics as `(name, value)` with CleanRL's metric names (and `policy/…`,
+    /// `comm/…` for what CleanRL does not have).
+    pub fn named(&self) -> Vec<(String, f64)> {
+        let mut out: Vec<(String, f64)> = [
             ("charts/episodic_return", self.episodic_return),
             ("charts/episodic_length", self.episodic_length),
             ("charts/episodes", self.episodes as f64),
@@ -109,7 +127,63 @@ impl UpdateStats {
             ("comm/message_entropy", self.message_entropy),
             ("comm/codebook_reseeds", self.codebook_reseeds),
             ("time/update_ms", self.update_ms),
+            ("policy/entropy", self.policy_entropy),
+            ("policy/reward_mean", self.reward_mean),
+            ("policy/reward_std", self.reward_std),
         ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        for (a, &share) in self.action_share.iter().enumerate() {
+            out.push((format!("policy/action_share_{a}"), share));
+        }
+        out
+    }
+}
+
+/// Running mean and variance of a stream of rewards (Welford), for `--reward-norm`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RewardStats {
+    /// Rewards seen.
+    pub count: u64,
+    /// Their mean.
+    pub mean: f64,
+    /// Sum of squared deviations from the mean.
+    pub m2: f64,
+}
+
+impl RewardStats {
+    /// Adds one reward.
+    pub fn push(&mut self, x: f32) {
+        let x = x as f64;
+        self.count += 1;
+        let d = x - self.mean;
+        self.mean += d / self.count as f64;
+        self.m2 += d * (x - self.mean);
+    }
+
+    /// The sample standard deviation, floored so that a constant stream divides by ~1e-4
+    /// rather than by zero.
+    pub fn std(&self) -> f64 {
+        let var = if self.count > 1 {
+            self.m2 / (self.count - 1) as f64
+        } else {
+            0.0
+        };
+        var.max(1e-8).sqrt()
+    }
+
+    /// `reward` (the discounted sum of `span` env steps' rewards, Σ_{j<span} γ^j r_j)
+    /// rescaled as `norm` says, with each of its env steps' rewards standardised alike.
+    pub fn apply(&self, norm: RewardNorm, reward: f32, span: u32, gamma: f64) -> f32 {
+        match norm {
+            RewardNorm::None => reward,
+            RewardNorm::Scale => (reward as f64 / self.std()) as f32,
+            RewardNorm::Standardise => {
+                let weight: f64 = (0..span).map(|j| gamma.powi(j as i32)).sum();
+                ((reward as f64 - self.mean * weight) / self.std()) as f32
+            }
+        }
     }
 }
 
@@ -120,12 +194,24 @@ struct Rollout {
     msg: Vec<f32>,
     actions: Vec<i64>,
     logprobs: Vec<f32>,
-    /// log π(no-op), to rewrite a transition whose action the env replaced.
-    noop_logprobs: Vec<f32>,
+    /// 1 where the env applied the action the policy chose, 0 where it applied the no-op
+    /// instead (the action missed the deadline): left out of the policy loss.
+    chosen: Vec<f32>,
     values: Vec<f32>,
+    /// Rewards of the transitions whose next observation has come: the discounted sum
+    /// over the env steps the transition spans.
     rewards: Vec<f32>,
+    /// The episode ended after the transition (terminated or truncated).
     terminal: Vec<bool>,
+    /// Value of the final observation where the step limit cut the episode, else 0.
+    bootstrap: Vec<f32>,
+    /// Env steps each transition spans (1, or more after skipped observations).
+    span: Vec<u32>,
     indices: Vec<u8>,
+    /// Actions picked per action value, and the summed entropy of the policies they were
+    /// drawn from, for the update's statistics.
+    action_counts: Vec<u64>,
+    entropy_sum: f64,
     steps: usize,
 }
 
@@ -135,13 +221,35 @@ impl Rollout {
         self.msg.clear();
         self.actions.clear();
         self.logprobs.clear();
-        self.noop_logprobs.clear();
+        self.chosen.clear();
         self.values.clear();
         self.rewards.clear();
         self.terminal.clear();
+        self.bootstrap.clear();
+        self.span.clear();
         self.indices.clear();
+        self.action_counts.iter_mut().for_each(|c| *c = 0);
+        self.entropy_sum = 0.0;
         self.steps = 0;
     }
+}
+
+/// What one observation tells the learner, besides the message input.
+#[derive(Clone, Copy, Debug)]
+pub struct Observed<'a> {
+    /// B × obs_dim cells of this step.
+    pub frame: &'a [u8],
+    /// This agent's rewards of the previous step, one per copy.
+    pub rewards: &'a [f32],
+    /// Whether each copy's episode ended at the previous step.
+    pub dones: &'a [bool],
+    /// Whether each copy's episode that ended was cut by the step limit.
+    pub truncated: &'a [bool],
+    /// The final frame of every truncated episode, obs_dim cells each, in copy order.
+    pub final_obs: &'a [u8],
+    /// The env replaced this agent's previous actions by the no-op (they missed the
+    /// deadline).
+    pub missed: bool,
 }
 
 /// Counters and randomness that a checkpoint restores.
@@ -159,6 +267,9 @@ pub struct LearnerState {
     pub rng: Pcg64Mcg,
     /// The codebook (if the mode has one).
     pub codebook: Option<Codebook>,
+    /// Running reward statistics for `--reward-norm`.
+    #[serde(default)]
+    pub reward_stats: RewardStats,
 }
 
 /// The libtorch device of a `--device` value, if this libtorch can use it here.
@@ -213,6 +324,7 @@ pub struct Learner {
     /// The last observation was skipped after a stored transition: the next one's rewards
     /// (of the no-op the env applied) fold into that transition.
     skipped: bool,
+    reward_stats: RewardStats,
     ep_return: Vec<f32>,
     ep_len: Vec<u32>,
     finished: Vec<(f32, u32)>,
@@ -276,9 +388,13 @@ impl Learner {
             rng: Pcg64Mcg::seed_from_u64(spec.seed),
             frames: vec![0.0; b * obs_in],
             started: false,
-            rollout: Rollout::default(),
+            rollout: Rollout {
+                action_counts: vec![0; spec.actions],
+                ..Rollout::default()
+            },
             pending: false,
             skipped: false,
+            reward_stats: RewardStats::default(),
             ep_return: vec![0.0; b],
             ep_len: vec![0; b],
             finished: Vec::new(),
@@ -362,22 +478,20 @@ impl Learner {
         self.skipped = false;
     }
 
-    /// One lock-step. `frame`: B × obs_dim cells; `rewards`/`dones`: of the previous step;
-    /// `missed`: the env replaced this agent's previous actions by the no-op (they missed
-    /// the deadline), so the stored transition is rewritten to what really happened;
-    /// `msg`: B × [`Learner::msg_in`] message input. Returns the update's statistics when
-    /// one ran.
+    /// One lock-step: `o` is what the observation reports (see [`Observed`]); `msg` is
+    /// the B × [`Learner::msg_in`] message input of this step, and `final_msg` the one
+    /// each truncated copy's final observation would have had (read only for those rows:
+    /// the messages heard before the reset silenced them). Returns the update's
+    /// statistics when one ran.
     pub fn step(
         &mut self,
-        frame: &[u8],
-        rewards: &[f32],
-        dones: &[bool],
-        missed: bool,
+        o: &Observed<'_>,
         msg: &[f32],
+        final_msg: &[f32],
         train: bool,
     ) -> Result<Option<UpdateStats>> {
-        self.check_sizes(frame, rewards, dones, Some(msg.len()))?;
-        self.observe(frame, rewards, dones, missed, train);
+        self.check_sizes(o, Some(msg.len()), final_msg.len())?;
+        self.observe(o, final_msg, train);
         // 3. Update when the rollout is full.
         let b = self.spec.copies;
         let stats = if self.will_update(train) {
@@ -397,96 +511,134 @@ impl Learner {
     /// rewards and done flags finish the previous action's transition and count towards
     /// the episodes, and its frames go on the stack, as in [`Learner::step`]. No action is
     /// stored: the next observation's rewards and done flags (those of the no-op) fold
-    /// into that same transition, discounted once, for the copies whose episode had not
-    /// ended (so a transition spans the skipped step, and its value bootstrap is the next
-    /// acted state's), and count towards the episodes. An update that falls due waits for
-    /// the next step (lost if that step is the switch to evaluation, which discards the
-    /// rollout).
-    pub fn skip(
-        &mut self,
-        frame: &[u8],
-        rewards: &[f32],
-        dones: &[bool],
-        missed: bool,
-        train: bool,
-    ) -> Result<()> {
-        self.check_sizes(frame, rewards, dones, None)?;
+    /// into that same transition, discounted by the steps it already spans (γ^k for the
+    /// k-th extra env step), for the copies whose episode had not ended (so a transition
+    /// spans the skipped steps, and its value bootstrap, discounted by γ^span, is the
+    /// next acted state's), and count towards the episodes. `final_msg` is the message
+    /// input of truncated copies' final observations, as in [`Learner::step`]. An update
+    /// that falls due waits for the next step (lost if that step is the switch to
+    /// evaluation, which discards the rollout).
+    pub fn skip(&mut self, o: &Observed<'_>, final_msg: &[f32], train: bool) -> Result<()> {
+        self.check_sizes(o, None, final_msg.len())?;
         // Only where a stored transition is (or was) waiting: never in evaluation nor in
         // the modes that store no rollout.
         let chain = train && (self.pending || self.skipped);
-        self.observe(frame, rewards, dones, missed, train);
+        self.observe(o, final_msg, train);
         self.skipped = chain;
         Ok(())
     }
 
-    fn check_sizes(
-        &self,
-        frame: &[u8],
-        rewards: &[f32],
-        dones: &[bool],
-        msg_len: Option<usize>,
-    ) -> Result<()> {
+    fn check_sizes(&self, o: &Observed<'_>, msg: Option<usize>, final_msg: usize) -> Result<()> {
         let b = self.spec.copies;
         let d = self.spec.obs_dim;
-        if frame.len() != b * d
-            || rewards.len() != b
-            || dones.len() != b
-            || msg_len.is_some_and(|m| m != b * self.msg_in)
+        let cut = o.truncated.iter().filter(|&&t| t).count();
+        let want_msg = b * self.msg_in;
+        if o.frame.len() != b * d
+            || o.rewards.len() != b
+            || o.dones.len() != b
+            || o.truncated.len() != b
+            || o.final_obs.len() != cut * d
+            || msg.is_some_and(|m| m != want_msg)
+            || final_msg != want_msg
         {
             return Err(Error::Config(format!(
-                "step input sizes: frame {} (want {}), rewards {}, dones {} (want {b}), msg {} (want {})",
-                frame.len(),
+                "step input sizes: frame {} (want {}), rewards {}, dones {}, truncated {} (want \
+                 {b}), final_obs {} (want {}), msg {}, final msg {final_msg} (want {want_msg})",
+                o.frame.len(),
                 b * d,
-                rewards.len(),
-                dones.len(),
-                msg_len.map_or("not given".into(), |m| m.to_string()),
-                b * self.msg_in
+                o.rewards.len(),
+                o.dones.len(),
+                o.truncated.len(),
+                o.final_obs.len(),
+                cut * d,
+                msg.map_or("not given".into(), |m| m.to_string()),
             )));
         }
         Ok(())
     }
 
-    /// Steps 1 and 2 of a lock-step: the rewards and done flags of the previous step, and
-    /// the frame stack.
-    fn observe(
-        &mut self,
-        frame: &[u8],
-        rewards: &[f32],
-        dones: &[bool],
-        missed: bool,
-        train: bool,
-    ) {
+    /// The values of the final observations of the truncated copies: each one's frame
+    /// pushed on the copy's stack (as the next observation would have been), with its
+    /// message input, through the acting copy of the network. Per copy; 0 where not cut.
+    fn final_values(&mut self, o: &Observed<'_>, final_msg: &[f32]) -> Vec<f32> {
         let b = self.spec.copies;
         let d = self.spec.obs_dim;
+        let f = self.cfg.base.frames;
+        let cut: Vec<usize> = (0..b).filter(|&c| o.truncated[c]).collect();
+        let mut out = vec![0.0; b];
+        if cut.is_empty() || self.mode == CommMode::Random {
+            return out;
+        }
+        let m = cut.len();
+        let mut stacks = vec![0.0f32; m * f * d];
+        let mut msgs = vec![0.0f32; m * self.msg_in];
+        for (j, &c) in cut.iter().enumerate() {
+            let dst = &mut stacks[j * f * d..(j + 1) * f * d];
+            dst[..(f - 1) * d].copy_from_slice(&self.frames[c * f * d + d..(c + 1) * f * d]);
+            for (x, &y) in dst[(f - 1) * d..]
+                .iter_mut()
+                .zip(&o.final_obs[j * d..(j + 1) * d])
+            {
+                *x = y as f32;
+            }
+            msgs[j * self.msg_in..(j + 1) * self.msg_in]
+                .copy_from_slice(&final_msg[c * self.msg_in..(c + 1) * self.msg_in]);
+        }
+        let h = self.cfg.base.hidden;
+        let (mut z, mut p, mut v) = (
+            vec![0.0; m * h],
+            vec![0.0; m * self.spec.actions],
+            vec![0.0; m],
+        );
+        self.fast.forward(&stacks, &msgs, m, &mut z, &mut p, &mut v);
+        for (j, &c) in cut.iter().enumerate() {
+            out[c] = v[j];
+        }
+        out
+    }
+
+    /// Steps 1 and 2 of a lock-step: the rewards and done flags of the previous step, and
+    /// the frame stack.
+    fn observe(&mut self, o: &Observed<'_>, final_msg: &[f32], train: bool) {
+        let b = self.spec.copies;
+        let d = self.spec.obs_dim;
+        let (rewards, dones) = (o.rewards, o.dones);
         // 1. Finish the previous transition.
         if self.pending {
-            if missed {
-                let n = self.rollout.actions.len();
-                let noop = self.spec.noop as i64;
-                self.rollout.actions[n - b..]
-                    .iter_mut()
-                    .for_each(|a| *a = noop);
-                let (lp, nlp) = (&mut self.rollout.logprobs, &self.rollout.noop_logprobs);
-                lp[n - b..].copy_from_slice(&nlp[n - b..]);
+            let boot = self.final_values(o, final_msg);
+            let n = self.rollout.actions.len();
+            if o.missed {
+                // The env applied the no-op, not what the policy chose.
+                self.rollout.chosen[n - b..].iter_mut().for_each(|w| *w = 0.0);
             }
             let base = self.rollout.rewards.len();
             self.rollout.rewards.extend_from_slice(rewards);
             self.rollout.terminal.extend_from_slice(dones);
+            self.rollout.bootstrap.extend_from_slice(&boot);
+            self.rollout.span.extend(std::iter::repeat_n(1, b));
             debug_assert_eq!(base + b, self.rollout.steps * b);
+            for &r in rewards {
+                self.reward_stats.push(r);
+            }
             self.pending = false;
             self.tally(rewards, dones, true);
         } else if self.skipped && train {
             // The observation after a skipped one: these are the rewards and done flags of
-            // the no-op the env applied, the second env step of the last transition.
+            // the no-op the env applied, one more env step of the last transition.
             self.skipped = false;
-            let gamma = self.cfg.base.gamma as f32;
+            let boot = self.final_values(o, final_msg);
+            let gamma = self.cfg.base.gamma;
             let n = self.rollout.rewards.len();
             if n >= b && self.rollout.terminal.len() == n {
                 for c in 0..b {
                     let i = n - b + c;
                     if !self.rollout.terminal[i] {
-                        self.rollout.rewards[i] += gamma * rewards[c];
+                        let k = self.rollout.span[i];
+                        self.rollout.rewards[i] += gamma.powi(k as i32) as f32 * rewards[c];
+                        self.rollout.span[i] = k + 1;
                         self.rollout.terminal[i] = dones[c];
+                        self.rollout.bootstrap[i] = boot[c];
+                        self.reward_stats.push(rewards[c]);
                     }
                 }
             }
@@ -501,7 +653,7 @@ impl Learner {
         let f = self.cfg.base.frames;
         for c in 0..b {
             let stack = &mut self.frames[c * f * d..(c + 1) * f * d];
-            let cur = &frame[c * d..(c + 1) * d];
+            let cur = &o.frame[c * d..(c + 1) * d];
             if dones[c] || !self.started {
                 for k in 0..f {
                     for (x, &y) in stack[k * d..(k + 1) * d].iter_mut().zip(cur) {
@@ -581,9 +733,14 @@ impl Learner {
             if train {
                 self.rollout.actions.push(act as i64);
                 self.rollout.logprobs.push(p[act].max(1e-12).ln());
-                let noop = (self.spec.noop as usize).min(a - 1);
-                self.rollout.noop_logprobs.push(p[noop].max(1e-12).ln());
+                self.rollout.chosen.push(1.0);
                 self.rollout.values.push(values[c]);
+                self.rollout.action_counts[act] += 1;
+                self.rollout.entropy_sum -= p
+                    .iter()
+                    .filter(|&&pi| pi > 0.0)
+                    .map(|&pi| pi as f64 * (pi as f64).ln())
+                    .sum::<f64>();
             }
         }
         // The message of this step.
@@ -644,13 +801,31 @@ impl Learner {
             let z = self.net.encode_obs(next_obs);
             Vec::try_from(self.net.heads(&z, next_msg).1)
         })?;
+        // Rewards rescaled for learning (`--reward-norm`); the reported returns stay raw.
+        let gamma = c.base.gamma;
+        let rewards: Vec<f32> = self
+            .rollout
+            .rewards
+            .iter()
+            .zip(&self.rollout.span)
+            .map(|(&r, &k)| self.reward_stats.apply(c.reward_norm, r, k, gamma))
+            .collect();
+        let discount: Vec<f32> = self
+            .rollout
+            .span
+            .iter()
+            .map(|&k| gamma.powi(k as i32) as f32)
+            .collect();
         let (adv, ret) = gae(
-            &self.rollout.rewards,
-            &self.rollout.values,
-            &self.rollout.terminal,
+            Transitions {
+                rewards: &rewards,
+                values: &self.rollout.values,
+                terminal: &self.rollout.terminal,
+                bootstrap: &self.rollout.bootstrap,
+                discount: &discount,
+            },
             &next_values,
             b,
-            c.base.gamma as f32,
             c.base.gae_lambda as f32,
         );
         // Learning-rate annealing over the whole budget.
@@ -672,6 +847,12 @@ impl Learner {
         let b_adv = Tensor::from_slice(&adv).to_device(dev);
         let b_ret = Tensor::from_slice(&ret).to_device(dev);
         let b_values = Tensor::from_slice(&self.rollout.values).to_device(dev);
+        // Only where some action was replaced by the no-op is there anything to mask.
+        let b_chosen = self
+            .rollout
+            .chosen
+            .contains(&0.0)
+            .then(|| Tensor::from_slice(&self.rollout.chosen).to_device(dev));
         if self.probe.is_none() && self.codebook.is_some() {
             let k = n.min(c.base.churn_probe.max(1)) as i64;
             self.probe = Some(b_obs.narrow(0, 0, k).copy());
@@ -700,14 +881,18 @@ impl Learner {
                 let (logits, new_value) = self.net.heads(&z, mb_msg.as_ref());
                 let (new_logprob, entropy) =
                     logprob_entropy(&logits, &b_actions.index_select(0, &idx));
+                let mb_chosen = b_chosen.as_ref().map(|w| w.index_select(0, &idx));
                 let l = ppo_losses(
-                    &new_logprob,
-                    &b_logprobs.index_select(0, &idx),
-                    &entropy,
-                    &b_adv.index_select(0, &idx),
-                    &new_value,
-                    &b_values.index_select(0, &idx),
-                    &b_ret.index_select(0, &idx),
+                    Minibatch {
+                        new_logprob: &new_logprob,
+                        old_logprob: &b_logprobs.index_select(0, &idx),
+                        entropy: &entropy,
+                        advantages: &b_adv.index_select(0, &idx),
+                        new_value: &new_value,
+                        old_value: &b_values.index_select(0, &idx),
+                        returns: &b_ret.index_select(0, &idx),
+                        chosen: mb_chosen.as_ref(),
+                    },
                     coefs,
                 );
                 self.opt.zero_grad();
@@ -759,8 +944,20 @@ impl Learner {
             )
         };
         self.finished.clear();
+        let picked = self.rollout.action_counts.iter().sum::<u64>().max(1) as f64;
+        let action_share = self
+            .rollout
+            .action_counts
+            .iter()
+            .map(|&k| k as f64 / picked)
+            .collect();
+        let policy_entropy = self.rollout.entropy_sum / n.max(1) as f64;
         self.rollout.clear();
         Ok(UpdateStats {
+            policy_entropy,
+            action_share,
+            reward_mean: self.reward_stats.mean,
+            reward_std: self.reward_stats.std(),
             update: self.update,
             global_step: self.global_step,
             episodes: self.episodes,
@@ -807,6 +1004,7 @@ impl Learner {
             adam_t: self.opt.t,
             rng: self.rng.clone(),
             codebook: self.codebook.clone(),
+            reward_stats: self.reward_stats.clone(),
         };
         (tensors, state)
     }
@@ -849,6 +1047,7 @@ impl Learner {
         self.global_step = state.global_step;
         self.episodes = state.episodes;
         self.rng = state.rng;
+        self.reward_stats = state.reward_stats;
         self.rollout.clear();
         self.pending = false;
         self.skipped = false;
@@ -894,6 +1093,25 @@ mod tests {
         }
     }
 
+    /// An observation of 3 copies with no truncated episode.
+    fn seen<'a>(frame: &'a [u8], rewards: &'a [f32], dones: &'a [bool], missed: bool) -> Observed<'a> {
+        Observed {
+            frame,
+            rewards,
+            dones,
+            truncated: &[false; 3],
+            final_obs: &[],
+            missed,
+        }
+    }
+
+    /// A training step of `l` (3 copies, no message encoder) with nothing truncated.
+    fn plain_step(l: &mut Learner, frame: &[u8], rewards: &[f32], dones: &[bool], missed: bool) {
+        let none = vec![0.0; 3 * l.msg_in()];
+        l.step(&seen(frame, rewards, dones, missed), &none, &none, true)
+            .unwrap();
+    }
+
     /// `steps` training steps of made-up frames and messages (3 copies of 4 cells);
     /// returns the last message input.
     fn drive(l: &mut Learner, steps: u8) -> Vec<f32> {
@@ -903,33 +1121,27 @@ mod tests {
             for (i, m) in msg.iter_mut().enumerate() {
                 *m = (i + t as usize).is_multiple_of(9) as u8 as f32;
             }
-            l.step(&frame, &[1.0, 0.0, -1.0], &[false; 3], false, &msg, true)
-                .unwrap();
+            let o = seen(&frame, &[1.0, 0.0, -1.0], &[false; 3], false);
+            l.step(&o, &msg, &msg, true).unwrap();
         }
         msg
     }
 
     #[test]
-    fn a_missed_step_is_stored_as_the_noop_that_the_env_applied() {
+    fn a_missed_step_is_left_out_of_the_policy_loss() {
         let mut l = learner(2);
         let frame = [1u8; 12];
-        l.step(&frame, &[0.0; 3], &[true; 3], false, &[], true)
-            .unwrap();
+        plain_step(&mut l, &frame, &[0.0; 3], &[true; 3], false);
         let sampled = l.rollout.actions.clone();
-        let noop_lp = l.rollout.noop_logprobs.clone();
-        assert_eq!(sampled.len(), 3);
-        // The next observation says those actions missed the deadline.
-        l.step(&frame, &[0.1; 3], &[false; 3], true, &[], true)
-            .unwrap();
-        assert_eq!(&l.rollout.actions[..3], &[2, 2, 2]);
-        assert_eq!(&l.rollout.logprobs[..3], &noop_lp[..]);
-        // A step that did not miss keeps what was sampled.
-        let second = l.rollout.actions[3..6].to_vec();
-        let lp = l.rollout.logprobs[3..6].to_vec();
-        l.step(&frame, &[0.1; 3], &[false; 3], false, &[], true)
-            .unwrap();
-        assert_eq!(&l.rollout.actions[3..6], &second[..]);
-        assert_eq!(&l.rollout.logprobs[3..6], &lp[..]);
+        assert_eq!(l.rollout.chosen, [1.0; 3]);
+        // The next observation says those actions missed the deadline: the env applied
+        // the no-op, which the policy did not choose.
+        plain_step(&mut l, &frame, &[0.1; 3], &[false; 3], true);
+        assert_eq!(&l.rollout.chosen[..3], &[0.0; 3]);
+        assert_eq!(&l.rollout.actions[..3], &sampled[..], "what was sampled stays");
+        // A step that did not miss stays in.
+        plain_step(&mut l, &frame, &[0.1; 3], &[false; 3], false);
+        assert_eq!(&l.rollout.chosen[3..6], &[1.0; 3]);
     }
 
     #[test]
@@ -937,49 +1149,148 @@ mod tests {
         let mut l = learner(2);
         let gamma = l.cfg.base.gamma as f32;
         let frame = [1u8; 12];
+        let none: [f32; 0] = [];
         // Step 0 acts: a transition waits for its rewards.
-        l.step(&frame, &[0.0; 3], &[false; 3], false, &[], true)
-            .unwrap();
+        plain_step(&mut l, &frame, &[0.0; 3], &[false; 3], false);
         let acted = l.rollout.actions.clone();
         // Step 1 is skipped for a newer one: its rewards finish step 0's transition, and
         // copy 0's episode ended there.
-        l.skip(&frame, &[1.0, 2.0, 3.0], &[true, false, false], false, true)
+        l.skip(&seen(&frame, &[1.0, 2.0, 3.0], &[true, false, false], false), &none, true)
             .unwrap();
         assert_eq!(l.rollout.rewards, [1.0, 2.0, 3.0]);
         assert_eq!(l.rollout.terminal, [true, false, false]);
+        assert_eq!(l.rollout.span, [1, 1, 1]);
         assert_eq!(l.finished, [(1.0, 1)]);
         // Step 2's rewards and done flags are those of the no-op the env applied at step
         // 1: they fold into step 0's transition where its episode had not ended (copy 1's
         // ends on the no-op, so its transition is terminal), and count in the episodes;
         // the missed flag is about step 1, not step 0's action.
-        l.step(
-            &frame,
-            &[10.0, 20.0, 30.0],
-            &[false, true, false],
-            true,
-            &[],
-            true,
-        )
-        .unwrap();
+        plain_step(&mut l, &frame, &[10.0, 20.0, 30.0], &[false, true, false], true);
         assert_eq!(
             l.rollout.rewards,
             [1.0, 2.0 + gamma * 20.0, 3.0 + gamma * 30.0]
         );
         assert_eq!(l.rollout.terminal, [true, true, false]);
+        assert_eq!(l.rollout.span, [1, 2, 2]);
+        assert_eq!(l.rollout.chosen, [1.0; 6], "step 0's actions were applied");
         assert_eq!(l.rollout.actions.len(), 6, "the actions of steps 0 and 2");
         assert_eq!(&l.rollout.actions[..3], &acted[..]);
         assert_eq!(l.finished, [(1.0, 1), (22.0, 2)]);
         assert_eq!(l.episodes, 2);
         // Step 3 finishes step 2's transition as usual.
-        l.step(&frame, &[0.5; 3], &[false; 3], false, &[], true)
-            .unwrap();
+        plain_step(&mut l, &frame, &[0.5; 3], &[false; 3], false);
         assert_eq!(&l.rollout.rewards[3..], &[0.5; 3]);
         assert_eq!((l.ep_return[2], l.ep_len[2]), (33.5, 3));
         assert_eq!((l.ep_return[0], l.ep_len[0]), (10.5, 2));
         // Wrong sizes are refused, as by step.
         assert!(l
-            .skip(&frame[..4], &[0.0; 3], &[false; 3], false, true)
+            .skip(&seen(&frame[..4], &[0.0; 3], &[false; 3], false), &none, true)
             .is_err());
+    }
+
+    #[test]
+    fn each_skipped_step_is_discounted_by_its_real_delay() {
+        let mut l = learner(2);
+        let g = l.cfg.base.gamma as f32;
+        let frame = [1u8; 12];
+        let none: [f32; 0] = [];
+        plain_step(&mut l, &frame, &[0.0; 3], &[false; 3], false);
+        // Two observations in a row are skipped: the transition of step 0 spans steps 0,
+        // 1 and 2 (two no-ops), and the rewards of the k-th extra step weigh γ^k.
+        l.skip(&seen(&frame, &[1.0; 3], &[false; 3], false), &none, true)
+            .unwrap();
+        l.skip(&seen(&frame, &[2.0; 3], &[false; 3], false), &none, true)
+            .unwrap();
+        plain_step(&mut l, &frame, &[4.0; 3], &[false; 3], false);
+        let want = 1.0 + g * 2.0 + g * g * 4.0;
+        for &r in &l.rollout.rewards {
+            assert!((r - want).abs() < 1e-6, "{:?} vs {want}", l.rollout.rewards);
+        }
+        assert_eq!(l.rollout.span, [3, 3, 3]);
+    }
+
+    #[test]
+    fn a_truncated_episode_bootstraps_from_its_real_final_observation() {
+        let mut l = learner(2);
+        let frame0: Vec<u8> = (0..12).map(|i| (i % 2) as u8).collect();
+        plain_step(&mut l, &frame0, &[0.0; 3], &[false; 3], false);
+        let stack0 = l.frames.clone();
+        // Copy 1 was cut by the step limit: its final frame is [1, 1, 0, 0]; copy 2
+        // terminated (no bootstrap); copy 0 goes on.
+        let final_obs = [1u8, 1, 0, 0];
+        let next = [0u8; 12];
+        let o = Observed {
+            frame: &next,
+            rewards: &[0.5; 3],
+            dones: &[false, true, true],
+            truncated: &[false, true, false],
+            final_obs: &final_obs,
+            missed: false,
+        };
+        l.step(&o, &[], &[], true).unwrap();
+        // By hand: copy 1's stack before the reset, shifted by one frame, then the final
+        // frame; its value through the acting copy.
+        let (f, d) = (l.cfg.base.frames, 4);
+        let mut stack: Vec<f32> = stack0[d * f + d..2 * d * f].to_vec();
+        stack.extend(final_obs.iter().map(|&x| x as f32));
+        let (mut z, mut p, mut v) = (vec![0.0; 32], vec![0.0; 5], vec![0.0; 1]);
+        l.fast.forward(&stack, &[], 1, &mut z, &mut p, &mut v);
+        assert_eq!(l.rollout.bootstrap, [0.0, v[0], 0.0]);
+        assert!(v[0] != 0.0);
+        assert_eq!(l.rollout.terminal, [false, true, true]);
+        // The final frame must be one per truncated copy.
+        let bad = Observed {
+            final_obs: &[],
+            ..o
+        };
+        assert!(l.step(&bad, &[], &[], true).is_err());
+    }
+
+    #[test]
+    fn reward_statistics_by_hand() {
+        let mut st = RewardStats::default();
+        for x in [1.0, 2.0, 3.0, 6.0] {
+            st.push(x);
+        }
+        // Mean 3, sample variance (4 + 1 + 0 + 9) / 3 = 14/3.
+        assert!((st.mean - 3.0).abs() < 1e-12);
+        let sd = (14.0f64 / 3.0).sqrt();
+        assert!((st.std() - sd).abs() < 1e-12);
+        assert_eq!(st.apply(RewardNorm::None, 5.0, 1, 0.5), 5.0);
+        assert!((st.apply(RewardNorm::Scale, 5.0, 1, 0.5) as f64 - 5.0 / sd).abs() < 1e-6);
+        assert!((st.apply(RewardNorm::Standardise, 5.0, 1, 0.5) as f64 - 2.0 / sd).abs() < 1e-6);
+        // Over two env steps at γ = 0.5 the mean is taken off each: 5 − 3·(1 + 0.5).
+        assert!((st.apply(RewardNorm::Standardise, 5.0, 2, 0.5) as f64 - 0.5 / sd).abs() < 1e-6);
+        // A constant stream divides by a small floor, not by zero.
+        let mut c = RewardStats::default();
+        c.push(1.0);
+        c.push(1.0);
+        assert!(c.apply(RewardNorm::Scale, 1.0, 1, 0.9).is_finite());
+    }
+
+    #[test]
+    fn an_update_reports_the_policy_entropy_and_the_share_of_each_action() {
+        let cfg = AgentConfig {
+            comm: CommMode::None,
+            num_steps: Some(4),
+            ..AgentConfig::default()
+        };
+        let mut l = learner_with(cfg, 0, 3);
+        let mut stats = None;
+        for t in 0..5 {
+            let frame: Vec<u8> = (0..12).map(|i| (i + t) % 2).collect();
+            let o = seen(&frame, &[1.0; 3], &[false; 3], false);
+            stats = l.step(&o, &[], &[], true).unwrap().or(stats);
+        }
+        let s = stats.expect("an update after 4 steps");
+        assert_eq!(s.action_share.len(), 5);
+        assert!((s.action_share.iter().sum::<f64>() - 1.0).abs() < 1e-9);
+        // A fresh policy is close to uniform over 5 actions: entropy near ln 5.
+        assert!((s.policy_entropy - 5f64.ln()).abs() < 0.05, "{}", s.policy_entropy);
+        let names: Vec<String> = s.named().into_iter().map(|(k, _)| k).collect();
+        assert_eq!(names, UpdateStats::columns(5));
+        assert!(names.contains(&"policy/action_share_4".to_string()));
+        assert!(names.contains(&"policy/entropy".to_string()));
     }
 
     #[test]
@@ -991,12 +1302,11 @@ mod tests {
         let mut l = learner_with(cfg, 2, 1);
         let frame = [1u8; 12];
         for done in [false, true, false] {
-            l.step(&frame, &[1.0; 3], &[done; 3], false, &[], true)
-                .unwrap();
+            plain_step(&mut l, &frame, &[1.0; 3], &[done; 3], false);
         }
-        l.skip(&frame, &[1.0; 3], &[true; 3], false, true).unwrap();
-        l.step(&frame, &[1.0; 3], &[true; 3], false, &[], true)
+        l.skip(&seen(&frame, &[1.0; 3], &[true; 3], false), &[], true)
             .unwrap();
+        plain_step(&mut l, &frame, &[1.0; 3], &[true; 3], false);
         assert!(l.finished.is_empty() && l.episodes == 0);
         assert!(l.rollout.rewards.is_empty());
     }

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use agent::checkpoint::{self, CheckpointState};
 use agent::comm::{discrete_input, latent_input, Heard};
 use agent::config::{AgentConfig, CommMode};
-use agent::learner::{Learner, LearnerSpec, UpdateStats};
+use agent::learner::{Learner, LearnerSpec, Observed, UpdateStats};
 use agent::metrics::MetricsWriter;
 use anyhow::{bail, Context, Result};
 use bus::zenoh::pubsub::{Publisher, Subscriber};
@@ -203,6 +203,18 @@ struct Pubs {
     bytes_latent: u64,
     /// What went out, per phase (`counters.json`).
     counters: [PhaseCounters; 2],
+}
+
+/// What an observation payload tells the learner.
+fn observed(obs: &Obs) -> Observed<'_> {
+    Observed {
+        frame: &obs.obs,
+        rewards: &obs.rewards,
+        dones: &obs.dones,
+        truncated: &obs.truncated,
+        final_obs: &obs.final_obs,
+        missed: obs.missed,
+    }
 }
 
 fn phase_ix(p: Phase) -> usize {
@@ -779,6 +791,11 @@ struct Node {
     fault_rng: rand_pcg::Pcg64,
     run_dir: PathBuf,
     msg_in: Vec<f32>,
+    /// The message input of truncated copies' final observations (what was heard before
+    /// the reset silenced it); only those rows are read.
+    final_msg_in: Vec<f32>,
+    /// B false flags: no copy is fresh (for [`Node::final_msg_in`]).
+    no_fresh: Vec<bool>,
     in_eval: bool,
     /// Whether this process has run training steps (so there is something to save).
     trained: bool,
@@ -812,12 +829,7 @@ impl Node {
         mailbox: Arc<Mutex<Mailbox>>,
     ) -> Result<Self> {
         let mut columns: Vec<String> = vec!["global_step".into(), "update".into()];
-        columns.extend(
-            UpdateStats::default()
-                .named()
-                .iter()
-                .map(|(k, _)| k.to_string()),
-        );
+        columns.extend(UpdateStats::columns(learner.spec().actions));
         columns.extend(
             [
                 "charts/success_rate",
@@ -840,6 +852,8 @@ impl Node {
             k: cfg.k,
             hidden: cfg.base.hidden,
             msg_in: vec![0.0; learner.msg_in() * learner.spec().copies],
+            final_msg_in: vec![0.0; learner.msg_in() * learner.spec().copies],
+            no_fresh: vec![false; learner.spec().copies],
             learner,
             metrics,
             ckpt_dir,
@@ -952,8 +966,24 @@ impl Node {
             return Ok(());
         }
         self.count_outcomes(obs, pubs);
+        // Its messages never came: a truncated copy's final observation hears silence.
+        if obs.truncated.contains(&true) {
+            let b = self.learner.spec().copies;
+            let others = self.others.len();
+            match self.mode {
+                CommMode::Cluster | CommMode::ClusterSpherical => {
+                    let none: [Option<&[u8]>; protocol::MAX_AGENTS] = [None; protocol::MAX_AGENTS];
+                    discrete_input(&mut self.final_msg_in, &none[..others], &self.no_fresh, b, self.k);
+                }
+                CommMode::Latent | CommMode::Centroid => {
+                    let none: [Option<Heard<'_>>; protocol::MAX_AGENTS] = [None; protocol::MAX_AGENTS];
+                    latent_input(&mut self.final_msg_in, &none[..others], &self.no_fresh, b, self.hidden);
+                }
+                CommMode::None | CommMode::Random => {}
+            }
+        }
         self.learner
-            .skip(&obs.obs, &obs.rewards, &obs.dones, obs.missed, train)?;
+            .skip(&observed(obs), &self.final_msg_in, train)?;
         Ok(())
     }
 
@@ -1023,6 +1053,9 @@ impl Node {
                 let rec = &heard[..self.others.len()];
                 silent = rec.iter().filter(|r| r.is_none()).count();
                 discrete_input(&mut self.msg_in, rec, &obs.dones, b, self.k);
+                if obs.truncated.contains(&true) {
+                    discrete_input(&mut self.final_msg_in, rec, &self.no_fresh, b, self.k);
+                }
             }
             CommMode::Latent | CommMode::Centroid => {
                 let mut heard: [Option<Heard<'_>>; protocol::MAX_AGENTS] =
@@ -1044,6 +1077,9 @@ impl Node {
                 let rec = &heard[..self.others.len()];
                 silent = rec.iter().filter(|r| r.is_none()).count();
                 latent_input(&mut self.msg_in, rec, &obs.dones, b, self.hidden);
+                if obs.truncated.contains(&true) {
+                    latent_input(&mut self.final_msg_in, rec, &self.no_fresh, b, self.hidden);
+                }
             }
             CommMode::None | CommMode::Random => {}
         }
@@ -1064,14 +1100,9 @@ impl Node {
         if updating {
             pubs.status(self.me, AgentState::Updating, t);
         }
-        let stats = self.learner.step(
-            &obs.obs,
-            &obs.rewards,
-            &obs.dones,
-            obs.missed,
-            &self.msg_in,
-            train,
-        )?;
+        let stats = self
+            .learner
+            .step(&observed(obs), &self.msg_in, &self.final_msg_in, train)?;
         if updating {
             pubs.status(self.me, AgentState::Acting, t);
         }
@@ -1235,8 +1266,7 @@ impl Node {
         ];
         row.extend(extra.iter().map(|(_, v)| *v));
         self.metrics.row(&row)?;
-        let mut values: Vec<(String, f64)> =
-            named.iter().map(|(k, v)| (k.to_string(), *v)).collect();
+        let mut values: Vec<(String, f64)> = named;
         values.extend(extra.iter().map(|(k, v)| (k.to_string(), *v)));
         encode_into(
             &TrainStats {

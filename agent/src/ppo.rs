@@ -3,41 +3,56 @@
 
 use tch::{Kind, Tensor};
 
-/// Generalised advantage estimation over a rollout stored step-major (`[t * copies + b]`).
-///
-/// `terminal[t*B+b]` says the episode of copy b ended after the action at step t;
-/// `next_values` are the values of the observations that follow the last step.
-/// Returns `(advantages, returns)`.
+/// A rollout's transitions as [`gae`] reads them, stored step-major (`[t * copies + b]`).
+#[derive(Clone, Copy, Debug)]
+pub struct Transitions<'a> {
+    /// The reward of each transition (the discounted sum of its env steps' rewards when
+    /// it spans several, see `discount`).
+    pub rewards: &'a [f32],
+    /// The value of the state each transition started from.
+    pub values: &'a [f32],
+    /// The episode ended after this transition (terminated or truncated): nothing of the
+    /// next episode flows back into it.
+    pub terminal: &'a [bool],
+    /// What the next state is worth where `terminal` is set: the value of the final
+    /// observation of an episode cut by the step limit, 0 where the task ended it.
+    pub bootstrap: &'a [f32],
+    /// γ^span: the discount of the next state's value, for a transition that spans `span`
+    /// env steps (1 normally; more when the env applied the no-op for observations the
+    /// agent did not act on).
+    pub discount: &'a [f32],
+}
+
+/// Generalised advantage estimation over a rollout; `next_values` are the values of the
+/// observations that follow the last step. Each transition discounts its successor by its
+/// own `discount` (γ^span), and the λ-trace with it. Returns `(advantages, returns)`.
 #[allow(clippy::needless_range_loop)] // b indexes the interleaved rollout, not one slice
-pub fn gae(
-    rewards: &[f32],
-    values: &[f32],
-    terminal: &[bool],
-    next_values: &[f32],
-    copies: usize,
-    gamma: f32,
-    lambda: f32,
-) -> (Vec<f32>, Vec<f32>) {
-    let n = rewards.len();
+pub fn gae(tr: Transitions<'_>, next_values: &[f32], copies: usize, lambda: f32) -> (Vec<f32>, Vec<f32>) {
+    let n = tr.rewards.len();
     assert_eq!(n % copies, 0, "rollout length is a multiple of the copies");
+    for len in [tr.values.len(), tr.terminal.len(), tr.bootstrap.len(), tr.discount.len()] {
+        assert_eq!(len, n, "one entry per transition");
+    }
     let steps = n / copies;
     let mut adv = vec![0.0f32; n];
     for b in 0..copies {
         let mut last = 0.0f32;
         for t in (0..steps).rev() {
             let i = t * copies + b;
-            let next_v = if t + 1 == steps {
+            let next_v = if tr.terminal[i] {
+                tr.bootstrap[i]
+            } else if t + 1 == steps {
                 next_values[b]
             } else {
-                values[i + copies]
+                tr.values[i + copies]
             };
-            let nonterminal = if terminal[i] { 0.0 } else { 1.0 };
-            let delta = rewards[i] + gamma * next_v * nonterminal - values[i];
-            last = delta + gamma * lambda * nonterminal * last;
+            let carry = if tr.terminal[i] { 0.0 } else { 1.0 };
+            let delta = tr.rewards[i] + tr.discount[i] * next_v - tr.values[i];
+            last = delta + tr.discount[i] * lambda * carry * last;
             adv[i] = last;
         }
     }
-    let returns = adv.iter().zip(values).map(|(a, v)| a + v).collect();
+    let returns = adv.iter().zip(tr.values).map(|(a, v)| a + v).collect();
     (adv, returns)
 }
 
@@ -75,18 +90,42 @@ pub struct LossCoefs {
     pub norm_adv: bool,
 }
 
-/// PPO's clipped objective on one minibatch (all 1-D tensors of the same length).
-#[allow(clippy::too_many_arguments)]
-pub fn ppo_losses(
-    new_logprob: &Tensor,
-    old_logprob: &Tensor,
-    entropy: &Tensor,
-    advantages: &Tensor,
-    new_value: &Tensor,
-    old_value: &Tensor,
-    returns: &Tensor,
-    c: LossCoefs,
-) -> Losses {
+/// One minibatch, as [`ppo_losses`] reads it (all 1-D tensors of the same length).
+#[derive(Debug)]
+pub struct Minibatch<'a> {
+    /// log π(a|s) under the current weights.
+    pub new_logprob: &'a Tensor,
+    /// log π(a|s) when the action was taken.
+    pub old_logprob: &'a Tensor,
+    /// Entropy of π(·|s) under the current weights.
+    pub entropy: &'a Tensor,
+    /// Advantages.
+    pub advantages: &'a Tensor,
+    /// V(s) under the current weights.
+    pub new_value: &'a Tensor,
+    /// V(s) when the action was taken.
+    pub old_value: &'a Tensor,
+    /// Value targets.
+    pub returns: &'a Tensor,
+    /// 1 where the policy chose the action the env applied, 0 where the env replaced a
+    /// late action by the no-op: the surrogate is averaged over the chosen ones only
+    /// (the policy did not pick the no-op, so its ratio says nothing about π). `None`:
+    /// all were chosen.
+    pub chosen: Option<&'a Tensor>,
+}
+
+/// PPO's clipped objective on one minibatch.
+pub fn ppo_losses(m: Minibatch<'_>, c: LossCoefs) -> Losses {
+    let Minibatch {
+        new_logprob,
+        old_logprob,
+        entropy,
+        advantages,
+        new_value,
+        old_value,
+        returns,
+        chosen,
+    } = m;
     let logratio = new_logprob - old_logprob;
     let ratio = logratio.exp();
     let (old_approx_kl, approx_kl, clipfrac) = tch::no_grad(|| {
@@ -109,7 +148,11 @@ pub fn ppo_losses(
     };
     let pg1 = -&adv * &ratio;
     let pg2 = -&adv * ratio.clamp(1.0 - c.clip_coef, 1.0 + c.clip_coef);
-    let pg_loss = pg1.max_other(&pg2).mean(Kind::Float);
+    let pg = pg1.max_other(&pg2);
+    let pg_loss = match chosen {
+        Some(w) => (pg * w).sum(Kind::Float) / w.sum(Kind::Float).clamp_min(1.0),
+        None => pg.mean(Kind::Float),
+    };
     let v_unclipped = (new_value - returns).pow_tensor_scalar(2);
     let v_loss = if c.clip_vloss {
         let v_clipped = old_value + (new_value - old_value).clamp(-c.clip_coef, c.clip_coef);
@@ -158,13 +201,31 @@ pub fn explained_variance(pred: &[f32], target: &[f32]) -> f64 {
 mod tests {
     use super::*;
 
+    /// Transitions of one-step spans at discount γ, no bootstrap.
+    fn plain<'a>(
+        rewards: &'a [f32],
+        values: &'a [f32],
+        terminal: &'a [bool],
+        zeros: &'a [f32],
+        discount: &'a [f32],
+    ) -> Transitions<'a> {
+        Transitions {
+            rewards,
+            values,
+            terminal,
+            bootstrap: zeros,
+            discount,
+        }
+    }
+
     #[test]
     fn gae_matches_hand_computed_values() {
         // One copy, three steps, γ = 0.5, λ = 0.5, the episode ends after step 1.
         let rewards = [1.0, 2.0, 3.0];
         let values = [0.5, 1.0, 2.0];
         let terminal = [false, true, false];
-        let (adv, ret) = gae(&rewards, &values, &terminal, &[4.0], 1, 0.5, 0.5);
+        let tr = plain(&rewards, &values, &terminal, &[0.0; 3], &[0.5; 3]);
+        let (adv, ret) = gae(tr, &[4.0], 1, 0.5);
         // t=2: δ = 3 + 0.5·4 − 2 = 3;             A2 = 3
         // t=1: δ = 2 + 0 − 1 = 1 (terminal);      A1 = 1
         // t=0: δ = 1 + 0.5·1 − 0.5 = 1;           A0 = 1 + 0.25·1 = 1.25
@@ -176,12 +237,53 @@ mod tests {
     }
 
     #[test]
+    fn a_truncated_step_bootstraps_from_its_final_observation() {
+        // The same rollout, but the episode was cut by the step limit after step 1, and
+        // its final observation is worth 6: step 1 bootstraps from it, and nothing of the
+        // next episode (steps 2…) flows back.
+        let rewards = [1.0, 2.0, 3.0];
+        let values = [0.5, 1.0, 2.0];
+        let terminal = [false, true, false];
+        let tr = Transitions {
+            bootstrap: &[0.0, 6.0, 0.0],
+            ..plain(&rewards, &values, &terminal, &[0.0; 3], &[0.5; 3])
+        };
+        let (adv, _) = gae(tr, &[4.0], 1, 0.5);
+        // t=2: A2 = 3 as before.
+        // t=1: δ = 2 + 0.5·6 − 1 = 4;              A1 = 4 (no trace from t=2)
+        // t=0: δ = 1 + 0.5·1 − 0.5 = 1;            A0 = 1 + 0.25·4 = 2
+        let want = [2.0, 4.0, 3.0];
+        for (a, w) in adv.iter().zip(want) {
+            assert!((a - w).abs() < 1e-6, "{adv:?}");
+        }
+        // A real termination ignores the bootstrap slot only if it is 0: the learner
+        // writes 0 there.
+        let tr = plain(&rewards, &values, &terminal, &[0.0; 3], &[0.5; 3]);
+        assert_eq!(gae(tr, &[4.0], 1, 0.5).0[1], 1.0);
+    }
+
+    #[test]
+    fn a_transition_over_two_env_steps_discounts_its_successor_twice() {
+        // Step 0 spans two env steps (the env applied the no-op for a skipped observation):
+        // its successor's value and trace are discounted by γ² = 0.25 instead of γ = 0.5.
+        let rewards = [1.0, 2.0];
+        let values = [0.5, 1.0];
+        let terminal = [false, false];
+        let tr = plain(&rewards, &values, &terminal, &[0.0; 2], &[0.25, 0.5]);
+        let (adv, _) = gae(tr, &[2.0], 1, 0.5);
+        // t=1: δ = 2 + 0.5·2 − 1 = 2;              A1 = 2
+        // t=0: δ = 1 + 0.25·1 − 0.5 = 0.75;        A0 = 0.75 + 0.25·0.5·2 = 1
+        assert!((adv[1] - 2.0).abs() < 1e-6 && (adv[0] - 1.0).abs() < 1e-6, "{adv:?}");
+    }
+
+    #[test]
     fn gae_keeps_copies_apart() {
         // Two copies interleaved step-major; copy 1 has zero rewards.
         let rewards = [1.0, 0.0, 1.0, 0.0];
         let values = [0.0; 4];
         let terminal = [false; 4];
-        let (adv, _) = gae(&rewards, &values, &terminal, &[0.0, 0.0], 2, 1.0, 1.0);
+        let tr = plain(&rewards, &values, &terminal, &[0.0; 4], &[1.0; 4]);
+        let (adv, _) = gae(tr, &[0.0, 0.0], 2, 1.0);
         assert_eq!(adv, vec![2.0, 0.0, 1.0, 0.0]);
     }
 
@@ -204,7 +306,17 @@ mod tests {
         let new = t(&[0.5, -0.5]);
         let adv = t(&[1.0, -1.0]);
         let zero = t(&[0.0, 0.0]);
-        let l = ppo_losses(&new, &old, &zero, &adv, &zero, &zero, &zero, c);
+        let mb = |chosen| Minibatch {
+            new_logprob: &new,
+            old_logprob: &old,
+            entropy: &zero,
+            advantages: &adv,
+            new_value: &zero,
+            old_value: &zero,
+            returns: &zero,
+            chosen,
+        };
+        let l = ppo_losses(mb(None), c);
         // Sample 0: max(−1·1.6487, −1·1.2) = −1.2. Sample 1: max(0.6065, 0.8) = 0.8.
         assert!(
             (l.pg_loss - (-1.2 + 0.8) / 2.0).abs() < 1e-5,
@@ -214,6 +326,23 @@ mod tests {
         assert_eq!(l.clipfrac, 1.0);
         let kl = ((0.5f64.exp() - 1.0 - 0.5) + ((-0.5f64).exp() - 1.0 + 0.5)) / 2.0;
         assert!((l.approx_kl - kl).abs() < 1e-5);
+        // Sample 1's action was the env's no-op, not the policy's: only sample 0 counts.
+        let only_first = t(&[1.0, 0.0]);
+        let l = ppo_losses(mb(Some(&only_first)), c);
+        assert!((l.pg_loss - (-1.2)).abs() < 1e-5, "{}", l.pg_loss);
+        // And its gradient reaches sample 0 only (the clipped term has none: both are
+        // clipped, so try a ratio inside the clip range).
+        let new = t(&[0.1, -0.1]).set_requires_grad(true);
+        let l = ppo_losses(
+            Minibatch {
+                new_logprob: &new,
+                ..mb(Some(&only_first))
+            },
+            c,
+        );
+        l.loss.backward();
+        let g = Vec::<f32>::try_from(new.grad()).unwrap();
+        assert!(g[0] < 0.0 && g[1] == 0.0, "{g:?}");
     }
 
     #[test]
@@ -227,7 +356,20 @@ mod tests {
         };
         let zero = t(&[0.0]);
         // old value 0, new 1, return 1: unclipped error 0, clipped (0.2) error 0.64.
-        let l = ppo_losses(&zero, &zero, &zero, &zero, &t(&[1.0]), &zero, &t(&[1.0]), c);
+        let one = t(&[1.0]);
+        let l = ppo_losses(
+            Minibatch {
+                new_logprob: &zero,
+                old_logprob: &zero,
+                entropy: &zero,
+                advantages: &zero,
+                new_value: &one,
+                old_value: &zero,
+                returns: &one,
+                chosen: None,
+            },
+            c,
+        );
         assert!((l.v_loss - 0.5 * 0.64).abs() < 1e-6, "{}", l.v_loss);
     }
 
