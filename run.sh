@@ -21,16 +21,18 @@ cmd=${1:-help}
 [ $# -gt 0 ] && shift
 case "$cmd" in
     launcher|env-server|agent)
-        cargo build --release --quiet --workspace --bins
+        cargo build --release --quiet --workspace --all-targets
         exec "$CARGO_TARGET_DIR/release/$cmd" "$@"
         ;;
     build)
-        cargo build --release --workspace --bins
+        cargo build --release --workspace --all-targets
         ;;
     test)
-        # The end-to-end tests start the real binaries, so build them first. Binaries and
-        # tests share the release profile: a fresh machine compiles the dependencies once.
-        cargo build --release --workspace --bins
+        # The end-to-end tests start the real binaries, so build them first. Every build
+        # here is the same one (release, whole workspace, all targets): the dev-only
+        # dependencies change the features of shared ones, so a binaries-only build would
+        # compile zenoh and its tree a second time for the tests.
+        cargo build --release --workspace --all-targets
         log=$(mktemp)
         trap 'rm -f "$log"' EXIT
         set +e
