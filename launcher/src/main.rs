@@ -272,6 +272,11 @@ fn run_id(dir: &std::path::Path) -> String {
         })
         .take(40)
         .collect();
+    // A leading '-' would make the children read the id as a flag.
+    let base = match base.trim_start_matches('-') {
+        "" => "run",
+        b => b,
+    };
     format!("{base}-{:08x}", rand::random::<u32>())
 }
 
