@@ -40,7 +40,11 @@ pub enum CentroidEval {
 
 /// Flags of the agent binary.
 #[derive(clap::Parser, Debug)]
-#[command(name = "agent", version, about = "One ClusterComm agent process")]
+#[command(
+    name = "agent",
+    version = bus::build_info::version(env!("CARGO_PKG_VERSION")),
+    about = "One ClusterComm agent process"
+)]
 pub struct Args {
     /// Run id: every key of the run is under cc/<run>/.
     #[arg(long, default_value = "default")]
@@ -544,6 +548,7 @@ fn run_loop(
 
 /// Runs one agent until the env server says the run is over or a signal arrives.
 pub fn run(args: Args) -> Result<()> {
+    bus::build_info::log_start("agent");
     let keys = Keys::new(&args.run)?;
     let me = args.id;
     let run_dir = args

@@ -5,8 +5,9 @@
 //! examples; [`open`] turns it into a session with this project's defaults (peer mode,
 //! multicast scouting off). [`publisher`] declares the lock-step publishers (congestion
 //! control `Block`, express), [`FaultLog`] counts bad payloads and logs them at a bounded
-//! rate. Only this crate and the binaries touch zenoh; the libraries that learn and
-//! simulate do not.
+//! rate. [`build_info`] is the git commit the binary was built from (baked in by this
+//! crate's build script). Only this crate and the binaries touch zenoh; the libraries
+//! that learn and simulate do not.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -21,7 +22,9 @@ use zenoh::{Session, Wait};
 
 pub use zenoh;
 
+pub mod build_info;
 pub mod window;
+pub use build_info::BuildInfo;
 pub use window::{parse_steps, StepWindow};
 
 /// Errors of the bus crate.

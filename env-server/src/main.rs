@@ -16,7 +16,7 @@ use protocol::{Expect, Keys, RunInfo, MAX_COPIES};
 #[derive(Parser)]
 #[command(
     name = "env-server",
-    version,
+    version = bus::build_info::version(env!("CARGO_PKG_VERSION")),
     about = "The ClusterComm environment server"
 )]
 struct Cli {
@@ -214,6 +214,7 @@ fn render(env: &EnvArgs, seed: u64, steps: usize) -> Result<()> {
 }
 
 fn serve(a: ServeArgs) -> Result<()> {
+    bus::build_info::log_start("env-server");
     check_copies(a.copies)?;
     let eval_time_limit = match a.eval_seconds {
         None => None,

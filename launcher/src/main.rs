@@ -18,7 +18,7 @@ use protocol::Keys;
 #[derive(Parser)]
 #[command(
     name = "launcher",
-    version,
+    version = bus::build_info::version(env!("CARGO_PKG_VERSION")),
     about = "Train and evaluate ClusterComm teams: one env-server process and one process per agent on a zenoh bus"
 )]
 struct Cli {
