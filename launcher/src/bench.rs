@@ -945,6 +945,7 @@ fn run_config(ctx: &Ctx, name: &str, agents: usize, copies: usize) -> Result<Run
         bin_dir: ctx.bin_dir.clone(),
         env_out: None,
         faults: Default::default(),
+        build: bus::build_info::current(),
     })
 }
 

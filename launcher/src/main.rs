@@ -337,6 +337,7 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         },
         env_out: None,
         faults,
+        build: bus::build_info::current(),
     };
     summary::write_json(&run_dir.join("config.json"), &cfg)?;
     eprintln!(
@@ -477,8 +478,9 @@ fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     // user's own --agent-arg=--device=… after this one still wins).
     cfg.agent_args.push("--device=cpu".into());
     cfg.agent_args.extend(a.agent_args.iter().cloned());
-    // Faults belong to the training run, not to its evaluation.
+    // Faults belong to the training run, not to its evaluation; the build is this one.
     cfg.faults = Default::default();
+    cfg.build = bus::build_info::current();
     cfg.listen = endpoint()?;
     cfg.agent_listen = (0..cfg.agents).map(|_| endpoint()).collect::<Result<_>>()?;
     if let Some(d) = a.bin_dir {

@@ -55,6 +55,11 @@ pub struct RunConfig {
     /// Faults to inject (robustness experiments).
     #[serde(default)]
     pub faults: FaultPlan,
+    /// The build of the launcher that started the run (its git commit and whether the
+    /// tree had uncommitted changes); `unknown` in run folders written before builds
+    /// were recorded.
+    #[serde(default)]
+    pub build: bus::BuildInfo,
 }
 
 /// What the launcher did to the agents while the run went on (`summary.json` "faults").

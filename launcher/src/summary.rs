@@ -44,6 +44,10 @@ pub struct Summary {
     /// Injected faults and what they cost (only when faults were given).
     #[serde(default)]
     pub faults: Option<FaultsSummary>,
+    /// The build that ran it (from `config.json`); `unknown` in run folders written
+    /// before builds were recorded.
+    #[serde(default)]
+    pub build: bus::BuildInfo,
 }
 
 /// Bytes and payloads per agent per lock-step and per env step, by topic (payload bytes,
@@ -242,6 +246,7 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
         lockstep_us_p99: r.lockstep.p99_us,
         bandwidth: None,
         faults: None,
+        build: cfg.build.clone(),
     };
     let mut s = s;
     s.bandwidth = bandwidth(cfg);
@@ -301,6 +306,7 @@ mod tests {
             lockstep_us_p99: 0.0,
             bandwidth: None,
             faults: None,
+            build: Default::default(),
         };
         assert_eq!(
             table(&s),
