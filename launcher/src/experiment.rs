@@ -131,6 +131,8 @@ pub struct ExperimentConfig {
     pub quiet: bool,
     /// Run nothing: write the reports from the cells finished so far.
     pub report_only: bool,
+    /// Aggregate runs built from different commits into one cell (else an error).
+    pub allow_mixed: bool,
 }
 
 /// One cell of the grid.
@@ -182,20 +184,13 @@ impl Cell {
     fn record(&self) -> Result<RunRecord> {
         let s = read_summary(&self.dir)
             .with_context(|| format!("{}: no summary.json", self.dir.display()))?;
-        let eval = s
-            .eval
-            .clone()
-            .with_context(|| format!("{}: summary.json has no evaluation", self.dir.display()))?;
-        Ok(RunRecord {
-            env: self.env.label(),
-            comm: self.comm.clone(),
-            seed: self.seed,
-            run_dir: self.dir.clone(),
-            env_steps: s.env_steps,
-            wall_seconds: s.wall_seconds,
-            env_steps_per_sec: s.env_steps_per_sec,
-            eval,
-        })
+        if s.eval.is_none() {
+            bail!("{}: summary.json has no evaluation", self.dir.display());
+        }
+        let mut r = RunRecord::load(&self.env.label(), &self.dir)?;
+        r.comm = self.comm.clone();
+        r.seed = self.seed;
+        Ok(r)
     }
 
     /// Env steps done so far (from agent 0's last metrics row).
@@ -293,6 +288,9 @@ pub fn run(cfg: &ExperimentConfig, cancel: &AtomicBool) -> Result<ExperimentRepo
         } else if !cfg.report_only {
             todo.push_back(c.clone());
         }
+    }
+    if !cfg.allow_mixed {
+        check_commits(cfg, &all, &todo)?;
     }
     let total_steps: u64 = todo.iter().map(|c| c.steps).sum();
     let bar = ProgressBar::new(total_steps.max(1));
@@ -409,7 +407,7 @@ pub fn run(cfg: &ExperimentConfig, cancel: &AtomicBool) -> Result<ExperimentRepo
     let files = if records.is_empty() {
         Vec::new()
     } else {
-        report::write_all(&cfg.out, &records)?
+        report::write_all(&cfg.out, &records, cfg.allow_mixed)?
     };
     Ok(ExperimentReport {
         records,
@@ -418,6 +416,41 @@ pub fn run(cfg: &ExperimentConfig, cancel: &AtomicBool) -> Result<ExperimentRepo
         files,
         interrupted,
     })
+}
+
+/// Refuses, before anything runs, a grid whose finished cells and the cells about to run
+/// (built by this launcher) would put runs of different commits into one cell.
+fn check_commits(cfg: &ExperimentConfig, all: &[Cell], todo: &VecDeque<Cell>) -> Result<()> {
+    let finished: Vec<RunRecord> = all
+        .iter()
+        .filter(|c| !todo.iter().any(|t| t.dir == c.dir))
+        .filter_map(|c| c.record().ok())
+        .collect();
+    let this = bus::build_info::current();
+    let labels: Vec<String> = todo.iter().map(|c| c.env.label()).collect();
+    let runs = finished
+        .iter()
+        .map(|r| {
+            (
+                r.env.as_str(),
+                r.comm.as_str(),
+                r.seed,
+                r.build.commit.as_str(),
+            )
+        })
+        .chain(
+            todo.iter()
+                .zip(&labels)
+                .map(|(c, l)| (l.as_str(), c.comm.as_str(), c.seed, this.commit.as_str())),
+        );
+    let mixed = report::mixed_cells(runs);
+    if mixed.is_empty() {
+        return Ok(());
+    }
+    Err(report::mixed_error(&cfg.out, &mixed).context(format!(
+        "nothing was run: the cells still to run would be built from this launcher's commit {}",
+        this.short()
+    )))
 }
 
 /// A line above the bar, or on stderr when the bar is hidden.
@@ -484,6 +517,7 @@ mod tests {
             bin_dir: None,
             quiet: true,
             report_only: false,
+            allow_mixed: false,
         }
     }
 
@@ -568,5 +602,53 @@ mod tests {
         std::fs::write(c.dir.join("config.json"), rc.to_string()).unwrap();
         assert!(c.finished().unwrap());
         assert_eq!(c.record().unwrap().eval.success_rate, 0.5);
+    }
+
+    #[test]
+    fn cells_to_run_next_to_finished_runs_of_another_commit_are_refused_up_front() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = cfg(dir.path());
+        c.envs.truncate(1);
+        c.comms = vec!["none".into()];
+        let all = cells(&c);
+        let done = &all[0];
+        std::fs::create_dir_all(&done.dir).unwrap();
+        let config = serde_json::json!({
+            "run_id": "x", "env": EnvArgs::named("closedrooms", Some(2)), "agents": 2,
+            "comm": "none", "steps": 50_000, "copies": 16, "seed": 0, "eval_episodes": 10,
+            "listen": "tcp/127.0.0.1:1", "agent_listen": [], "run_dir": done.dir,
+            "agent_args": [], "env_args": [], "resume": false, "bin_dir": "/"
+        });
+        std::fs::write(done.dir.join("config.json"), config.to_string()).unwrap();
+        let other = "f".repeat(40);
+        let summary = serde_json::json!({
+            "env": "closedrooms", "agents": 2, "comm": "none", "seed": 0, "env_steps": 50_000,
+            "wall_seconds": 1.0, "env_steps_per_sec": 1.0,
+            "eval": {"episodes": 10, "mean_reward": 0.4, "success_rate": 0.5, "mean_steps": 2.0},
+            "train_last": {"episodes": 0, "mean_reward": 0.0, "success_rate": 0.0, "mean_steps": 0.0},
+            "missed_actions": [0, 0], "malformed": 0, "lockstep_us_p50": 0.0, "lockstep_us_p99": 0.0,
+            "build": {"commit": other, "dirty": false}
+        });
+        std::fs::write(done.dir.join("summary.json"), summary.to_string()).unwrap();
+        assert_eq!(done.record().unwrap().build.commit, other);
+
+        let this = bus::build_info::current();
+        let err = format!("{:#}", run(&c, &AtomicBool::new(false)).unwrap_err());
+        let needle = format!(
+            "closedrooms / NoComm: ffffffffffff (seed 0), {} (seed 1)",
+            this.short()
+        );
+        assert!(err.contains(&needle), "{needle:?} not in {err}");
+        assert!(
+            err.contains("nothing was run") && err.contains("--allow-mixed"),
+            "{err}"
+        );
+        assert!(!all[1].dir.exists(), "the second seed was started");
+
+        // Reporting the finished cell alone mixes nothing.
+        c.report_only = true;
+        let r = run(&c, &AtomicBool::new(false)).unwrap();
+        assert_eq!(r.records.len(), 1);
+        assert!(dir.path().join("results.md").is_file());
     }
 }

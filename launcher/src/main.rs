@@ -205,6 +205,10 @@ struct ExperimentArgs {
     /// Run nothing: write results.md/.csv/.json and the curves from the cells finished so far.
     #[arg(long)]
     report_only: bool,
+    /// Aggregate runs built from different git commits into one cell of the tables
+    /// (refused otherwise); results.md then lists each cell's commits.
+    #[arg(long)]
+    allow_mixed: bool,
 }
 
 #[derive(clap::Args)]
@@ -407,6 +411,7 @@ fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         bin_dir: a.bin_dir.clone(),
         quiet: a.quiet,
         report_only: a.report_only,
+        allow_mixed: a.allow_mixed,
     };
     let r = experiment::run(&cfg, cancel)?;
     if r.interrupted {

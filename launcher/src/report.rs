@@ -12,6 +12,8 @@
 //!   agent's `metrics.csv`;
 //! - [`plot_curves`], [`plot_metrics`]: PNG and SVG figures (mean over seeds on a common
 //!   grid, ± std band), drawn with `plotters` and an embedded DejaVu Sans font;
+//! - [`mixed_cells`]: the cells whose runs were built from more than one commit, which
+//!   [`write_all`] refuses to aggregate unless told to;
 //! - [`write_all`]: every file above into `OUT`.
 
 use std::io::Write as _;
@@ -19,6 +21,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use anyhow::{anyhow, bail, Context, Result};
+use bus::BuildInfo;
 use env_server::server::EpisodeSummary;
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -44,6 +47,10 @@ pub struct RunRecord {
     pub env_steps_per_sec: f64,
     /// Evaluation results (`episodes == 0` when the run was not evaluated).
     pub eval: EpisodeSummary,
+    /// The build the run came from (`summary.json` "build"; commit `unknown` for runs
+    /// recorded before builds were).
+    #[serde(default)]
+    pub build: BuildInfo,
 }
 
 /// The paper's row order of the communication modes.
@@ -157,6 +164,8 @@ struct SummaryLite {
     env_steps_per_sec: f64,
     #[serde(default)]
     eval: Option<EpisodeSummary>,
+    #[serde(default)]
+    build: BuildInfo,
 }
 
 fn read_config(run_dir: &Path) -> Result<RunConfigLite> {
@@ -202,6 +211,7 @@ impl RunRecord {
             wall_seconds: s.wall_seconds,
             env_steps_per_sec: s.env_steps_per_sec,
             eval: s.eval.unwrap_or_default(),
+            build: s.build,
         })
     }
 }
@@ -326,6 +336,155 @@ impl Cell<'_> {
     fn mean_wall(&self) -> f64 {
         self.runs.iter().map(|r| r.wall_seconds).sum::<f64>() / self.runs.len().max(1) as f64
     }
+    /// The distinct commits of the cell's runs, in seed order.
+    fn commits(&self) -> Vec<&str> {
+        distinct(self.runs.iter().map(|r| r.build.commit.as_str()))
+    }
+    /// The `Commit` column: the commit (`, dirty` when a run was built with uncommitted
+    /// changes); where the runs differ, each commit with its seeds, after `mixed: ` when
+    /// the commits themselves differ.
+    fn commit_cell(&self) -> String {
+        let mut groups: Vec<(&str, bool, Vec<u64>)> = Vec::new();
+        for r in &self.runs {
+            let key = (r.build.short(), r.build.dirty == Some(true));
+            match groups.iter_mut().find(|g| (g.0, g.1) == key) {
+                Some(g) => g.2.push(r.seed),
+                None => groups.push((key.0, key.1, vec![r.seed])),
+            }
+        }
+        let name = |commit: &str, dirty: bool| {
+            if dirty {
+                format!("{commit}, dirty")
+            } else {
+                commit.to_owned()
+            }
+        };
+        match groups.as_slice() {
+            [] => String::new(),
+            [(commit, dirty, _)] => name(commit, *dirty),
+            _ => {
+                let each: Vec<String> = groups
+                    .iter()
+                    .map(|(c, d, seeds)| format!("{} ({})", name(c, *d), seed_list(seeds)))
+                    .collect();
+                let mixed = if self.commits().len() > 1 {
+                    "mixed: "
+                } else {
+                    ""
+                };
+                format!("{mixed}{}", each.join("; "))
+            }
+        }
+    }
+}
+
+/// The distinct items, in first-seen order.
+fn distinct<'a>(items: impl IntoIterator<Item = &'a str>) -> Vec<&'a str> {
+    let mut out: Vec<&str> = Vec::new();
+    for x in items {
+        if !out.contains(&x) {
+            out.push(x);
+        }
+    }
+    out
+}
+
+/// `seed 2`, `seeds 0, 1`.
+fn seed_list(seeds: &[u64]) -> String {
+    let list: Vec<String> = seeds.iter().map(u64::to_string).collect();
+    match seeds.len() {
+        1 => format!("seed {}", list[0]),
+        _ => format!("seeds {}", list.join(", ")),
+    }
+}
+
+/// A cell of the tables (one method in one environment) whose runs were built from
+/// more than one commit.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct MixedCell {
+    /// Environment label (`closedrooms`, `bottleneck:3`).
+    pub env: String,
+    /// Communication mode.
+    pub comm: String,
+    /// Each commit (full hash, or `unknown`) with the seeds built from it, in seed order.
+    pub commits: Vec<(String, Vec<u64>)>,
+}
+
+/// The cells whose runs come from more than one commit, in table order. Each run is
+/// `(env label, comm, seed, commit)`; `launcher experiment` adds the cells it is about
+/// to run with its own commit.
+pub fn mixed_cells<'a>(
+    runs: impl IntoIterator<Item = (&'a str, &'a str, u64, &'a str)>,
+) -> Vec<MixedCell> {
+    let mut cells: Vec<MixedCell> = Vec::new();
+    for (env, comm, seed, commit) in runs {
+        let i = match cells.iter().position(|c| c.env == env && c.comm == comm) {
+            Some(i) => i,
+            None => {
+                cells.push(MixedCell {
+                    env: env.to_owned(),
+                    comm: comm.to_owned(),
+                    commits: Vec::new(),
+                });
+                cells.len() - 1
+            }
+        };
+        let c = &mut cells[i];
+        match c.commits.iter_mut().find(|(x, _)| x == commit) {
+            Some((_, seeds)) => seeds.push(seed),
+            None => c.commits.push((commit.to_owned(), vec![seed])),
+        }
+    }
+    cells.retain(|c| c.commits.len() > 1);
+    for c in &mut cells {
+        for (_, seeds) in &mut c.commits {
+            seeds.sort_unstable();
+        }
+        c.commits.sort_by_key(|(_, seeds)| seeds.first().copied());
+    }
+    cells
+}
+
+/// The error for cells of mixed commits: each cell with its commits and seeds, and what
+/// to do (`--allow-mixed`, or rerun the cell's runs under `out/runs/` with one build).
+pub fn mixed_error(out: &Path, cells: &[MixedCell]) -> anyhow::Error {
+    let lines: Vec<String> = cells
+        .iter()
+        .map(|c| {
+            let each: Vec<String> = c
+                .commits
+                .iter()
+                .map(|(commit, seeds)| {
+                    format!("{} ({})", bus::build_info::short(commit), seed_list(seeds))
+                })
+                .collect();
+            format!(
+                "  {} / {}: {}",
+                c.env,
+                method_name(&c.comm),
+                each.join(", ")
+            )
+        })
+        .collect();
+    anyhow!(
+        "runs built from different commits would be aggregated into one cell:\n{}\n\
+         pass --allow-mixed to aggregate them anyway (results.md then lists the commits of \
+         each cell), or rerun those runs with one build (delete their folders under {} and \
+         run the experiment again)",
+        lines.join("\n"),
+        out.join("runs").display()
+    )
+}
+
+fn record_commits(runs: &[RunRecord]) -> Vec<MixedCell> {
+    mixed_cells(runs.iter().map(|r| {
+        (
+            r.env.as_str(),
+            r.comm.as_str(),
+            r.seed,
+            r.build.commit.as_str(),
+        )
+    }))
 }
 
 /// The cells of one environment, methods in [`METHOD_ORDER`] (others after, as seen).
@@ -395,17 +554,21 @@ impl Stat {
 /// The evaluation tables in Markdown: one table per environment (first-seen order) in
 /// the layout of the paper's Tables 1–2, methods as rows in [`METHOD_ORDER`], reward,
 /// success rate and episode length as mean ± sample std over seeds (the mean alone with
-/// one seed), then the seeds, mean training env steps and mean wall seconds.
+/// one seed), then the seeds, mean training env steps, mean wall seconds and the commit
+/// the runs were built from (each commit with its seeds where they differ).
 pub fn results_markdown(runs: &[RunRecord]) -> String {
     let mut out = String::from("# Results\n\n");
     out.push_str(
         "Evaluation of the trained policies: for each run the mean over its evaluation \
-         episodes, then mean ± sample standard deviation over seeds.\n",
+         episodes, then mean ± sample standard deviation over seeds. Commit: the git commit \
+         the runs were built from (dirty: with uncommitted changes; unknown: not recorded).\n",
     );
     for t in tables(runs) {
         out.push_str(&format!("\n## {}\n\n", env_heading(t.env)));
-        out.push_str("| Algorithm | Rew. | Succ. | Steps | Seeds | Env steps | Wall s |\n");
-        out.push_str("|:---|---:|---:|---:|---:|---:|---:|\n");
+        out.push_str(
+            "| Algorithm | Rew. | Succ. | Steps | Seeds | Env steps | Wall s | Commit |\n",
+        );
+        out.push_str("|:---|---:|---:|---:|---:|---:|---:|:---|\n");
         for c in &t.cells {
             let evaluated = c.evaluated().len();
             let seeds = if evaluated == c.runs.len() {
@@ -414,7 +577,7 @@ pub fn results_markdown(runs: &[RunRecord]) -> String {
                 format!("{evaluated} of {}", c.runs.len())
             };
             out.push_str(&format!(
-                "| {} | {} | {} | {} | {} | {:.0} | {:.1} |\n",
+                "| {} | {} | {} | {} | {} | {:.0} | {:.1} | {} |\n",
                 method_name(c.comm),
                 c.stat(|e| e.mean_reward).cell(),
                 c.stat(|e| e.success_rate).cell(),
@@ -422,6 +585,7 @@ pub fn results_markdown(runs: &[RunRecord]) -> String {
                 seeds,
                 c.mean_env_steps(),
                 c.mean_wall(),
+                c.commit_cell(),
             ));
         }
     }
@@ -436,9 +600,9 @@ fn ordered(runs: &[RunRecord]) -> Vec<&RunRecord> {
         .collect()
 }
 
-/// One CSV row per run with every [`RunRecord`] field (the evaluation flattened, and the
-/// paper's method name after `comm`), in table order: environment (first seen), method,
-/// seed.
+/// One CSV row per run with every [`RunRecord`] field (the evaluation and the build
+/// flattened: `commit`, and `dirty` empty where unknown; the paper's method name after
+/// `comm`), in table order: environment (first seen), method, seed.
 pub fn results_csv(runs: &[RunRecord]) -> String {
     let mut w = csv::Writer::from_writer(Vec::new());
     let header = [
@@ -454,6 +618,8 @@ pub fn results_csv(runs: &[RunRecord]) -> String {
         "mean_reward",
         "success_rate",
         "mean_steps",
+        "commit",
+        "dirty",
     ];
     // Writing into a Vec cannot fail.
     w.write_record(header).expect("writing to memory");
@@ -471,6 +637,8 @@ pub fn results_csv(runs: &[RunRecord]) -> String {
             r.eval.mean_reward.to_string(),
             r.eval.success_rate.to_string(),
             r.eval.mean_steps.to_string(),
+            r.build.commit.clone(),
+            r.build.dirty.map(|d| d.to_string()).unwrap_or_default(),
         ])
         .expect("writing to memory");
     }
@@ -501,13 +669,15 @@ struct MethodJson<'a> {
     mean_steps: Stat,
     env_steps: f64,
     wall_seconds: f64,
+    commits: Vec<&'a str>,
 }
 
-/// The runs and the tables as pretty JSON: `{"runs": [...], "tables": {env: {comm:
-/// {"method", "seeds", "runs", "mean_reward": {"mean", "std"}, "success_rate",
-/// "mean_steps", "env_steps", "wall_seconds"}}}}`. `seeds` counts the evaluated runs;
-/// `std` is null below two seeds, `mean` null without any evaluated run. Keys keep the
-/// table order.
+/// The runs and the tables as pretty JSON: `{"commits": [...], "runs": [...], "tables":
+/// {env: {comm: {"method", "seeds", "runs", "mean_reward": {"mean", "std"},
+/// "success_rate", "mean_steps", "env_steps", "wall_seconds", "commits"}}}}`. `commits`
+/// are the distinct commits the runs were built from (in table order; per method in
+/// seed order); `seeds` counts the evaluated runs; `std` is null below two seeds, `mean`
+/// null without any evaluated run. Keys keep the table order.
 pub fn results_json(runs: &[RunRecord]) -> Result<String> {
     let tabs = tables(runs);
     let mut envs: Vec<(String, Vec<(String, MethodJson)>)> = Vec::new();
@@ -527,6 +697,7 @@ pub fn results_json(runs: &[RunRecord]) -> Result<String> {
                         mean_steps: c.stat(|e| e.mean_steps),
                         env_steps: c.mean_env_steps(),
                         wall_seconds: c.mean_wall(),
+                        commits: c.commits(),
                     },
                 )
             })
@@ -539,11 +710,14 @@ pub fn results_json(runs: &[RunRecord]) -> Result<String> {
         .collect();
     #[derive(Serialize)]
     struct Doc<'a> {
+        commits: Vec<&'a str>,
         runs: Vec<&'a RunRecord>,
         tables: OrderedMap<'a, OrderedMap<'a, MethodJson<'a>>>,
     }
+    let ordered = ordered(runs);
     let doc = Doc {
-        runs: ordered(runs),
+        commits: distinct(ordered.iter().map(|r| r.build.commit.as_str())),
+        runs: ordered,
         tables: OrderedMap(&tables),
     };
     let mut s = serde_json::to_string_pretty(&doc).context("serialising results.json")?;
@@ -1337,10 +1511,17 @@ fn metric_panels(series: &[(String, Vec<AgentMetrics>)]) -> Vec<Panel> {
 /// ([`plot_curves`]) and `metrics-<env-dir>.png/.svg` ([`plot_metrics`]). Returns the
 /// paths written.
 ///
+/// A cell whose runs were built from different commits ([`mixed_cells`]) is an error
+/// ([`mixed_error`]) before anything is written, unless `allow_mixed`.
+///
 /// The tables always cover every run. A run whose `episodes.csv` or `metrics.csv`
 /// is missing or unreadable is left out of the figures with a warning naming the file;
 /// an environment without any curve (or metrics) data gets no such figure.
-pub fn write_all(out: &Path, runs: &[RunRecord]) -> Result<Vec<PathBuf>> {
+pub fn write_all(out: &Path, runs: &[RunRecord], allow_mixed: bool) -> Result<Vec<PathBuf>> {
+    let mixed = record_commits(runs);
+    if !mixed.is_empty() && !allow_mixed {
+        return Err(mixed_error(out, &mixed));
+    }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut written = Vec::new();
     let md = out.join("results.md");
@@ -1441,6 +1622,7 @@ mod tests {
             wall_seconds,
             env_steps_per_sec,
             eval,
+            build: BuildInfo::default(),
         }
     }
 
@@ -1599,22 +1781,22 @@ mod tests {
         ];
         let expected = "# Results\n\
 \n\
-Evaluation of the trained policies: for each run the mean over its evaluation episodes, then mean ± sample standard deviation over seeds.\n\
+Evaluation of the trained policies: for each run the mean over its evaluation episodes, then mean ± sample standard deviation over seeds. Commit: the git commit the runs were built from (dirty: with uncommitted changes; unknown: not recorded).\n\
 \n\
 ## ClosedRooms\n\
 \n\
-| Algorithm | Rew. | Succ. | Steps | Seeds | Env steps | Wall s |\n\
-|:---|---:|---:|---:|---:|---:|---:|\n\
-| NoComm | 0.40 | 0.49 | 2.60 | 1 | 50000 | 7.5 |\n\
-| ClusterComm | 0.81 ± 0.01 | 0.98 ± 0.01 | 3.10 ± 0.07 | 2 | 50000 | 9.0 |\n\
-| fancy | 0.50 | 0.50 | 5.00 | 1 | 50000 | 1.0 |\n\
+| Algorithm | Rew. | Succ. | Steps | Seeds | Env steps | Wall s | Commit |\n\
+|:---|---:|---:|---:|---:|---:|---:|:---|\n\
+| NoComm | 0.40 | 0.49 | 2.60 | 1 | 50000 | 7.5 | unknown |\n\
+| ClusterComm | 0.81 ± 0.01 | 0.98 ± 0.01 | 3.10 ± 0.07 | 2 | 50000 | 9.0 | unknown |\n\
+| fancy | 0.50 | 0.50 | 5.00 | 1 | 50000 | 1.0 | unknown |\n\
 \n\
 ## Bottleneck, 3 agents\n\
 \n\
-| Algorithm | Rew. | Succ. | Steps | Seeds | Env steps | Wall s |\n\
-|:---|---:|---:|---:|---:|---:|---:|\n\
-| LatentComm | 0.60 | 0.98 | 12.07 | 1 | 1500000 | 200.0 |\n\
-| Random | -0.76 | 0.00 | 26.83 | 1 of 2 | 1500000 | 200.0 |\n";
+| Algorithm | Rew. | Succ. | Steps | Seeds | Env steps | Wall s | Commit |\n\
+|:---|---:|---:|---:|---:|---:|---:|:---|\n\
+| LatentComm | 0.60 | 0.98 | 12.07 | 1 | 1500000 | 200.0 | unknown |\n\
+| Random | -0.76 | 0.00 | 26.83 | 1 of 2 | 1500000 | 200.0 | unknown |\n";
         assert_eq!(results_markdown(&runs), expected);
         // Deterministic whatever the input order within a cell.
         let mut shuffled = runs.clone();
@@ -1626,17 +1808,20 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
     fn csv_has_every_field_in_table_order() {
         assert_eq!(
             results_csv(&small_set()),
-            "env,comm,method,seed,run_dir,env_steps,wall_seconds,env_steps_per_sec,episodes,mean_reward,success_rate,mean_steps\n\
-             closedrooms,cluster,ClusterComm,0,/o/c/0,50000,10,5000,1000,0.25,0.5,2\n\
-             closedrooms,cluster,ClusterComm,1,/o/c/1,50000,8,5000,1000,0.5,0.75,3\n\
-             closedrooms,cluster,ClusterComm,2,\"/o/c,2\",50000,12,5000,1000,0.75,1,4\n\
-             bottleneck:3,random,Random,0,/o/b/0,1500000,100,15000,0,0,0,0\n"
+            "env,comm,method,seed,run_dir,env_steps,wall_seconds,env_steps_per_sec,episodes,mean_reward,success_rate,mean_steps,commit,dirty\n\
+             closedrooms,cluster,ClusterComm,0,/o/c/0,50000,10,5000,1000,0.25,0.5,2,unknown,\n\
+             closedrooms,cluster,ClusterComm,1,/o/c/1,50000,8,5000,1000,0.5,0.75,3,unknown,\n\
+             closedrooms,cluster,ClusterComm,2,\"/o/c,2\",50000,12,5000,1000,0.75,1,4,unknown,\n\
+             bottleneck:3,random,Random,0,/o/b/0,1500000,100,15000,0,0,0,0,unknown,\n"
         );
     }
 
     #[test]
     fn json_holds_runs_and_tables_in_order() {
         let expected = r#"{
+  "commits": [
+    "unknown"
+  ],
   "runs": [
     {
       "env": "closedrooms",
@@ -1651,6 +1836,10 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
         "mean_reward": 0.25,
         "success_rate": 0.5,
         "mean_steps": 2.0
+      },
+      "build": {
+        "commit": "unknown",
+        "dirty": null
       }
     },
     {
@@ -1666,6 +1855,10 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
         "mean_reward": 0.5,
         "success_rate": 0.75,
         "mean_steps": 3.0
+      },
+      "build": {
+        "commit": "unknown",
+        "dirty": null
       }
     },
     {
@@ -1681,6 +1874,10 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
         "mean_reward": 0.75,
         "success_rate": 1.0,
         "mean_steps": 4.0
+      },
+      "build": {
+        "commit": "unknown",
+        "dirty": null
       }
     },
     {
@@ -1696,6 +1893,10 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
         "mean_reward": 0.0,
         "success_rate": 0.0,
         "mean_steps": 0.0
+      },
+      "build": {
+        "commit": "unknown",
+        "dirty": null
       }
     }
   ],
@@ -1718,7 +1919,10 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
           "std": 1.0
         },
         "env_steps": 50000.0,
-        "wall_seconds": 10.0
+        "wall_seconds": 10.0,
+        "commits": [
+          "unknown"
+        ]
       }
     },
     "bottleneck:3": {
@@ -1739,7 +1943,10 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
           "std": null
         },
         "env_steps": 1500000.0,
-        "wall_seconds": 100.0
+        "wall_seconds": 100.0,
+        "commits": [
+          "unknown"
+        ]
       }
     }
   }
@@ -2087,7 +2294,7 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
         assert_eq!(runs[0].run_dir, runs_dir.join("bottleneck-3/latent/seed-0"));
         assert_eq!(runs[0].eval.episodes, 100);
 
-        let written = write_all(out.path(), &runs).unwrap();
+        let written = write_all(out.path(), &runs, false).unwrap();
         let names: Vec<String> = written
             .iter()
             .map(|p| p.strip_prefix(out.path()).unwrap().display().to_string())
@@ -2130,6 +2337,119 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
                 std::fs::copy(p, keep.join(p.file_name().unwrap())).unwrap();
             }
         }
+    }
+
+    /// Gives a run folder's `summary.json` the build `commit` (`dirty`).
+    fn set_build(dir: &Path, commit: &str, dirty: bool) {
+        let path = dir.join("summary.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        v["build"] = serde_json::json!({"commit": commit, "dirty": dirty});
+        write(&path, &v.to_string());
+    }
+
+    #[test]
+    fn a_cell_of_mixed_commits_is_refused_unless_allowed() {
+        let out = tempfile::tempdir().unwrap();
+        let runs_dir = out.path().join("runs/closedrooms");
+        let (a, b) = ("a".repeat(40), "b".repeat(40));
+        for seed in 0..3 {
+            let dir = runs_dir.join(format!("cluster/seed-{seed}"));
+            fake_run(&dir, "cluster", seed, false);
+            set_build(&dir, if seed == 1 { &b } else { &a }, seed == 1);
+        }
+        // NoComm: seed 0 from b, seed 1 recorded before builds were (commit unknown).
+        fake_run(&runs_dir.join("none/seed-0"), "none", 0, false);
+        set_build(&runs_dir.join("none/seed-0"), &b, false);
+        fake_run(&runs_dir.join("none/seed-1"), "none", 1, false);
+        let runs = scan_runs(out.path()).unwrap();
+        assert_eq!(runs[1].build, BuildInfo::default());
+        assert_eq!(
+            mixed_cells(runs.iter().map(|r| (
+                r.env.as_str(),
+                r.comm.as_str(),
+                r.seed,
+                r.build.commit.as_str()
+            ))),
+            vec![
+                MixedCell {
+                    env: "closedrooms".into(),
+                    comm: "none".into(),
+                    commits: vec![(b.clone(), vec![0]), ("unknown".into(), vec![1])],
+                },
+                MixedCell {
+                    env: "closedrooms".into(),
+                    comm: "cluster".into(),
+                    commits: vec![(a.clone(), vec![0, 2]), (b.clone(), vec![1])],
+                },
+            ]
+        );
+
+        let e = format!("{:#}", write_all(out.path(), &runs, false).unwrap_err());
+        for needle in [
+            "closedrooms / ClusterComm: aaaaaaaaaaaa (seeds 0, 2), bbbbbbbbbbbb (seed 1)",
+            "closedrooms / NoComm: bbbbbbbbbbbb (seed 0), unknown (seed 1)",
+            "--allow-mixed",
+            "rerun",
+        ] {
+            assert!(e.contains(needle), "{needle:?} not in {e}");
+        }
+        assert!(!out.path().join("results.md").exists(), "written anyway");
+
+        write_all(out.path(), &runs, true).unwrap();
+        let md = std::fs::read_to_string(out.path().join("results.md")).unwrap();
+        assert!(
+            md.contains("| mixed: aaaaaaaaaaaa (seeds 0, 2); bbbbbbbbbbbb, dirty (seed 1) |\n"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| mixed: bbbbbbbbbbbb (seed 0); unknown (seed 1) |\n"),
+            "{md}"
+        );
+        let json: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.path().join("results.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(json["commits"], serde_json::json!([b, "unknown", a]));
+        assert_eq!(
+            json["tables"]["closedrooms"]["cluster"]["commits"],
+            serde_json::json!([a, b])
+        );
+        assert_eq!(
+            json["runs"][3]["build"],
+            serde_json::json!({"commit": b, "dirty": true})
+        );
+        let csv = std::fs::read_to_string(out.path().join("results.csv")).unwrap();
+        assert!(csv.contains(&format!(",{b},true\n")), "{csv}");
+        assert!(csv.contains(",unknown,\n"), "{csv}");
+    }
+
+    #[test]
+    fn cells_of_one_commit_each_are_aggregated_and_named() {
+        let out = tempfile::tempdir().unwrap();
+        let runs_dir = out.path().join("runs/closedrooms");
+        let (a, b) = ("a".repeat(40), "b".repeat(40));
+        for seed in 0..2 {
+            let dir = runs_dir.join(format!("cluster/seed-{seed}"));
+            fake_run(&dir, "cluster", seed, false);
+            // The same commit, once built with uncommitted changes: not mixed.
+            set_build(&dir, &a, seed == 1);
+            let dir = runs_dir.join(format!("none/seed-{seed}"));
+            fake_run(&dir, "none", seed, false);
+            set_build(&dir, &b, false);
+        }
+        let runs = scan_runs(out.path()).unwrap();
+        write_all(out.path(), &runs, false).unwrap();
+        let md = std::fs::read_to_string(out.path().join("results.md")).unwrap();
+        assert!(
+            md.contains("| NoComm | 0.55 ± 0.07 | 0.90 ± 0.00 | 3.00 ± 0.00 | 2 | 4000 | 2.5 | bbbbbbbbbbbb |\n"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| aaaaaaaaaaaa (seed 0); aaaaaaaaaaaa, dirty (seed 1) |\n"),
+            "{md}"
+        );
+        assert!(!md.contains("mixed"), "{md}");
     }
 
     #[test]
