@@ -51,6 +51,26 @@ pub struct RunRecord {
     /// recorded before builds were).
     #[serde(default)]
     pub build: BuildInfo,
+    /// Actions that missed the env server's deadline, summed over agents.
+    #[serde(default)]
+    pub missed_actions: u64,
+    /// Lock-steps an agent was absent for (no liveliness token), summed over agents.
+    #[serde(default)]
+    pub absent_steps: u64,
+    /// Other agents' messages heard as silence, summed over agents.
+    #[serde(default)]
+    pub silences_received: u64,
+    /// Whether the run had a fault plan (`summary.json` "faults").
+    #[serde(default)]
+    pub faults: bool,
+}
+
+impl RunRecord {
+    /// Whether the run lost actions, agents or messages although no fault was injected:
+    /// something in the setup (a slow machine, the bus) went wrong.
+    pub fn unexpected_losses(&self) -> bool {
+        !self.faults && self.missed_actions + self.absent_steps + self.silences_received > 0
+    }
 }
 
 /// The paper's row order of the communication modes.
@@ -166,6 +186,37 @@ struct SummaryLite {
     eval: Option<EpisodeSummary>,
     #[serde(default)]
     build: BuildInfo,
+    #[serde(default)]
+    missed_actions: Vec<u64>,
+    /// Recorded for every run since builds were; older runs have it in `faults` only.
+    #[serde(default)]
+    absent_steps: Option<Vec<u64>>,
+    #[serde(default)]
+    bandwidth: Option<BandwidthLite>,
+    #[serde(default)]
+    faults: Option<FaultsLite>,
+}
+
+/// The parts of `summary.json` "bandwidth" a record holds.
+#[derive(Deserialize)]
+struct BandwidthLite {
+    #[serde(default)]
+    agents: Vec<AgentBandwidthLite>,
+}
+
+#[derive(Deserialize)]
+struct AgentBandwidthLite {
+    #[serde(default)]
+    silences_received: u64,
+}
+
+/// The parts of `summary.json` "faults" a record holds.
+#[derive(Deserialize)]
+struct FaultsLite {
+    #[serde(default)]
+    absent_steps: Vec<u64>,
+    #[serde(default)]
+    silences_received: Vec<u64>,
 }
 
 fn read_config(run_dir: &Path) -> Result<RunConfigLite> {
@@ -202,6 +253,15 @@ impl RunRecord {
                 path.display()
             )
         })?;
+        let absent = s
+            .absent_steps
+            .as_deref()
+            .or(s.faults.as_ref().map(|f| f.absent_steps.as_slice()));
+        let silences: u64 = match (&s.bandwidth, &s.faults) {
+            (Some(b), _) => b.agents.iter().map(|a| a.silences_received).sum(),
+            (None, Some(f)) => f.silences_received.iter().sum(),
+            (None, None) => 0,
+        };
         Ok(RunRecord {
             env: env.to_owned(),
             comm: s.comm,
@@ -212,6 +272,10 @@ impl RunRecord {
             env_steps_per_sec: s.env_steps_per_sec,
             eval: s.eval.unwrap_or_default(),
             build: s.build,
+            missed_actions: s.missed_actions.iter().sum(),
+            absent_steps: absent.map_or(0, |a| a.iter().sum()),
+            silences_received: silences,
+            faults: s.faults.is_some(),
         })
     }
 }
@@ -555,7 +619,9 @@ impl Stat {
 /// the layout of the paper's Tables 1–2, methods as rows in [`METHOD_ORDER`], reward,
 /// success rate and episode length as mean ± sample std over seeds (the mean alone with
 /// one seed), then the seeds, mean training env steps, mean wall seconds and the commit
-/// the runs were built from (each commit with its seeds where they differ).
+/// the runs were built from (each commit with its seeds where they differ). Under a
+/// table, a note names the runs that lost actions, agents or messages without a fault
+/// plan ([`RunRecord::unexpected_losses`]).
 pub fn results_markdown(runs: &[RunRecord]) -> String {
     let mut out = String::from("# Results\n\n");
     out.push_str(
@@ -588,8 +654,38 @@ pub fn results_markdown(runs: &[RunRecord]) -> String {
                 c.commit_cell(),
             ));
         }
+        out.push_str(&losses_note(&t));
     }
     out
+}
+
+/// The note under a table that names its runs with [`RunRecord::unexpected_losses`]
+/// (empty when there are none).
+fn losses_note(t: &EnvTable<'_>) -> String {
+    let runs: Vec<String> = t
+        .cells
+        .iter()
+        .flat_map(|c| c.runs.iter())
+        .filter(|r| r.unexpected_losses())
+        .map(|r| {
+            format!(
+                "{} seed {} ({} missed actions, {} absent steps, {} silences received)",
+                method_name(&r.comm),
+                r.seed,
+                r.missed_actions,
+                r.absent_steps,
+                r.silences_received,
+            )
+        })
+        .collect();
+    if runs.is_empty() {
+        return String::new();
+    }
+    format!(
+        "\n**Losses without injected faults** (actions, agents or messages lost with no \
+         fault plan; look at the run's logs): {}.\n",
+        runs.join("; ")
+    )
 }
 
 /// The runs in table order: environment (first seen), method, seed.
@@ -602,7 +698,8 @@ fn ordered(runs: &[RunRecord]) -> Vec<&RunRecord> {
 
 /// One CSV row per run with every [`RunRecord`] field (the evaluation and the build
 /// flattened: `commit`, and `dirty` empty where unknown; the paper's method name after
-/// `comm`), in table order: environment (first seen), method, seed.
+/// `comm`; the losses summed over agents, and `faults` whether faults were injected), in
+/// table order: environment (first seen), method, seed.
 pub fn results_csv(runs: &[RunRecord]) -> String {
     let mut w = csv::Writer::from_writer(Vec::new());
     let header = [
@@ -620,6 +717,10 @@ pub fn results_csv(runs: &[RunRecord]) -> String {
         "mean_steps",
         "commit",
         "dirty",
+        "missed_actions",
+        "absent_steps",
+        "silences_received",
+        "faults",
     ];
     // Writing into a Vec cannot fail.
     w.write_record(header).expect("writing to memory");
@@ -639,6 +740,10 @@ pub fn results_csv(runs: &[RunRecord]) -> String {
             r.eval.mean_steps.to_string(),
             r.build.commit.clone(),
             r.build.dirty.map(|d| d.to_string()).unwrap_or_default(),
+            r.missed_actions.to_string(),
+            r.absent_steps.to_string(),
+            r.silences_received.to_string(),
+            r.faults.to_string(),
         ])
         .expect("writing to memory");
     }
@@ -1623,6 +1728,10 @@ mod tests {
             env_steps_per_sec,
             eval,
             build: BuildInfo::default(),
+            missed_actions: 0,
+            absent_steps: 0,
+            silences_received: 0,
+            faults: false,
         }
     }
 
@@ -1808,11 +1917,11 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
     fn csv_has_every_field_in_table_order() {
         assert_eq!(
             results_csv(&small_set()),
-            "env,comm,method,seed,run_dir,env_steps,wall_seconds,env_steps_per_sec,episodes,mean_reward,success_rate,mean_steps,commit,dirty\n\
-             closedrooms,cluster,ClusterComm,0,/o/c/0,50000,10,5000,1000,0.25,0.5,2,unknown,\n\
-             closedrooms,cluster,ClusterComm,1,/o/c/1,50000,8,5000,1000,0.5,0.75,3,unknown,\n\
-             closedrooms,cluster,ClusterComm,2,\"/o/c,2\",50000,12,5000,1000,0.75,1,4,unknown,\n\
-             bottleneck:3,random,Random,0,/o/b/0,1500000,100,15000,0,0,0,0,unknown,\n"
+            "env,comm,method,seed,run_dir,env_steps,wall_seconds,env_steps_per_sec,episodes,mean_reward,success_rate,mean_steps,commit,dirty,missed_actions,absent_steps,silences_received,faults\n\
+             closedrooms,cluster,ClusterComm,0,/o/c/0,50000,10,5000,1000,0.25,0.5,2,unknown,,0,0,0,false\n\
+             closedrooms,cluster,ClusterComm,1,/o/c/1,50000,8,5000,1000,0.5,0.75,3,unknown,,0,0,0,false\n\
+             closedrooms,cluster,ClusterComm,2,\"/o/c,2\",50000,12,5000,1000,0.75,1,4,unknown,,0,0,0,false\n\
+             bottleneck:3,random,Random,0,/o/b/0,1500000,100,15000,0,0,0,0,unknown,,0,0,0,false\n"
         );
     }
 
@@ -1840,7 +1949,11 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
       "build": {
         "commit": "unknown",
         "dirty": null
-      }
+      },
+      "missed_actions": 0,
+      "absent_steps": 0,
+      "silences_received": 0,
+      "faults": false
     },
     {
       "env": "closedrooms",
@@ -1859,7 +1972,11 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
       "build": {
         "commit": "unknown",
         "dirty": null
-      }
+      },
+      "missed_actions": 0,
+      "absent_steps": 0,
+      "silences_received": 0,
+      "faults": false
     },
     {
       "env": "closedrooms",
@@ -1878,7 +1995,11 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
       "build": {
         "commit": "unknown",
         "dirty": null
-      }
+      },
+      "missed_actions": 0,
+      "absent_steps": 0,
+      "silences_received": 0,
+      "faults": false
     },
     {
       "env": "bottleneck:3",
@@ -1897,7 +2018,11 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
       "build": {
         "commit": "unknown",
         "dirty": null
-      }
+      },
+      "missed_actions": 0,
+      "absent_steps": 0,
+      "silences_received": 0,
+      "faults": false
     }
   ],
   "tables": {
@@ -2420,8 +2545,8 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
             serde_json::json!({"commit": b, "dirty": true})
         );
         let csv = std::fs::read_to_string(out.path().join("results.csv")).unwrap();
-        assert!(csv.contains(&format!(",{b},true\n")), "{csv}");
-        assert!(csv.contains(",unknown,\n"), "{csv}");
+        assert!(csv.contains(&format!(",{b},true,0,0,0,false\n")), "{csv}");
+        assert!(csv.contains(",unknown,,0,0,0,false\n"), "{csv}");
     }
 
     #[test]
@@ -2450,6 +2575,77 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
             "{md}"
         );
         assert!(!md.contains("mixed"), "{md}");
+    }
+
+    /// Merges `fields` into a run folder's `summary.json`.
+    fn patch_summary(dir: &Path, fields: serde_json::Value) {
+        let path = dir.join("summary.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        for (k, x) in fields.as_object().unwrap() {
+            v[k] = x.clone();
+        }
+        write(&path, &v.to_string());
+    }
+
+    #[test]
+    fn runs_that_lost_steps_or_messages_without_faults_are_flagged() {
+        let out = tempfile::tempdir().unwrap();
+        let runs_dir = out.path().join("runs/closedrooms");
+        let dir = |c: &str, s: u64| runs_dir.join(format!("{c}/seed-{s}"));
+        for (c, s) in [("cluster", 0), ("cluster", 1), ("none", 0), ("none", 1)] {
+            fake_run(&dir(c, s), c, s, false);
+        }
+        let agent = |silences: u64| serde_json::json!({"agent": 0, "silences_received": silences});
+        // No fault plan, yet missed actions and silences.
+        patch_summary(
+            &dir("cluster", 0),
+            serde_json::json!({"missed_actions": [0, 3], "absent_steps": [0, 0],
+                "bandwidth": {"phase": "train", "copies": 4, "agents": [agent(0), agent(5)]}}),
+        );
+        // Faults were injected (a summary written before absent_steps was top-level):
+        // losses are expected.
+        patch_summary(
+            &dir("cluster", 1),
+            serde_json::json!({"missed_actions": [0, 1], "faults": {
+                "plan": [{"kind": "kill", "agent": 1, "at": 100}],
+                "absent_steps": [0, 7], "silences_received": [2, 0]}}),
+        );
+        // No fault plan, an agent absent for 4 lock-steps.
+        patch_summary(&dir("none", 1), serde_json::json!({"absent_steps": [4, 0]}));
+        let runs = scan_runs(out.path()).unwrap();
+        let flagged: Vec<(&str, u64)> = runs
+            .iter()
+            .filter(|r| r.unexpected_losses())
+            .map(|r| (r.comm.as_str(), r.seed))
+            .collect();
+        assert_eq!(flagged, [("none", 1), ("cluster", 0)]);
+
+        let md = results_markdown(&runs);
+        assert!(
+            md.ends_with(
+                "\n**Losses without injected faults** (actions, agents or messages lost with \
+                 no fault plan; look at the run's logs): NoComm seed 1 (0 missed actions, 4 \
+                 absent steps, 0 silences received); ClusterComm seed 0 (3 missed actions, 0 \
+                 absent steps, 5 silences received).\n"
+            ),
+            "{md}"
+        );
+        let csv = results_csv(&runs);
+        let row = |c: &str, s: u64| {
+            csv.lines()
+                .find(|l| l.contains(&format!("/{c}/seed-{s},")))
+                .unwrap()
+                .rsplit(',')
+                .take(4)
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(row("cluster", 0), ["false", "5", "0", "3"]);
+        assert_eq!(row("cluster", 1), ["true", "2", "7", "1"]);
+        assert_eq!(row("none", 0), ["false", "0", "0", "0"]);
+        assert_eq!(row("none", 1), ["false", "0", "4", "0"]);
+        // Without losses, no note.
+        assert!(!results_markdown(&runs[..1]).contains("Losses"));
     }
 
     #[test]

@@ -32,6 +32,10 @@ pub struct Summary {
     pub train_last: EpisodeSummary,
     /// Missed actions per agent.
     pub missed_actions: Vec<u64>,
+    /// Lock-steps each agent was absent for (no liveliness token), per agent; empty in
+    /// run folders written before it was recorded.
+    #[serde(default)]
+    pub absent_steps: Vec<u64>,
     /// Bad payloads dropped by the env server.
     pub malformed: u64,
     /// Lock-step latency (obs published → all actions in) while everyone acted, µs.
@@ -241,6 +245,7 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
         eval: r.eval.clone(),
         train_last: r.train_last.clone(),
         missed_actions: r.counters.missed_actions.clone(),
+        absent_steps: r.counters.absent_steps.clone(),
         malformed: r.counters.malformed,
         lockstep_us_p50: r.lockstep.p50_us,
         lockstep_us_p99: r.lockstep.p99_us,
@@ -301,6 +306,7 @@ mod tests {
             }),
             train_last: EpisodeSummary::default(),
             missed_actions: vec![0, 0],
+            absent_steps: vec![0, 0],
             malformed: 0,
             lockstep_us_p50: 0.0,
             lockstep_us_p99: 0.0,
