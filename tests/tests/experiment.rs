@@ -150,6 +150,72 @@ fn an_experiment_of_two_tiny_runs_writes_every_file_and_resumes() {
     let r3 = launcher(&other, scratch.path(), "exp-3", Duration::from_secs(60));
     assert!(!r3.status.success());
     assert!(r3.stderr.contains("6000 env steps"), "{}", r3.stderr);
+
+    // Every file of the experiment names the build `launcher --version` reports.
+    let version = launcher(&["--version"], scratch.path(), "version", CLI_TIMEOUT);
+    assert!(version.status.success(), "{}", version.stderr);
+    let short = version
+        .stdout
+        .split_once("(commit ")
+        .and_then(|(_, rest)| rest.split([',', ')']).next())
+        .unwrap_or_else(|| panic!("no commit in {:?}", version.stdout))
+        .to_owned();
+    let dirty = version.stdout.contains(", dirty)");
+    let json = read_json(&out.join("results.json"));
+    let commit = json["commits"][0].as_str().expect("a commit").to_owned();
+    assert!(commit.starts_with(&short), "{commit} vs {}", version.stdout);
+    assert_eq!(json["commits"].as_array().map(Vec::len), Some(1), "{json}");
+    for run in json["runs"].as_array().unwrap() {
+        let dir = PathBuf::from(run["run_dir"].as_str().unwrap());
+        let config = read_json(&dir.join("config.json"));
+        let summary = read_json(&dir.join("summary.json"));
+        assert_eq!(config["build"]["commit"], commit.as_str(), "{config}");
+        if commit != "unknown" {
+            assert_eq!(config["build"]["dirty"], dirty, "{config}");
+        }
+        assert_eq!(summary["build"], config["build"], "{summary}");
+        assert_eq!(run["build"], config["build"], "{run}");
+    }
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(md.contains(&format!("| {short}")), "{md}");
+    let header = csv.lines().next().unwrap();
+    assert!(
+        header.ends_with(",commit,dirty,missed_actions,absent_steps,silences_received,faults"),
+        "{header}"
+    );
+
+    // A second NoComm seed recorded by another build: one cell of two commits, refused
+    // unless --allow-mixed.
+    let seed1 = out.join("runs/closedrooms/none/seed-1");
+    std::fs::create_dir_all(&seed1).unwrap();
+    let none = out.join("runs/closedrooms/none/seed-0");
+    std::fs::copy(none.join("config.json"), seed1.join("config.json")).unwrap();
+    let mut s = read_json(&none.join("summary.json"));
+    s["seed"] = 1.into();
+    s["build"] = serde_json::json!({"commit": "0".repeat(40), "dirty": false});
+    std::fs::write(seed1.join("summary.json"), s.to_string()).unwrap();
+    let mut report = args.to_vec();
+    report[6] = "2";
+    report.push("--report-only");
+    let r4 = launcher(&report, scratch.path(), "exp-4", Duration::from_secs(60));
+    assert!(!r4.status.success(), "{}", r4.stdout);
+    for needle in [
+        "closedrooms / NoComm",
+        "000000000000 (seed 1)",
+        "--allow-mixed",
+    ] {
+        assert!(
+            r4.stderr.contains(needle),
+            "{needle:?} not in {}",
+            r4.stderr
+        );
+    }
+    report.push("--allow-mixed");
+    let r5 = launcher(&report, scratch.path(), "exp-5", Duration::from_secs(60));
+    assert!(r5.status.success(), "{}", r5.stderr);
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(md.contains("| mixed: "), "{md}");
+    assert!(md.contains("000000000000 (seed 1)"), "{md}");
 }
 
 #[test]
