@@ -18,7 +18,7 @@ use protocol::Keys;
 #[derive(Parser)]
 #[command(
     name = "launcher",
-    version,
+    version = bus::build_info::version(env!("CARGO_PKG_VERSION")),
     about = "Train and evaluate ClusterComm teams: one env-server process and one process per agent on a zenoh bus"
 )]
 struct Cli {
@@ -205,6 +205,10 @@ struct ExperimentArgs {
     /// Run nothing: write results.md/.csv/.json and the curves from the cells finished so far.
     #[arg(long)]
     report_only: bool,
+    /// Aggregate runs built from different git commits into one cell of the tables
+    /// (refused otherwise); results.md then lists each cell's commits.
+    #[arg(long)]
+    allow_mixed: bool,
 }
 
 #[derive(clap::Args)]
@@ -342,6 +346,7 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         },
         env_out: None,
         faults,
+        build: bus::build_info::current(),
     };
     summary::write_json(&run_dir.join("config.json"), &cfg)?;
     eprintln!(
@@ -411,6 +416,7 @@ fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         bin_dir: a.bin_dir.clone(),
         quiet: a.quiet,
         report_only: a.report_only,
+        allow_mixed: a.allow_mixed,
     };
     let r = experiment::run(&cfg, cancel)?;
     if r.interrupted {
@@ -482,8 +488,9 @@ fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     // user's own --agent-arg=--device=… after this one still wins).
     cfg.agent_args.push("--device=cpu".into());
     cfg.agent_args.extend(a.agent_args.iter().cloned());
-    // Faults belong to the training run, not to its evaluation.
+    // Faults belong to the training run, not to its evaluation; the build is this one.
     cfg.faults = Default::default();
+    cfg.build = bus::build_info::current();
     cfg.listen = endpoint()?;
     cfg.agent_listen = (0..cfg.agents).map(|_| endpoint()).collect::<Result<_>>()?;
     if let Some(d) = a.bin_dir {

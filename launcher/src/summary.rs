@@ -32,6 +32,10 @@ pub struct Summary {
     pub train_last: EpisodeSummary,
     /// Missed actions per agent.
     pub missed_actions: Vec<u64>,
+    /// Lock-steps each agent was absent for (no liveliness token), per agent; empty in
+    /// run folders written before it was recorded.
+    #[serde(default)]
+    pub absent_steps: Vec<u64>,
     /// Bad payloads dropped by the env server.
     pub malformed: u64,
     /// Lock-step latency (obs published → all actions in) while everyone acted, µs.
@@ -44,6 +48,10 @@ pub struct Summary {
     /// Injected faults and what they cost (only when faults were given).
     #[serde(default)]
     pub faults: Option<FaultsSummary>,
+    /// The build that ran it (from `config.json`); `unknown` in run folders written
+    /// before builds were recorded.
+    #[serde(default)]
+    pub build: bus::BuildInfo,
 }
 
 /// Bytes and payloads per agent per lock-step and per env step, by topic (payload bytes,
@@ -237,11 +245,13 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
         eval: r.eval.clone(),
         train_last: r.train_last.clone(),
         missed_actions: r.counters.missed_actions.clone(),
+        absent_steps: r.counters.absent_steps.clone(),
         malformed: r.counters.malformed,
         lockstep_us_p50: r.lockstep.p50_us,
         lockstep_us_p99: r.lockstep.p99_us,
         bandwidth: None,
         faults: None,
+        build: cfg.build.clone(),
     };
     let mut s = s;
     s.bandwidth = bandwidth(cfg);
@@ -296,11 +306,13 @@ mod tests {
             }),
             train_last: EpisodeSummary::default(),
             missed_actions: vec![0, 0],
+            absent_steps: vec![0, 0],
             malformed: 0,
             lockstep_us_p50: 0.0,
             lockstep_us_p99: 0.0,
             bandwidth: None,
             faults: None,
+            build: Default::default(),
         };
         assert_eq!(
             table(&s),
