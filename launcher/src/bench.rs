@@ -102,7 +102,8 @@ pub struct EchoArgs {
     /// The pinging process's endpoint.
     #[arg(long)]
     pub connect: String,
-    /// Length of each reply in bytes (at least 8: the ping's sequence number).
+    /// Length of each reply in bytes (at least 16: the ping's sequence number and, where
+    /// the ping asks for it, the echo's CPU time).
     #[arg(long)]
     pub pong_bytes: usize,
     /// Which agent's keys to answer on (the fan-out round trip starts one echo per agent).
@@ -150,6 +151,17 @@ pub struct RttSetup {
     pub pong_bytes: usize,
 }
 
+/// CPU time (user + system, all threads) per round trip of the processes of a raw round
+/// trip, µs, over the timed round trips (getrusage in each process).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct RttCpu {
+    /// This process, which pinged, waited for the replies and timed them.
+    pub pinger: f64,
+    /// Each echo process (by agent key), which answered straight from its subscriber
+    /// callback: a receive and a put, the least a lock-step costs an agent on the bus.
+    pub echoes: Vec<f64>,
+}
+
 /// Peak resident memory of the processes of one run, MB (10^6 bytes).
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct RunRss {
@@ -190,6 +202,10 @@ pub struct ActingFigure {
     /// CPU time (user + system, all threads) per timed lock-step, µs: what the lock-step
     /// costs whatever else runs on the machine.
     pub cpu_us_per_lock_step: RunCpu,
+    /// `cpu_us_per_lock_step` of each process divided by the echo's CPU time per raw
+    /// round trip (`zenoh_rtt_cpu_us_per_round_trip.echoes[0]`): how many times the bus's
+    /// own floor each process spends per lock-step (0 where either was not measured).
+    pub cpu_multiple_of_echo: RunCpu,
     /// Peak resident memory of the run's processes.
     pub peak_rss_mb: RunRss,
 }
@@ -275,6 +291,8 @@ pub struct BenchReport {
     pub zenoh_rtt_us_p99: f64,
     /// How the round trip was measured.
     pub zenoh_rtt: RttSetup,
+    /// CPU time per round trip of the pinging and the echo process, µs.
+    pub zenoh_rtt_cpu_us_per_round_trip: RttCpu,
     /// Median raw zenoh fan-out round trip: one ping to each of 2 echo processes, until
     /// both replied, µs. The bus's own floor for a lock-step of 2 agents (no env, no
     /// learner, no encoding).
@@ -283,6 +301,8 @@ pub struct BenchReport {
     pub zenoh_fanout_us_p99: f64,
     /// How the fan-out round trip was measured.
     pub zenoh_fanout: RttSetup,
+    /// CPU time per fan-out round of the pinging and each echo process, µs.
+    pub zenoh_fanout_cpu_us_per_round_trip: RttCpu,
     /// Acting-only figures, one per agents × copies.
     pub acting: Vec<ActingFigure>,
     /// Training figures, one per copies.
@@ -457,21 +477,35 @@ fn measure(plan: &Plan, quick: bool, ctx: &mut Ctx) -> Result<BenchReport> {
         "raw zenoh round trip, 2 processes on loopback, {} pings",
         plan.pings
     ));
-    let (rtt, rtt_setup) = zenoh_rtt(ctx, plan.pings, 1)?;
-    eprintln!("        p50 {:.0} µs, p99 {:.0} µs", rtt.p50, rtt.p99);
+    let (rtt, rtt_setup, rtt_cpu) = zenoh_rtt(ctx, plan.pings, 1)?;
+    eprintln!(
+        "        p50 {:.0} µs, p99 {:.0} µs; CPU per round trip: pinger {:.1} µs, echo {}",
+        rtt.p50,
+        rtt.p99,
+        rtt_cpu.pinger,
+        table::us_list(&rtt_cpu.echoes)
+    );
     ctx.announce(&format!(
         "raw zenoh fan-out round trip, 1 + 2 processes on loopback, {} rounds",
         plan.pings
     ));
-    let (fan, fan_setup) = zenoh_rtt(ctx, plan.pings, 2)?;
-    eprintln!("        p50 {:.0} µs, p99 {:.0} µs", fan.p50, fan.p99);
+    let (fan, fan_setup, fan_cpu) = zenoh_rtt(ctx, plan.pings, 2)?;
+    eprintln!(
+        "        p50 {:.0} µs, p99 {:.0} µs; CPU per round: pinger {:.1} µs, echoes {}",
+        fan.p50,
+        fan.p99,
+        fan_cpu.pinger,
+        table::us_list(&fan_cpu.echoes)
+    );
+    let echo_cpu = rtt_cpu.echoes.first().copied().unwrap_or(0.0);
     let mut acting = Vec::new();
     for &(n, b) in &plan.acting {
         ctx.announce(&format!(
             "acting only, {n} agents, {b} copies, {:.1} s",
             plan.acting_seconds
         ));
-        let f = acting_run(ctx, n, b, plan.acting_seconds)?;
+        let mut f = acting_run(ctx, n, b, plan.acting_seconds)?;
+        f.cpu_multiple_of_echo = multiple_of(&f.cpu_us_per_lock_step, echo_cpu);
         eprintln!(
             "        lock-step p50 {:.0} µs, p99 {:.0} µs; {} env steps/s",
             f.lockstep_us_p50,
@@ -529,15 +563,34 @@ fn measure(plan: &Plan, quick: bool, ctx: &mut Ctx) -> Result<BenchReport> {
         zenoh_rtt_us_p50: rtt.p50,
         zenoh_rtt_us_p99: rtt.p99,
         zenoh_rtt: rtt_setup,
+        zenoh_rtt_cpu_us_per_round_trip: rtt_cpu,
         zenoh_fanout_us_p50: fan.p50,
         zenoh_fanout_us_p99: fan.p99,
         zenoh_fanout: fan_setup,
+        zenoh_fanout_cpu_us_per_round_trip: fan_cpu,
         acting,
         training,
         peak_rss_mb: peak,
         targets,
         wall_seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// Each process's CPU time in `cpu` as a multiple of `unit` (0 where either is 0 or not
+/// finite: not measured).
+fn multiple_of(cpu: &RunCpu, unit: f64) -> RunCpu {
+    let x = |c: f64| {
+        let m = c / unit;
+        if c > 0.0 && m.is_finite() {
+            m
+        } else {
+            0.0
+        }
+    };
+    RunCpu {
+        env_server: x(cpu.env_server),
+        agents: cpu.agents.iter().map(|&c| x(c)).collect(),
+    }
 }
 
 fn targets(rtt_p50: f64, acting: &[ActingFigure], training: &[TrainingFigure]) -> Vec<Target> {
@@ -623,8 +676,22 @@ mod tests {
             acting_env_steps_per_sec: sps,
             missed_actions: 0,
             cpu_us_per_lock_step: RunCpu::default(),
+            cpu_multiple_of_echo: RunCpu::default(),
             peak_rss_mb: RunRss::default(),
         }
+    }
+
+    #[test]
+    fn cpu_is_counted_in_echo_round_trips() {
+        let cpu = RunCpu {
+            env_server: 60.0,
+            agents: vec![45.0, 0.0],
+        };
+        let m = multiple_of(&cpu, 15.0);
+        assert_eq!(m.env_server, 4.0);
+        assert_eq!(m.agents, vec![3.0, 0.0], "an unmeasured process stays 0");
+        let m = multiple_of(&cpu, 0.0);
+        assert_eq!(m.env_server, 0.0, "no echo figure: no multiple");
     }
 
     #[test]

@@ -95,6 +95,21 @@ fn quick_bench_reports_every_figure() {
     assert!(fan99 >= fan50, "fan-out p99 {fan99} < p50 {fan50}");
     assert_eq!(json_u64(&v, "/zenoh_fanout/echoes"), 2);
     assert_eq!(json_u64(&v, "/zenoh_fanout/samples"), 5000);
+    // CPU time per round trip of both ends (getrusage in each process, timed rounds only).
+    positive(&v, "/zenoh_rtt_cpu_us_per_round_trip/pinger");
+    let echo_cpu = positive(&v, "/zenoh_rtt_cpu_us_per_round_trip/echoes/0");
+    assert_eq!(
+        array(&v, "/zenoh_rtt_cpu_us_per_round_trip/echoes").len(),
+        1,
+        "{v:#}"
+    );
+    positive(&v, "/zenoh_fanout_cpu_us_per_round_trip/pinger");
+    for k in 0..2 {
+        positive(
+            &v,
+            &format!("/zenoh_fanout_cpu_us_per_round_trip/echoes/{k}"),
+        );
+    }
 
     let acting = array(&v, "/acting");
     let grid: Vec<(u64, u64)> = acting
@@ -116,9 +131,14 @@ fn quick_bench_reports_every_figure() {
             "acting phase of {secs} s: {f:#}"
         );
         positive(f, "/peak_rss_mb/env_server");
-        positive(f, "/cpu_us_per_lock_step/env_server");
+        // Each process's CPU per lock-step, also counted in echo round trips.
+        let env_cpu = positive(f, "/cpu_us_per_lock_step/env_server");
+        let env_x = positive(f, "/cpu_multiple_of_echo/env_server");
+        assert!((env_x - env_cpu / echo_cpu).abs() <= 1e-9 * env_x, "{f:#}");
         for k in 0..2 {
-            positive(f, &format!("/cpu_us_per_lock_step/agents/{k}"));
+            let cpu = positive(f, &format!("/cpu_us_per_lock_step/agents/{k}"));
+            let x = positive(f, &format!("/cpu_multiple_of_echo/agents/{k}"));
+            assert!((x - cpu / echo_cpu).abs() <= 1e-9 * x, "{f:#}");
         }
         let rss = array(f, "/peak_rss_mb/agents");
         assert_eq!(rss.len(), 2, "{f:#}");

@@ -93,6 +93,20 @@ fn clock_tick() -> f64 {
     }
 }
 
+/// CPU time (user + system, every thread) of this process so far, µs, from getrusage:
+/// exact to the microsecond, where /proc/<pid>/stat counts clock ticks; 0 if the call
+/// fails.
+pub(super) fn self_cpu_us() -> u64 {
+    // SAFETY: an all-zero rusage is a valid value of the plain C struct.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: getrusage writes only into the struct it is given.
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
+        return 0;
+    }
+    let us = |t: libc::timeval| t.tv_sec as u64 * 1_000_000 + t.tv_usec as u64;
+    us(u.ru_utime) + us(u.ru_stime)
+}
+
 /// utime + stime (clock ticks, every thread of the process) in the text of
 /// /proc/<pid>/stat.
 fn cpu_ticks(stat: &str) -> Option<u64> {
@@ -181,6 +195,14 @@ mod tests {
         assert_eq!(status_kb(status, "VmHWM:"), Some(151_932));
         assert_eq!(status_kb(status, "VmRSS:"), None);
         assert!(vm_hwm_kb("self").is_some_and(|kb| kb > 0));
+        // Spinning shows up in this process's CPU time (to the microsecond, not in ticks).
+        let before = self_cpu_us();
+        let spin = std::time::Instant::now();
+        while self_cpu_us() < before + 10_000 && spin.elapsed() < Duration::from_secs(10) {
+            std::hint::black_box(spin.elapsed());
+        }
+        let used = self_cpu_us() - before;
+        assert!(used >= 10_000, "spinning counted {used} µs of CPU");
     }
 
     #[test]

@@ -11,8 +11,9 @@ use bus::zenoh::Wait;
 use env_server::cli::EnvArgs;
 use protocol::{encode, Act, Control, Keys, Obs, Phase, Role};
 
+use super::procfs::self_cpu_us;
 use super::stats::{percentiles, Percentiles};
-use super::{Ctx, EchoArgs, RttSetup, ENV, WARMUP_PINGS};
+use super::{Ctx, EchoArgs, RttCpu, RttSetup, ENV, WARMUP_PINGS};
 use crate::run;
 
 /// A child process that is killed and reaped when dropped.
@@ -54,7 +55,11 @@ fn payload_sizes(agents: usize, copies: usize) -> Result<(usize, usize)> {
 /// lock-step publishers' settings; the clock starts when the last put returns (as the env
 /// server's lock-step clock does) and stops when the last reply reaches the main thread
 /// through a channel (as actions reach the env server's step loop).
-pub(super) fn zenoh_rtt(ctx: &Ctx, pings: usize, echoes: usize) -> Result<(Percentiles, RttSetup)> {
+pub(super) fn zenoh_rtt(
+    ctx: &Ctx,
+    pings: usize,
+    echoes: usize,
+) -> Result<(Percentiles, RttSetup, RttCpu)> {
     let (ping_bytes, pong_bytes) = payload_sizes(2, 16)?;
     let keys = Keys::new(&format!("bench-rtt-{:08x}", rand::random::<u32>()))?;
     let endpoint = format!(
@@ -75,17 +80,40 @@ pub(super) fn zenoh_rtt(ctx: &Ctx, pings: usize, echoes: usize) -> Result<(Perce
     };
     let result = ping_echo(ctx, &session, &keys, &endpoint, &shape);
     bus::close(session, Duration::from_secs(1));
-    let mut samples = result?;
+    let mut timed = result?;
+    let per_round = |us: f64| us / pings as f64;
     Ok((
-        percentiles(&mut samples),
+        percentiles(&mut timed.samples),
         RttSetup {
             echoes,
             samples: pings,
             ping_bytes,
             pong_bytes,
         },
+        RttCpu {
+            pinger: per_round(timed.pinger_cpu_us),
+            echoes: timed.echo_cpu_us.into_iter().map(per_round).collect(),
+        },
     ))
 }
+
+/// What [`ping_echo`] measured over the timed rounds.
+struct Timed {
+    /// Each round's time, µs.
+    samples: Vec<f64>,
+    /// CPU time of this process over the timed rounds, µs.
+    pinger_cpu_us: f64,
+    /// CPU time of each echo process over the timed rounds, µs.
+    echo_cpu_us: Vec<f64>,
+}
+
+/// Byte of a ping that asks the echo to put its own CPU time so far (µs, from getrusage)
+/// in its reply, after the sequence number. Only the round before the timed ones and the
+/// last timed one ask, so the timed work of the echo has no extra system call: its CPU
+/// time per round trip is the difference over the timed rounds, exact to the
+/// microsecond, where /proc/<pid>/stat would count 10 ms clock ticks over a window of a
+/// few tenths of a second.
+const REPORT_CPU: usize = 8;
 
 /// What [`ping_echo`] sends.
 struct PingShape {
@@ -101,9 +129,9 @@ fn ping_echo(
     keys: &Keys,
     endpoint: &str,
     shape: &PingShape,
-) -> Result<Vec<f64>> {
+) -> Result<Timed> {
     let n = shape.echoes;
-    let (tx, rx) = std::sync::mpsc::channel::<(usize, u64)>();
+    let (tx, rx) = std::sync::mpsc::channel::<Reply>();
     let mut replies = Vec::with_capacity(n);
     for k in 0..n {
         let tx = tx.clone();
@@ -111,8 +139,14 @@ fn ping_echo(
             session
                 .declare_subscriber(keys.act(k))
                 .callback(move |sample| {
-                    if let Some(seq) = read_seq(&sample.payload().to_bytes()) {
-                        let _ = tx.send((k, seq));
+                    let bytes = sample.payload().to_bytes();
+                    if let Some(seq) = read_word(&bytes, 0) {
+                        let cpu_us = read_word(&bytes, 1).unwrap_or(0);
+                        let _ = tx.send(Reply {
+                            echo: k,
+                            seq,
+                            cpu_us,
+                        });
                     }
                 })
                 .wait()
@@ -182,15 +216,22 @@ fn ping_echo(
         std::thread::sleep(Duration::from_millis(10));
     }
 
-    let mut ping = vec![0u8; shape.ping_bytes.max(8)];
+    let mut ping = vec![0u8; shape.ping_bytes.max(REPORT_CPU + 1)];
     let mut seq = 0u64;
-    let mut round = |seq: u64, timeout: Duration| -> Result<Option<Instant>> {
+    // Each echo's CPU time as its last reply that carried one said, µs.
+    let mut echo_cpu = vec![0u64; n];
+    let mut round = |seq: u64,
+                     report: bool,
+                     timeout: Duration,
+                     echo_cpu: &mut [u64]|
+     -> Result<Option<Instant>> {
         ping[..8].copy_from_slice(&seq.to_le_bytes());
+        ping[REPORT_CPU] = u8::from(report);
         for p in &publishers {
             p.put(ping.clone()).wait().map_err(z)?;
         }
         let sent = Instant::now();
-        Ok(await_all(&rx, n, seq, timeout)?.then_some(sent))
+        Ok(await_all(&rx, n, seq, timeout, echo_cpu)?.then_some(sent))
     };
     // Warm-up: a ping may be lost while the declarations are still propagating, so an
     // unanswered round is sent again.
@@ -205,21 +246,27 @@ fn ping_echo(
             );
         }
         seq += 1;
-        if round(seq, Duration::from_millis(500))?.is_some() {
+        // The last warm-up round asks the echoes for their CPU time at the start.
+        let last = answered + 1 == WARMUP_PINGS;
+        if round(seq, last, Duration::from_millis(500), &mut echo_cpu)?.is_some() {
             answered += 1;
         }
     }
+    let echo_start = echo_cpu.clone();
     let mut samples = Vec::with_capacity(shape.pings);
-    for _ in 0..shape.pings {
+    let pinger_start = self_cpu_us();
+    for i in 0..shape.pings {
         if ctx.cancel.load(Ordering::Relaxed) {
             bail!("interrupted");
         }
         seq += 1;
-        let Some(sent) = round(seq, Duration::from_secs(2))? else {
+        let last = i + 1 == shape.pings;
+        let Some(sent) = round(seq, last, Duration::from_secs(2), &mut echo_cpu)? else {
             bail!("the zenoh echo processes did not all answer ping {seq} within 2 s");
         };
         samples.push(sent.elapsed().as_secs_f64() * 1e6);
     }
+    let pinger_cpu_us = self_cpu_us().saturating_sub(pinger_start) as f64;
     bus::put(
         &control,
         &encode(&Control::Shutdown {
@@ -236,20 +283,39 @@ fn ping_echo(
         }
         std::thread::sleep(Duration::from_millis(10));
     }
-    Ok(samples)
+    Ok(Timed {
+        samples,
+        pinger_cpu_us,
+        echo_cpu_us: echo_cpu
+            .iter()
+            .zip(&echo_start)
+            .map(|(end, start)| end.saturating_sub(*start) as f64)
+            .collect(),
+    })
 }
 
 fn z(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow::anyhow!("zenoh: {e}")
 }
 
+/// A reply of an echo, as its subscriber callback read it.
+struct Reply {
+    /// Which echo.
+    echo: usize,
+    /// The sequence number of the ping it answers.
+    seq: u64,
+    /// The echo's CPU time so far, µs, where the ping asked for it (else 0).
+    cpu_us: u64,
+}
+
 /// Waits until each of the `n` echoes has sent the reply numbered `seq` (older ones are
-/// skipped); false on timeout.
+/// skipped) and notes the CPU time a reply carries in `cpu[echo]`; false on timeout.
 fn await_all(
-    rx: &std::sync::mpsc::Receiver<(usize, u64)>,
+    rx: &std::sync::mpsc::Receiver<Reply>,
     n: usize,
     seq: u64,
     timeout: Duration,
+    cpu: &mut [u64],
 ) -> Result<bool> {
     let end = Instant::now() + timeout;
     let mut got = 0u64;
@@ -257,7 +323,12 @@ fn await_all(
     while got != all {
         let left = end.saturating_duration_since(Instant::now());
         match rx.recv_timeout(left) {
-            Ok((k, s)) if s == seq && k < n => got |= 1 << k,
+            Ok(r) if r.seq == seq && r.echo < n => {
+                got |= 1 << r.echo;
+                if r.cpu_us > 0 {
+                    cpu[r.echo] = r.cpu_us;
+                }
+            }
             Ok(_) => {}
             Err(RecvTimeoutError::Timeout) => return Ok(false),
             Err(RecvTimeoutError::Disconnected) => bail!("the reply subscription closed"),
@@ -266,9 +337,10 @@ fn await_all(
     Ok(true)
 }
 
-fn read_seq(bytes: &[u8]) -> Option<u64> {
-    let head: [u8; 8] = bytes.get(..8)?.try_into().ok()?;
-    Some(u64::from_le_bytes(head))
+/// The `i`-th little-endian u64 of a payload (0: the sequence number).
+fn read_word(bytes: &[u8], i: usize) -> Option<u64> {
+    let word: [u8; 8] = bytes.get(8 * i..8 * i + 8)?.try_into().ok()?;
+    Some(u64::from_le_bytes(word))
 }
 
 /// `launcher zenoh-echo`: answers every ping on agent `--agent`'s observation key of run `--run`
@@ -283,14 +355,18 @@ pub fn echo(a: &EchoArgs, cancel: &AtomicBool) -> Result<()> {
     })
     .context("opening the zenoh session")?;
     let publisher = Arc::new(bus::publisher(&session, keys.act(a.agent))?);
-    let pong_len = a.pong_bytes.max(8);
+    let pong_len = a.pong_bytes.max(16);
     let p = publisher.clone();
     let pings = session
         .declare_subscriber(keys.obs(a.agent))
         .callback(move |sample| {
             let mut pong = vec![0u8; pong_len];
-            if let Some(seq) = read_seq(&sample.payload().to_bytes()) {
+            let bytes = sample.payload().to_bytes();
+            if let Some(seq) = read_word(&bytes, 0) {
                 pong[..8].copy_from_slice(&seq.to_le_bytes());
+            }
+            if bytes.get(REPORT_CPU) == Some(&1) {
+                pong[8..16].copy_from_slice(&self_cpu_us().max(1).to_le_bytes());
             }
             if let Err(e) = p.put(pong).wait() {
                 tracing::warn!(error = %e, "echo reply failed");
@@ -329,8 +405,12 @@ mod tests {
 
     #[test]
     fn echo_payloads_carry_the_sequence_number() {
-        assert_eq!(read_seq(&7u64.to_le_bytes()), Some(7));
-        assert_eq!(read_seq(&[1, 2, 3]), None);
+        assert_eq!(read_word(&7u64.to_le_bytes(), 0), Some(7));
+        assert_eq!(read_word(&[1, 2, 3], 0), None);
+        let mut pong = [0u8; 22];
+        pong[8..16].copy_from_slice(&1234u64.to_le_bytes());
+        assert_eq!(read_word(&pong, 1), Some(1234));
+        assert_eq!(read_word(&pong, 2), None, "22 bytes hold two words");
         let (ping, pong) = payload_sizes(2, 16).expect("bottleneck has 2 agents");
         assert!(ping > 16 * 25 && pong > 16, "{ping} {pong}");
     }

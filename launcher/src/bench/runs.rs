@@ -178,6 +178,7 @@ pub(super) fn acting_run(
                 .map(|c| c * 1e6 / r.eval_lock_steps as f64)
                 .collect(),
         },
+        cpu_multiple_of_echo: RunCpu::default(),
         peak_rss_mb: RunRss {
             env_server: kb_to_mb(r.peak_rss_kb),
             agents: l.agent_rss.clone(),

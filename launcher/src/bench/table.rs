@@ -28,6 +28,19 @@ fn mbs(xs: &[f64]) -> String {
         .join(" / ")
 }
 
+/// `[12.34, 5.0]` → `12.3 / 5.0 µs`.
+pub(super) fn us_list(xs: &[f64]) -> String {
+    format!("{} µs", tenths(xs))
+}
+
+/// `[12.34, 5.0]` → `12.3 / 5.0`.
+fn tenths(xs: &[f64]) -> String {
+    xs.iter()
+        .map(|x| format!("{x:.1}"))
+        .collect::<Vec<_>>()
+        .join(" / ")
+}
+
 impl BenchReport {
     /// The figures as Markdown tables, the machine first and the targets last.
     pub fn table(&self) -> String {
@@ -44,30 +57,40 @@ impl BenchReport {
             m.bin_dir.display()
         ));
         o.push_str(&format!(
-            "Raw zenoh round trip, 2 processes on loopback, one in flight ({} timed; {} B out, {} B back): p50 {:.0} µs, p99 {:.0} µs\n\n",
+            "Raw zenoh round trip, 2 processes on loopback, one in flight ({} timed; {} B out, {} B back): p50 {:.0} µs, p99 {:.0} µs; CPU per round trip: pinger {:.1} µs, echo {}\n\n",
             self.zenoh_rtt.samples,
             self.zenoh_rtt.ping_bytes,
             self.zenoh_rtt.pong_bytes,
             self.zenoh_rtt_us_p50,
-            self.zenoh_rtt_us_p99
+            self.zenoh_rtt_us_p99,
+            self.zenoh_rtt_cpu_us_per_round_trip.pinger,
+            us_list(&self.zenoh_rtt_cpu_us_per_round_trip.echoes)
         ));
         o.push_str(&format!(
-            "Raw zenoh fan-out round trip, one ping to each of {} echo processes until all replied ({} timed, same bytes): p50 {:.0} µs, p99 {:.0} µs (the bus's own floor for a lock-step of {} agents)\n\n",
+            "Raw zenoh fan-out round trip, one ping to each of {} echo processes until all replied ({} timed, same bytes): p50 {:.0} µs, p99 {:.0} µs (the bus's own floor for a lock-step of {} agents); CPU per round: pinger {:.1} µs, echoes {}\n\n",
             self.zenoh_fanout.echoes,
             self.zenoh_fanout.samples,
             self.zenoh_fanout_us_p50,
             self.zenoh_fanout_us_p99,
-            self.zenoh_fanout.echoes
+            self.zenoh_fanout.echoes,
+            self.zenoh_fanout_cpu_us_per_round_trip.pinger,
+            us_list(&self.zenoh_fanout_cpu_us_per_round_trip.echoes)
         ));
         o.push_str(&format!(
-            "Acting only ({}, comm {}, fresh agents in the evaluation phase, nobody learns):\n\n",
-            self.env, self.comm
+            "Acting only ({}, comm {}, fresh agents in the evaluation phase, nobody learns; \"in echo round trips\": each process's CPU per lock-step over the echo's CPU per raw round trip, {:.1} µs):\n\n",
+            self.env,
+            self.comm,
+            self.zenoh_rtt_cpu_us_per_round_trip
+                .echoes
+                .first()
+                .copied()
+                .unwrap_or(0.0)
         ));
-        o.push_str("| agents | copies | lock-steps | lock-step p50 µs | lock-step p99 µs | env steps/s | missed actions | CPU µs per lock-step env-server; agents | peak RSS MB env-server; agents |\n");
-        o.push_str("|---:|---:|---:|---:|---:|---:|---:|---|---|\n");
+        o.push_str("| agents | copies | lock-steps | lock-step p50 µs | lock-step p99 µs | env steps/s | missed actions | CPU µs per lock-step env-server; agents | the same in echo round trips | peak RSS MB env-server; agents |\n");
+        o.push_str("|---:|---:|---:|---:|---:|---:|---:|---|---|---|\n");
         for f in &self.acting {
             o.push_str(&format!(
-                "| {} | {} | {} | {:.0} | {:.0} | {} | {} | {:.0}; {} | {:.0}; {} |\n",
+                "| {} | {} | {} | {:.0} | {:.0} | {} | {} | {:.0}; {} | {:.1}; {} | {:.0}; {} |\n",
                 f.agents,
                 f.copies,
                 thousands(f.lock_steps as f64),
@@ -77,6 +100,8 @@ impl BenchReport {
                 f.missed_actions,
                 f.cpu_us_per_lock_step.env_server,
                 mbs(&f.cpu_us_per_lock_step.agents),
+                f.cpu_multiple_of_echo.env_server,
+                tenths(&f.cpu_multiple_of_echo.agents),
                 f.peak_rss_mb.env_server,
                 mbs(&f.peak_rss_mb.agents)
             ));
