@@ -9,9 +9,10 @@
 //! 2. acting only (agents started fresh, evaluation phase, nobody learns) on Bottleneck for
 //!    each agents × copies of the grid: the lock-step latency (obs published → all actions
 //!    in, measured by the env server) and env steps per second;
-//! 3. short training runs on Bottleneck with 2 agents: env steps per second over the
-//!    training phase (`summary.json`'s figure) and the PPO update time of each agent
-//!    (`time/update_ms` of its `metrics.csv`);
+//! 3. short training runs on Bottleneck with 2 agents, and the first rollouts of the
+//!    README's job (`launcher up --agents 4 --env bottleneck`, its default 64 copies): env
+//!    steps per second over the training phase (`summary.json`'s figure) and the PPO
+//!    update time of each agent (`time/update_ms` of its `metrics.csv`);
 //! 4. the peak resident memory (`VmHWM`) of every process: the env server reports its own
 //!    in `env-stats.json`; the agents' is sampled from `/proc` while they run.
 //!
@@ -71,7 +72,8 @@ pub struct BenchArgs {
     /// Seconds of each acting-only measurement [default: 4; --quick: 1.5].
     #[arg(long, value_name = "SECONDS")]
     pub acting_seconds: Option<f64>,
-    /// Env steps of each training measurement [default: 100000; --quick: 20000].
+    /// Env steps of each 2-agent training measurement [default: 100000; --quick: 20000]
+    /// (the 4-agent row trains for 3 rollouts, 2 with --quick).
     #[arg(long, value_name = "STEPS", value_parser = bus::parse_steps)]
     pub train_steps: Option<u64>,
     /// Timed round trips of the raw zenoh figure, the reference of the lock-step target
@@ -320,38 +322,65 @@ pub struct BenchReport {
 /// shorter than one rollout has no update to time.
 const BOTTLENECK_ROLLOUT: u64 = 64;
 
+/// Team size of the README's job, `launcher up --agents 4 --env bottleneck`.
+const JOB_AGENTS: usize = 4;
+
+/// One training measurement of a plan.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct TrainRow {
+    agents: usize,
+    copies: usize,
+    /// Training budget, env steps.
+    steps: u64,
+}
+
 /// What one bench measures: the grids and the lengths of the phases.
 #[derive(Clone, Debug, PartialEq)]
 struct Plan {
     pings: usize,
     acting: Vec<(usize, usize)>,
     acting_seconds: f64,
-    training: Vec<(usize, usize)>,
-    train_steps: u64,
+    training: Vec<TrainRow>,
 }
 
 impl Plan {
     fn new(a: &BenchArgs) -> Result<Self> {
         crate::experiment::check_comm(&a.comm)?;
-        let (acting, training) = if a.quick {
-            (vec![(2, 16), (2, 64)], vec![(2, 64)])
+        let (acting, pairs): (Vec<_>, &[usize]) = if a.quick {
+            (vec![(2, 16), (2, 64)], &[64])
         } else {
             (
                 [2, 4]
                     .iter()
                     .flat_map(|&n| [1, 16, 64].map(|b| (n, b)))
                     .collect(),
-                vec![(2, 16), (2, 64)],
+                &[16, 64],
             )
         };
+        let train_steps = a
+            .train_steps
+            .unwrap_or(if a.quick { 20_000 } else { 100_000 });
+        // The README's job: a few PPO updates are enough for its steady rate.
+        let job_copies = crate::experiment::default_copies(ENV, JOB_AGENTS);
+        let job_rollouts = if a.quick { 2 } else { 3 };
+        let training = pairs
+            .iter()
+            .map(|&copies| TrainRow {
+                agents: 2,
+                copies,
+                steps: train_steps,
+            })
+            .chain([TrainRow {
+                agents: JOB_AGENTS,
+                copies: job_copies,
+                steps: job_rollouts * BOTTLENECK_ROLLOUT * job_copies as u64,
+            }])
+            .collect();
         let p = Self {
             pings: a.pings.unwrap_or(5000),
             acting,
             acting_seconds: a.acting_seconds.unwrap_or(if a.quick { 1.5 } else { 4.0 }),
             training,
-            train_steps: a
-                .train_steps
-                .unwrap_or(if a.quick { 20_000 } else { 100_000 }),
         };
         if p.pings == 0 {
             bail!("--pings must be at least 1");
@@ -362,15 +391,14 @@ impl Plan {
                 p.acting_seconds
             );
         }
-        let copies = p.training.iter().map(|t| t.1 as u64).max().unwrap_or(1);
+        let copies = pairs.iter().copied().max().unwrap_or(1) as u64;
         let rollout = BOTTLENECK_ROLLOUT * copies;
-        if p.train_steps < rollout {
+        if train_steps < rollout {
             bail!(
-                "--train-steps {} ends before the first PPO update at {copies} copies (a \
-                 Bottleneck rollout is {BOTTLENECK_ROLLOUT} lock-steps × {copies} copies = \
-                 {rollout} env steps), so no update time could be measured: give at least \
-                 {rollout}, better several rollouts",
-                p.train_steps
+                "--train-steps {train_steps} ends before the first PPO update at {copies} \
+                 copies (a Bottleneck rollout is {BOTTLENECK_ROLLOUT} lock-steps × {copies} \
+                 copies = {rollout} env steps), so no update time could be measured: give at \
+                 least {rollout}, better several rollouts"
             );
         }
         Ok(p)
@@ -515,12 +543,22 @@ fn measure(plan: &Plan, quick: bool, ctx: &mut Ctx) -> Result<BenchReport> {
         acting.push(f);
     }
     let mut training = Vec::new();
-    for &(n, b) in &plan.training {
+    for t in &plan.training {
+        let job = if t.agents == JOB_AGENTS {
+            format!(
+                " ({} rollouts of `launcher up --agents {JOB_AGENTS} --env {ENV}`)",
+                t.steps / (BOTTLENECK_ROLLOUT * t.copies as u64)
+            )
+        } else {
+            String::new()
+        };
         ctx.announce(&format!(
-            "training, {n} agents, {b} copies, {} env steps",
-            thousands(plan.train_steps as f64)
+            "training, {} agents, {} copies, {} env steps{job}",
+            t.agents,
+            t.copies,
+            thousands(t.steps as f64)
         ));
-        let f = training_run(ctx, n, b, plan.train_steps)?;
+        let f = training_run(ctx, t.agents, t.copies, t.steps)?;
         eprintln!(
             "        {} env steps/s; PPO update {:.1} ms",
             thousands(f.training_env_steps_per_sec),
@@ -739,14 +777,22 @@ mod tests {
             ..a.clone()
         })
         .is_ok());
-        assert!(p.training.iter().any(|&(n, _)| n == 2));
+        assert!(p
+            .training
+            .iter()
+            .any(|t| t.agents == 2 && t.steps == 20_000));
+        // The README's job: 4 agents at its default copies, a few rollouts.
+        let job = p.training.last().copied().expect("a training row");
+        assert_eq!((job.agents, job.copies, job.steps), (4, 64, 2 * 64 * 64));
         let full = Plan::new(&BenchArgs {
             quick: false,
             ..a.clone()
         })
         .expect("valid");
         assert_eq!(full.acting.len(), 6);
-        assert_eq!(full.stages(), 10);
+        assert_eq!(full.stages(), 11);
+        assert_eq!(full.training.len(), 3);
+        assert_eq!(full.training[2].steps, 3 * 64 * 64);
         assert!(Plan::new(&BenchArgs {
             acting_seconds: Some(0.0),
             ..a.clone()

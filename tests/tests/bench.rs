@@ -8,7 +8,7 @@ use std::time::Duration;
 use e2e::*;
 use serde_json::Value;
 
-/// How long the quick bench may take (it takes about 20 s on 2 busy cores, debug build).
+/// How long the quick bench may take (about 30 s on 2 busy cores, release build).
 const BENCH_TIMEOUT: Duration = Duration::from_secs(150);
 
 fn launcher_bin() -> PathBuf {
@@ -67,7 +67,7 @@ fn quick_bench_reports_every_figure() {
     // Progress went to stderr, one line per stage.
     let err = child.stderr();
     assert!(
-        err.contains("bench [1/5]") && err.contains("bench [5/5]"),
+        err.contains("bench [1/6]") && err.contains("bench [6/6]"),
         "{err}"
     );
 
@@ -147,25 +147,32 @@ fn quick_bench_reports_every_figure() {
         }
     }
 
+    // 2 agents at 64 copies, then two rollouts of the README's job (4 agents, 64 copies).
     let training = array(&v, "/training");
-    assert_eq!(training.len(), 1);
-    let t = &training[0];
-    assert_eq!(json_u64(t, "/agents"), 2);
-    assert!(json_u64(t, "/env_steps") >= 20_000, "{t:#}");
-    positive(t, "/training_env_steps_per_sec");
-    positive(t, "/ppo_update_ms");
-    for k in 0..2 {
-        positive(t, &format!("/ppo_update_ms_per_agent/{k}"));
-        positive(t, &format!("/peak_rss_mb/agents/{k}"));
-        positive(t, &format!("/cpu_us_per_env_step/agents/{k}"));
-        assert!(
-            json_u64(t, &format!("/updates_per_agent/{k}")) >= 1,
-            "{t:#}"
-        );
+    let grid: Vec<(u64, u64)> = training
+        .iter()
+        .map(|f| (json_u64(f, "/agents"), json_u64(f, "/copies")))
+        .collect();
+    assert_eq!(grid, vec![(2, 64), (4, 64)]);
+    assert!(json_u64(&training[0], "/env_steps") >= 20_000, "{v:#}");
+    assert!(json_u64(&training[1], "/env_steps") >= 2 * 64 * 64, "{v:#}");
+    for t in training {
+        let n = json_u64(t, "/agents");
+        positive(t, "/training_env_steps_per_sec");
+        positive(t, "/ppo_update_ms");
+        for k in 0..n {
+            positive(t, &format!("/ppo_update_ms_per_agent/{k}"));
+            positive(t, &format!("/peak_rss_mb/agents/{k}"));
+            positive(t, &format!("/cpu_us_per_env_step/agents/{k}"));
+            assert!(
+                json_u64(t, &format!("/updates_per_agent/{k}")) >= 1,
+                "{t:#}"
+            );
+        }
+        positive(t, "/cpu_us_per_env_step/env_server");
+        let share = positive(t, "/update_share");
+        assert!(share < 1.0, "{t:#}");
     }
-    positive(t, "/cpu_us_per_env_step/env_server");
-    let share = positive(t, "/update_share");
-    assert!(share < 1.0, "{t:#}");
 
     for p in ["launcher", "env_server", "agent"] {
         positive(&v, &format!("/peak_rss_mb/{p}"));

@@ -107,8 +107,8 @@ impl BenchReport {
             ));
         }
         o.push_str(&format!(
-            "\nTraining ({}, comm {}, defaults of `launcher up`):\n\n",
-            self.env, self.comm
+            "\nTraining ({}, comm {}, defaults of `launcher up`; 4 agents: the first rollouts of `launcher up --agents 4 --env {}`):\n\n",
+            self.env, self.comm, self.env
         ));
         o.push_str("| agents | copies | env steps | env steps/s | PPO update ms, median (per agent) | updates per agent | time in updates | lock-step p50 / p99 µs | CPU µs per env step env-server; agents | peak RSS MB env-server; agents |\n");
         o.push_str("|---:|---:|---:|---:|---|---|---:|---|---|---|\n");
