@@ -21,13 +21,13 @@
 //! JSON keys (`--json`); [`BenchReport::table`] is the human form, with the targets of the
 //! issue next to the figures.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::run;
 use crate::summary;
@@ -42,6 +42,7 @@ use procfs::{kb_to_mb, vm_hwm_kb};
 pub use rtt::echo;
 use rtt::zenoh_rtt;
 use runs::{acting_run, training_run};
+use stats::Pick;
 use table::thousands;
 
 /// The environment every measurement runs on.
@@ -93,6 +94,10 @@ pub struct BenchArgs {
     /// progress watcher keeps the defaults.
     #[arg(long = "zenoh-config", value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
+    /// Run the whole bench (or --quick) this many times and report every figure's median
+    /// and its range over the runs; the targets are judged on the medians.
+    #[arg(long, value_name = "R", default_value_t = 1)]
+    pub repeat: usize,
 }
 
 /// Flags of the hidden `launcher zenoh-echo`: the far end of the raw round trip.
@@ -141,7 +146,7 @@ pub struct Machine {
 }
 
 /// The raw round trip's setup.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct RttSetup {
     /// Echo processes pinged at once (1: the plain round trip).
     pub echoes: usize,
@@ -155,7 +160,7 @@ pub struct RttSetup {
 
 /// CPU time (user + system, all threads) per round trip of the processes of a raw round
 /// trip, µs, over the timed round trips (getrusage in each process).
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct RttCpu {
     /// This process, which pinged, waited for the replies and timed them.
     pub pinger: f64,
@@ -165,7 +170,7 @@ pub struct RttCpu {
 }
 
 /// Peak resident memory of the processes of one run, MB (10^6 bytes).
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct RunRss {
     /// The env server (its own `VmHWM` at the end of the run).
     pub env_server: f64,
@@ -174,7 +179,7 @@ pub struct RunRss {
 }
 
 /// CPU time of the processes of one run.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct RunCpu {
     /// The env server.
     pub env_server: f64,
@@ -183,7 +188,7 @@ pub struct RunCpu {
 }
 
 /// One acting-only measurement.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct ActingFigure {
     /// Agents N.
     pub agents: usize,
@@ -213,7 +218,7 @@ pub struct ActingFigure {
 }
 
 /// One training measurement.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainingFigure {
     /// Agents N.
     pub agents: usize,
@@ -247,7 +252,7 @@ pub struct TrainingFigure {
 }
 
 /// The largest peak resident memory of each kind of process over the whole bench, MB.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct PeakRss {
     /// This process (the launcher, which also pinged and watched every run).
     pub launcher: f64,
@@ -274,19 +279,15 @@ pub struct Target {
     pub kind: String,
     /// Whether the figure meets the bound.
     pub pass: bool,
+    /// How many runs of the bench met the bound with their own figures (in a run's own
+    /// targets: 1 or 0).
+    pub runs_passing: usize,
 }
 
-/// Everything `launcher bench` measured.
-#[derive(Clone, Debug, Serialize)]
-pub struct BenchReport {
-    /// The machine.
-    pub machine: Machine,
-    /// Whether this was `--quick`.
-    pub quick: bool,
-    /// Environment of the acting and training runs.
-    pub env: String,
-    /// Communication mode of the agents.
-    pub comm: String,
+/// The figures of one run of the bench; in [`BenchReport`] also their medians, minima and
+/// maxima over the runs, under the same keys.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Figures {
     /// Median raw zenoh round trip, µs.
     pub zenoh_rtt_us_p50: f64,
     /// 99th percentile of the same, µs.
@@ -307,14 +308,109 @@ pub struct BenchReport {
     pub zenoh_fanout_cpu_us_per_round_trip: RttCpu,
     /// Acting-only figures, one per agents × copies.
     pub acting: Vec<ActingFigure>,
-    /// Training figures, one per copies.
+    /// Training figures, one per agents × copies.
     pub training: Vec<TrainingFigure>,
     /// Largest peak resident memory per kind of process.
     pub peak_rss_mb: PeakRss,
-    /// The issue's targets.
+}
+
+/// One run of the bench.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunReport {
+    /// Its figures.
+    #[serde(flatten)]
+    pub figures: Figures,
+    /// The targets, judged on this run's figures.
     pub targets: Vec<Target>,
+    /// 1-minute load average when the run started.
+    pub loadavg_start: f64,
+    /// Wall time of the run, seconds.
+    pub wall_seconds: f64,
+}
+
+/// The smallest and the largest value of every figure over the runs.
+#[derive(Clone, Debug, Serialize)]
+pub struct Spread {
+    /// Every figure's minimum.
+    pub min: Figures,
+    /// Every figure's maximum.
+    pub max: Figures,
+}
+
+/// Everything `launcher bench` measured.
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchReport {
+    /// The machine.
+    pub machine: Machine,
+    /// Whether this was `--quick`.
+    pub quick: bool,
+    /// Environment of the acting and training runs.
+    pub env: String,
+    /// Communication mode of the agents.
+    pub comm: String,
+    /// How many times the bench ran (`--repeat`).
+    pub repeat: usize,
+    /// Every figure, the median over the runs (with one run, that run's own): the keys of
+    /// [`Figures`] at the top level.
+    #[serde(flatten)]
+    pub figures: Figures,
+    /// The range of every figure over the runs.
+    pub spread: Spread,
+    /// The issue's targets, judged on the medians.
+    pub targets: Vec<Target>,
+    /// Each run's own figures and targets, in the order they ran.
+    pub runs: Vec<RunReport>,
     /// Wall time of the whole bench, seconds.
     pub wall_seconds: f64,
+}
+
+impl BenchReport {
+    /// The report of `runs` (at least one): every figure's median, minimum and maximum over
+    /// them, the targets judged on the medians.
+    fn of_runs(
+        machine: Machine,
+        quick: bool,
+        comm: &str,
+        runs: Vec<RunReport>,
+        wall_seconds: f64,
+    ) -> Result<Self> {
+        let values = runs
+            .iter()
+            .map(|r| serde_json::to_value(&r.figures))
+            .collect::<Result<Vec<_>, _>>()?;
+        let values: Vec<&serde_json::Value> = values.iter().collect();
+        let pick = |p: Pick| -> Result<Figures> {
+            serde_json::from_value(stats::combine(&values, p))
+                .context("combining the figures of the runs")
+        };
+        let figures = pick(Pick::Median)?;
+        let mut targets = targets(figures.zenoh_rtt_us_p50, &figures.acting, &figures.training);
+        for t in &mut targets {
+            t.runs_passing = runs
+                .iter()
+                .filter(|r| {
+                    r.targets.iter().any(|u| {
+                        u.name == t.name && u.agents == t.agents && u.copies == t.copies && u.pass
+                    })
+                })
+                .count();
+        }
+        Ok(Self {
+            machine,
+            quick,
+            env: ENV.into(),
+            comm: comm.into(),
+            repeat: runs.len(),
+            spread: Spread {
+                min: pick(Pick::Min)?,
+                max: pick(Pick::Max)?,
+            },
+            figures,
+            targets,
+            runs,
+            wall_seconds,
+        })
+    }
 }
 
 /// Lock-steps of a Bottleneck agent's rollout: the agent's default `--num-steps` for
@@ -337,6 +433,7 @@ struct TrainRow {
 /// What one bench measures: the grids and the lengths of the phases.
 #[derive(Clone, Debug, PartialEq)]
 struct Plan {
+    repeat: usize,
     pings: usize,
     acting: Vec<(usize, usize)>,
     acting_seconds: f64,
@@ -377,6 +474,7 @@ impl Plan {
             }])
             .collect();
         let p = Self {
+            repeat: a.repeat,
             pings: a.pings.unwrap_or(5000),
             acting,
             acting_seconds: a.acting_seconds.unwrap_or(if a.quick { 1.5 } else { 4.0 }),
@@ -384,6 +482,9 @@ impl Plan {
         };
         if p.pings == 0 {
             bail!("--pings must be at least 1");
+        }
+        if p.repeat == 0 {
+            bail!("--repeat must be at least 1");
         }
         if !(p.acting_seconds.is_finite() && p.acting_seconds > 0.0 && p.acting_seconds <= 3600.0) {
             bail!(
@@ -416,6 +517,8 @@ struct Ctx<'a> {
     zenoh_config: Option<PathBuf>,
     comm: String,
     cancel: &'a Arc<AtomicBool>,
+    /// Which run of several this is (` run 2/3`), empty for a single run.
+    label: String,
     stage: usize,
     stages: usize,
 }
@@ -423,7 +526,10 @@ struct Ctx<'a> {
 impl Ctx<'_> {
     fn announce(&mut self, what: &str) {
         self.stage += 1;
-        eprintln!("bench [{}/{}] {what}", self.stage, self.stages);
+        eprintln!(
+            "bench{} [{}/{}] {what}",
+            self.label, self.stage, self.stages
+        );
     }
 }
 
@@ -462,10 +568,11 @@ pub fn run(a: &BenchArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         zenoh_config: a.zenoh_config.clone(),
         comm: a.comm.clone(),
         cancel,
+        label: String::new(),
         stage: 0,
         stages: plan.stages(),
     };
-    match measure(&plan, a.quick, &mut ctx) {
+    match measure_all(&plan, a.quick, &dir, &mut ctx) {
         Ok(report) => {
             if temporary {
                 let _ = std::fs::remove_dir_all(&dir);
@@ -486,14 +593,20 @@ pub fn run(a: &BenchArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     }
 }
 
-fn measure(plan: &Plan, quick: bool, ctx: &mut Ctx) -> Result<BenchReport> {
+/// Runs the bench `plan.repeat` times (each run in a folder of its own under `dir` when
+/// there are several) and combines the runs.
+fn measure_all(plan: &Plan, quick: bool, dir: &Path, ctx: &mut Ctx) -> Result<BenchReport> {
     let start = Instant::now();
     let loadavg_start = loadavg();
+    let what = if plan.repeat > 1 {
+        format!("{} runs of {} stages", plan.repeat, plan.stages())
+    } else {
+        format!("{} stages", plan.stages())
+    };
     eprintln!(
-        "bench: {} stages on {} CPUs (load average {loadavg_start:.2}); run folders in {}",
-        plan.stages(),
+        "bench: {what} on {} CPUs (load average {loadavg_start:.2}); run folders in {}",
         nproc(),
-        ctx.dir.display()
+        dir.display()
     );
     if loadavg_start > 0.5 * nproc() as f64 {
         eprintln!(
@@ -501,6 +614,45 @@ fn measure(plan: &Plan, quick: bool, ctx: &mut Ctx) -> Result<BenchReport> {
             nproc()
         );
     }
+    let mut runs = Vec::with_capacity(plan.repeat);
+    for i in 1..=plan.repeat {
+        if plan.repeat > 1 {
+            ctx.dir = dir.join(format!("run-{i}"));
+            ctx.label = format!(" run {i}/{}", plan.repeat);
+            std::fs::create_dir_all(&ctx.dir)
+                .with_context(|| format!("creating {}", ctx.dir.display()))?;
+        }
+        ctx.stage = 0;
+        runs.push(measure(plan, ctx)?);
+    }
+    let machine = Machine {
+        nproc: nproc(),
+        cpu_model: cpu_model(),
+        loadavg_start,
+        loadavg_end: loadavg(),
+        launcher_profile: if cfg!(debug_assertions) {
+            "debug"
+        } else {
+            "release"
+        }
+        .into(),
+        bin_dir: ctx.bin_dir.clone(),
+        zenoh_config: ctx.zenoh_config.clone(),
+        zenoh_runtime: std::env::var("ZENOH_RUNTIME").ok(),
+    };
+    BenchReport::of_runs(
+        machine,
+        quick,
+        &ctx.comm,
+        runs,
+        start.elapsed().as_secs_f64(),
+    )
+}
+
+/// One run of the bench, in `ctx.dir`.
+fn measure(plan: &Plan, ctx: &mut Ctx) -> Result<RunReport> {
+    let start = Instant::now();
+    let loadavg_start = loadavg();
     ctx.announce(&format!(
         "raw zenoh round trip, 2 processes on loopback, {} pings",
         plan.pings
@@ -579,37 +731,22 @@ fn measure(plan: &Plan, quick: bool, ctx: &mut Ctx) -> Result<BenchReport> {
         peak.agent = r.agents.iter().copied().fold(peak.agent, f64::max);
     }
     let targets = targets(rtt.p50, &acting, &training);
-    Ok(BenchReport {
-        machine: Machine {
-            nproc: nproc(),
-            cpu_model: cpu_model(),
-            loadavg_start,
-            loadavg_end: loadavg(),
-            launcher_profile: if cfg!(debug_assertions) {
-                "debug"
-            } else {
-                "release"
-            }
-            .into(),
-            bin_dir: ctx.bin_dir.clone(),
-            zenoh_config: ctx.zenoh_config.clone(),
-            zenoh_runtime: std::env::var("ZENOH_RUNTIME").ok(),
+    Ok(RunReport {
+        figures: Figures {
+            zenoh_rtt_us_p50: rtt.p50,
+            zenoh_rtt_us_p99: rtt.p99,
+            zenoh_rtt: rtt_setup,
+            zenoh_rtt_cpu_us_per_round_trip: rtt_cpu,
+            zenoh_fanout_us_p50: fan.p50,
+            zenoh_fanout_us_p99: fan.p99,
+            zenoh_fanout: fan_setup,
+            zenoh_fanout_cpu_us_per_round_trip: fan_cpu,
+            acting,
+            training,
+            peak_rss_mb: peak,
         },
-        quick,
-        env: ENV.into(),
-        comm: ctx.comm.clone(),
-        zenoh_rtt_us_p50: rtt.p50,
-        zenoh_rtt_us_p99: rtt.p99,
-        zenoh_rtt: rtt_setup,
-        zenoh_rtt_cpu_us_per_round_trip: rtt_cpu,
-        zenoh_fanout_us_p50: fan.p50,
-        zenoh_fanout_us_p99: fan.p99,
-        zenoh_fanout: fan_setup,
-        zenoh_fanout_cpu_us_per_round_trip: fan_cpu,
-        acting,
-        training,
-        peak_rss_mb: peak,
         targets,
+        loadavg_start,
         wall_seconds: start.elapsed().as_secs_f64(),
     })
 }
@@ -643,6 +780,7 @@ fn targets(rtt_p50: f64, acting: &[ActingFigure], training: &[TrainingFigure]) -
             goal: TARGET_LOCKSTEP_RATIO,
             kind: "max".into(),
             pass: ratio <= TARGET_LOCKSTEP_RATIO,
+            runs_passing: usize::from(ratio <= TARGET_LOCKSTEP_RATIO),
         });
     }
     if let Some(f) = acting.iter().find(|f| f.agents == 2 && f.copies == 64) {
@@ -654,6 +792,7 @@ fn targets(rtt_p50: f64, acting: &[ActingFigure], training: &[TrainingFigure]) -
             goal: TARGET_ACTING,
             kind: "min".into(),
             pass: f.acting_env_steps_per_sec >= TARGET_ACTING,
+            runs_passing: usize::from(f.acting_env_steps_per_sec >= TARGET_ACTING),
         });
     }
     if let Some(f) = training.iter().filter(|f| f.agents == 2).max_by(|x, y| {
@@ -668,6 +807,7 @@ fn targets(rtt_p50: f64, acting: &[ActingFigure], training: &[TrainingFigure]) -
             goal: TARGET_TRAINING,
             kind: "min".into(),
             pass: f.training_env_steps_per_sec >= TARGET_TRAINING,
+            runs_passing: usize::from(f.training_env_steps_per_sec >= TARGET_TRAINING),
         });
     }
     out
@@ -732,6 +872,99 @@ mod tests {
         assert_eq!(m.env_server, 0.0, "no echo figure: no multiple");
     }
 
+    fn setup() -> RttSetup {
+        RttSetup {
+            echoes: 1,
+            samples: 10,
+            ping_bytes: 4509,
+            pong_bytes: 22,
+        }
+    }
+
+    fn run_of(rtt: f64, p50: f64, sps: f64) -> RunReport {
+        let figures = Figures {
+            zenoh_rtt_us_p50: rtt,
+            zenoh_rtt_us_p99: 2.0 * rtt,
+            zenoh_rtt: setup(),
+            zenoh_rtt_cpu_us_per_round_trip: RttCpu {
+                pinger: rtt / 2.0,
+                echoes: vec![rtt / 4.0],
+            },
+            zenoh_fanout_us_p50: rtt,
+            zenoh_fanout_us_p99: rtt,
+            zenoh_fanout: setup(),
+            zenoh_fanout_cpu_us_per_round_trip: RttCpu::default(),
+            acting: vec![figure(2, 16, p50, 10_000.0), figure(2, 64, p50, sps)],
+            training: Vec::new(),
+            peak_rss_mb: PeakRss::default(),
+        };
+        RunReport {
+            targets: targets(rtt, &figures.acting, &figures.training),
+            figures,
+            loadavg_start: f64::NAN,
+            wall_seconds: 1.0,
+        }
+    }
+
+    fn machine() -> Machine {
+        Machine {
+            nproc: 2,
+            cpu_model: "test".into(),
+            loadavg_start: 0.5,
+            loadavg_end: 0.5,
+            launcher_profile: "release".into(),
+            bin_dir: PathBuf::from("/bin"),
+            zenoh_config: None,
+            zenoh_runtime: None,
+        }
+    }
+
+    #[test]
+    fn repeated_runs_report_medians_and_ranges_and_judge_the_medians() {
+        let runs = vec![
+            run_of(100.0, 190.0, 150_000.0),
+            run_of(100.0, 210.0, 90_000.0),
+            run_of(50.0, 150.0, 120_000.0),
+        ];
+        let r = BenchReport::of_runs(machine(), true, "cluster", runs, 9.0).expect("combines");
+        assert_eq!(r.repeat, 3);
+        assert_eq!(r.figures.zenoh_rtt_us_p50, 100.0);
+        assert_eq!(r.figures.zenoh_rtt_cpu_us_per_round_trip.echoes, vec![25.0]);
+        assert_eq!(r.figures.acting[0].lockstep_us_p50, 190.0);
+        assert_eq!(r.figures.acting[1].acting_env_steps_per_sec, 120_000.0);
+        assert_eq!(r.spread.min.zenoh_rtt_us_p50, 50.0);
+        assert_eq!(r.spread.max.acting[0].lockstep_us_p50, 210.0);
+        assert_eq!(r.spread.min.acting[1].acting_env_steps_per_sec, 90_000.0);
+        // Judged on the medians: 190 / 100 = 1.9 passes, though only the first run's own
+        // ratio (1.9; then 2.1, 3.0) did; 120k passes, as two runs did on their own.
+        assert!(r.targets[0].pass && (r.targets[0].measured - 1.9).abs() < 1e-12);
+        assert_eq!(r.targets[0].runs_passing, 1);
+        assert!(r.targets[1].pass);
+        assert_eq!(r.targets[1].runs_passing, 2);
+        let table = r.table();
+        assert!(table.contains("median of 3 runs"), "{table}");
+        assert!(table.contains("| 190 (150–210) |"), "{table}");
+        assert!(table.contains("| 1 of 3 |"), "{table}");
+        // The JSON keeps the single run's keys at the top, the medians, and every run.
+        let v = serde_json::to_value(&r).expect("serializes");
+        assert_eq!(v["zenoh_rtt_us_p50"], 100.0);
+        assert_eq!(v["spread"]["max"]["zenoh_rtt_us_p50"], 100.0);
+        assert_eq!(v["runs"][2]["zenoh_rtt_us_p50"], 50.0);
+        assert_eq!(v["runs"][1]["targets"][0]["pass"], false);
+        assert_eq!(v["acting"][0]["lock_steps"], 1, "integers stay integers");
+        // One run: its own figures, no ranges in the table.
+        let one = BenchReport::of_runs(
+            machine(),
+            true,
+            "cluster",
+            vec![run_of(40.0, 70.0, 1e5)],
+            3.0,
+        )
+        .expect("combines");
+        assert_eq!(one.figures.acting[0].lockstep_us_p50, 70.0);
+        assert!(one.table().contains("| 70 |"), "{}", one.table());
+    }
+
     #[test]
     fn targets_compare_against_the_issue() {
         let acting = [
@@ -759,8 +992,14 @@ mod tests {
             bin_dir: None,
             zenoh_config: None,
             comm: "cluster".into(),
+            repeat: 1,
         };
         let p = Plan::new(&a).expect("defaults are valid");
+        assert!(Plan::new(&BenchArgs {
+            repeat: 0,
+            ..a.clone()
+        })
+        .is_err_and(|e| e.to_string().contains("--repeat must be at least 1")));
         assert_eq!(
             p.pings, 5000,
             "the reference round trip is as long as the full bench's"

@@ -83,6 +83,16 @@ fn quick_bench_reports_every_figure() {
         );
     }
     assert_eq!(v["quick"], Value::Bool(true));
+    // One run: the top-level figures are its own, with an empty range, and it is listed.
+    assert_eq!(json_u64(&v, "/repeat"), 1);
+    let runs = array(&v, "/runs");
+    assert_eq!(runs.len(), 1, "{v:#}");
+    for key in ["zenoh_rtt_us_p50", "acting", "training", "peak_rss_mb"] {
+        assert_eq!(runs[0][key], v[key], "{key}");
+        assert_eq!(v["spread"]["min"][key], v[key], "{key}");
+        assert_eq!(v["spread"]["max"][key], v[key], "{key}");
+    }
+    assert_eq!(array(&runs[0], "/targets").len(), 3, "{v:#}");
     let rtt50 = positive(&v, "/zenoh_rtt_us_p50");
     let rtt99 = positive(&v, "/zenoh_rtt_us_p99");
     assert!(rtt99 >= rtt50, "p99 {rtt99} < p50 {rtt50}");
@@ -183,6 +193,11 @@ fn quick_bench_reports_every_figure() {
         positive(t, "/measured");
         positive(t, "/goal");
         assert!(t["pass"].is_boolean(), "{t:#}");
+        assert_eq!(
+            json_u64(t, "/runs_passing"),
+            u64::from(t["pass"] == true),
+            "{t:#}"
+        );
     }
     positive(&v, "/wall_seconds");
     // Given --dir, the run folders and the report stay there.
@@ -203,6 +218,18 @@ fn bench_refuses_an_empty_measurement_and_a_used_folder() {
     assert!(!out.status.success());
     assert!(
         out.stderr.contains("--pings must be at least 1"),
+        "{}",
+        out.stderr
+    );
+    let out = run_cli(
+        &launcher_bin(),
+        &["bench", "--repeat", "0"],
+        scratch.path(),
+        "bench-repeat",
+    );
+    assert!(!out.status.success());
+    assert!(
+        out.stderr.contains("--repeat must be at least 1"),
         "{}",
         out.stderr
     );

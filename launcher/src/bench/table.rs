@@ -1,6 +1,6 @@
 //! The human form of the report: Markdown tables.
 
-use super::BenchReport;
+use super::{BenchReport, Figures};
 
 /// `1234567.8` → `1,234,568`.
 pub(super) fn thousands(x: f64) -> String {
@@ -41,10 +41,35 @@ fn tenths(xs: &[f64]) -> String {
         .join(" / ")
 }
 
+/// One decimal of µs or ms.
+fn one(x: f64) -> String {
+    format!("{x:.1}")
+}
+
+/// Whole µs.
+fn whole(x: f64) -> String {
+    format!("{x:.0}")
+}
+
 impl BenchReport {
+    /// Figure `get` of the medians, and with several runs its range: `74` or `74 (70–81)`;
+    /// `–` where the figure is missing.
+    fn cell(&self, get: impl Fn(&Figures) -> Option<f64>, fmt: impl Fn(f64) -> String) -> String {
+        let Some(m) = get(&self.figures) else {
+            return "–".into();
+        };
+        match (get(&self.spread.min), get(&self.spread.max)) {
+            (Some(lo), Some(hi)) if self.repeat > 1 => {
+                format!("{} ({}–{})", fmt(m), fmt(lo), fmt(hi))
+            }
+            _ => fmt(m),
+        }
+    }
+
     /// The figures as Markdown tables, the machine first and the targets last.
     pub fn table(&self) -> String {
         let m = &self.machine;
+        let fig = &self.figures;
         let mut o = String::new();
         o.push_str(&format!(
             "launcher bench{}: {} CPUs ({}), load average {:.2} at the start and {:.2} at the end; launcher {} build; binaries from {}\n\n",
@@ -56,47 +81,54 @@ impl BenchReport {
             m.launcher_profile,
             m.bin_dir.display()
         ));
+        if self.repeat > 1 {
+            o.push_str(&format!(
+                "Every figure is the median of {} runs; (min–max) after the main ones gives their range (the JSON has every figure's range and every run).\n\n",
+                self.repeat
+            ));
+        }
+        let rtt = &fig.zenoh_rtt_cpu_us_per_round_trip;
         o.push_str(&format!(
-            "Raw zenoh round trip, 2 processes on loopback, one in flight ({} timed; {} B out, {} B back): p50 {:.0} µs, p99 {:.0} µs; CPU per round trip: pinger {:.1} µs, echo {}\n\n",
-            self.zenoh_rtt.samples,
-            self.zenoh_rtt.ping_bytes,
-            self.zenoh_rtt.pong_bytes,
-            self.zenoh_rtt_us_p50,
-            self.zenoh_rtt_us_p99,
-            self.zenoh_rtt_cpu_us_per_round_trip.pinger,
-            us_list(&self.zenoh_rtt_cpu_us_per_round_trip.echoes)
+            "Raw zenoh round trip, 2 processes on loopback, one in flight ({} timed; {} B out, {} B back): p50 {} µs, p99 {} µs; CPU per round trip: pinger {} µs, echo {} µs\n\n",
+            fig.zenoh_rtt.samples,
+            fig.zenoh_rtt.ping_bytes,
+            fig.zenoh_rtt.pong_bytes,
+            self.cell(|f| Some(f.zenoh_rtt_us_p50), whole),
+            self.cell(|f| Some(f.zenoh_rtt_us_p99), whole),
+            self.cell(|f| Some(f.zenoh_rtt_cpu_us_per_round_trip.pinger), one),
+            self.cell(
+                |f| f.zenoh_rtt_cpu_us_per_round_trip.echoes.first().copied(),
+                one
+            ),
         ));
         o.push_str(&format!(
-            "Raw zenoh fan-out round trip, one ping to each of {} echo processes until all replied ({} timed, same bytes): p50 {:.0} µs, p99 {:.0} µs (the bus's own floor for a lock-step of {} agents); CPU per round: pinger {:.1} µs, echoes {}\n\n",
-            self.zenoh_fanout.echoes,
-            self.zenoh_fanout.samples,
-            self.zenoh_fanout_us_p50,
-            self.zenoh_fanout_us_p99,
-            self.zenoh_fanout.echoes,
-            self.zenoh_fanout_cpu_us_per_round_trip.pinger,
-            us_list(&self.zenoh_fanout_cpu_us_per_round_trip.echoes)
+            "Raw zenoh fan-out round trip, one ping to each of {} echo processes until all replied ({} timed, same bytes): p50 {} µs, p99 {} µs (the bus's own floor for a lock-step of {} agents); CPU per round: pinger {} µs, echoes {}\n\n",
+            fig.zenoh_fanout.echoes,
+            fig.zenoh_fanout.samples,
+            self.cell(|f| Some(f.zenoh_fanout_us_p50), whole),
+            self.cell(|f| Some(f.zenoh_fanout_us_p99), whole),
+            fig.zenoh_fanout.echoes,
+            self.cell(|f| Some(f.zenoh_fanout_cpu_us_per_round_trip.pinger), one),
+            us_list(&fig.zenoh_fanout_cpu_us_per_round_trip.echoes)
         ));
         o.push_str(&format!(
             "Acting only ({}, comm {}, fresh agents in the evaluation phase, nobody learns; \"in echo round trips\": each process's CPU per lock-step over the echo's CPU per raw round trip, {:.1} µs):\n\n",
             self.env,
             self.comm,
-            self.zenoh_rtt_cpu_us_per_round_trip
-                .echoes
-                .first()
-                .copied()
-                .unwrap_or(0.0)
+            rtt.echoes.first().copied().unwrap_or(0.0)
         ));
         o.push_str("| agents | copies | lock-steps | lock-step p50 µs | lock-step p99 µs | env steps/s | missed actions | CPU µs per lock-step env-server; agents | the same in echo round trips | peak RSS MB env-server; agents |\n");
         o.push_str("|---:|---:|---:|---:|---:|---:|---:|---|---|---|\n");
-        for f in &self.acting {
+        for (i, f) in fig.acting.iter().enumerate() {
+            let row = |f: &Figures| f.acting.get(i).cloned();
             o.push_str(&format!(
-                "| {} | {} | {} | {:.0} | {:.0} | {} | {} | {:.0}; {} | {:.1}; {} | {:.0}; {} |\n",
+                "| {} | {} | {} | {} | {} | {} | {} | {:.0}; {} | {:.1}; {} | {:.0}; {} |\n",
                 f.agents,
                 f.copies,
                 thousands(f.lock_steps as f64),
-                f.lockstep_us_p50,
-                f.lockstep_us_p99,
-                thousands(f.acting_env_steps_per_sec),
+                self.cell(|g| row(g).map(|r| r.lockstep_us_p50), whole),
+                self.cell(|g| row(g).map(|r| r.lockstep_us_p99), whole),
+                self.cell(|g| row(g).map(|r| r.acting_env_steps_per_sec), thousands),
                 f.missed_actions,
                 f.cpu_us_per_lock_step.env_server,
                 mbs(&f.cpu_us_per_lock_step.agents),
@@ -110,21 +142,18 @@ impl BenchReport {
             "\nTraining ({}, comm {}, defaults of `launcher up`; 4 agents: the first rollouts of `launcher up --agents 4 --env {}`):\n\n",
             self.env, self.comm, self.env
         ));
-        o.push_str("| agents | copies | env steps | env steps/s | PPO update ms, median (per agent) | updates per agent | time in updates | lock-step p50 / p99 µs | CPU µs per env step env-server; agents | peak RSS MB env-server; agents |\n");
+        o.push_str("| agents | copies | env steps | env steps/s | PPO update ms, median; per agent | updates per agent | time in updates | lock-step p50 / p99 µs | CPU µs per env step env-server; agents | peak RSS MB env-server; agents |\n");
         o.push_str("|---:|---:|---:|---:|---|---|---:|---|---|---|\n");
-        for f in &self.training {
+        for (i, f) in fig.training.iter().enumerate() {
+            let row = |f: &Figures| f.training.get(i).cloned();
             o.push_str(&format!(
-                "| {} | {} | {} | {} | {:.1} ({}) | {} | {:.0}% | {:.0} / {:.0} | {:.1}; {} | {:.0}; {} |\n",
+                "| {} | {} | {} | {} | {}; {} | {} | {:.0}% | {:.0} / {:.0} | {:.1}; {} | {:.0}; {} |\n",
                 f.agents,
                 f.copies,
                 thousands(f.env_steps as f64),
-                thousands(f.training_env_steps_per_sec),
-                f.ppo_update_ms,
-                f.ppo_update_ms_per_agent
-                    .iter()
-                    .map(|x| format!("{x:.1}"))
-                    .collect::<Vec<_>>()
-                    .join(" / "),
+                self.cell(|g| row(g).map(|r| r.training_env_steps_per_sec), thousands),
+                self.cell(|g| row(g).map(|r| r.ppo_update_ms), one),
+                tenths(&f.ppo_update_ms_per_agent),
                 f.updates_per_agent
                     .iter()
                     .map(|x| x.to_string())
@@ -134,23 +163,24 @@ impl BenchReport {
                 f.lockstep_us_p50,
                 f.lockstep_us_p99,
                 f.cpu_us_per_env_step.env_server,
-                f.cpu_us_per_env_step
-                    .agents
-                    .iter()
-                    .map(|x| format!("{x:.1}"))
-                    .collect::<Vec<_>>()
-                    .join(" / "),
+                tenths(&f.cpu_us_per_env_step.agents),
                 f.peak_rss_mb.env_server,
                 mbs(&f.peak_rss_mb.agents)
             ));
         }
-        let p = &self.peak_rss_mb;
+        let p = &fig.peak_rss_mb;
         o.push_str(&format!(
             "\nPeak resident memory (VmHWM), largest over the runs: launcher {:.0} MB, env-server {:.0} MB, agent {:.0} MB\n\n",
             p.launcher, p.env_server, p.agent
         ));
-        o.push_str("| target | agents | copies | measured | goal | result |\n");
-        o.push_str("|---|---:|---:|---:|---:|---|\n");
+        let several = self.repeat > 1;
+        if several {
+            o.push_str("| target | agents | copies | measured (median) | goal | result | runs that met it |\n");
+            o.push_str("|---|---:|---:|---:|---:|---|---:|\n");
+        } else {
+            o.push_str("| target | agents | copies | measured | goal | result |\n");
+            o.push_str("|---|---:|---:|---:|---:|---|\n");
+        }
         for t in &self.targets {
             let (measured, goal) = if t.kind == "max" {
                 (format!("{:.2}×", t.measured), format!("≤ {:.2}×", t.goal))
@@ -158,25 +188,29 @@ impl BenchReport {
                 (thousands(t.measured), format!("≥ {}", thousands(t.goal)))
             };
             o.push_str(&format!(
-                "| {} | {} | {} | {measured} | {goal} | {} |\n",
+                "| {} | {} | {} | {measured} | {goal} | {} |",
                 t.name,
                 t.agents,
                 t.copies,
                 if t.pass { "pass" } else { "FAIL" }
             ));
+            if several {
+                o.push_str(&format!(" {} of {} |", t.runs_passing, self.repeat));
+            }
+            o.push('\n');
         }
-        if let Some(f) = self
+        if let Some(f) = fig
             .acting
             .iter()
-            .find(|f| f.agents == self.zenoh_fanout.echoes && f.copies == 16)
+            .find(|f| f.agents == fig.zenoh_fanout.echoes && f.copies == 16)
         {
             o.push_str(&format!(
                 "\nLock-step p50 at {} agents, 16 copies, against the bus's fan-out floor: {:.2}× ({:.0} / {:.0} µs); the fan-out floor against the round trip: {:.2}×.\n",
                 f.agents,
-                f.lockstep_us_p50 / self.zenoh_fanout_us_p50.max(1e-9),
+                f.lockstep_us_p50 / fig.zenoh_fanout_us_p50.max(1e-9),
                 f.lockstep_us_p50,
-                self.zenoh_fanout_us_p50,
-                self.zenoh_fanout_us_p50 / self.zenoh_rtt_us_p50.max(1e-9)
+                fig.zenoh_fanout_us_p50,
+                fig.zenoh_fanout_us_p50 / fig.zenoh_rtt_us_p50.max(1e-9)
             ));
         }
         o.push_str(&format!("\nWall time {:.0} s.", self.wall_seconds));
