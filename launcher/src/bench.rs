@@ -9,9 +9,10 @@
 //! 2. acting only (agents started fresh, evaluation phase, nobody learns) on Bottleneck for
 //!    each agents × copies of the grid: the lock-step latency (obs published → all actions
 //!    in, measured by the env server) and env steps per second;
-//! 3. short training runs on Bottleneck with 2 agents: env steps per second over the
-//!    training phase (`summary.json`'s figure) and the PPO update time of each agent
-//!    (`time/update_ms` of its `metrics.csv`);
+//! 3. short training runs on Bottleneck with 2 agents, and the first rollouts of the
+//!    README's job (`launcher up --agents 4 --env bottleneck`, its default 64 copies): env
+//!    steps per second over the training phase (`summary.json`'s figure) and the PPO
+//!    update time of each agent (`time/update_ms` of its `metrics.csv`);
 //! 4. the peak resident memory (`VmHWM`) of every process: the env server reports its own
 //!    in `env-stats.json`; the agents' is sampled from `/proc` while they run.
 //!
@@ -20,25 +21,29 @@
 //! JSON keys (`--json`); [`BenchReport::table`] is the human form, with the targets of the
 //! issue next to the figures.
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::RecvTimeoutError;
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
-use std::thread::JoinHandle;
-use std::time::{Duration, Instant, SystemTime};
+use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use bus::zenoh::Wait;
-use env_server::cli::EnvArgs;
-use env_server::server::ServeReport;
-use protocol::{encode, Act, Control, Keys, Obs, Phase, Role};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
-use crate::progress::Progress;
-use crate::run::{self, Outcome, RunConfig};
+use crate::run;
 use crate::summary;
+
+mod procfs;
+mod rtt;
+mod runs;
+mod stats;
+mod table;
+
+use procfs::{kb_to_mb, vm_hwm_kb};
+pub use rtt::echo;
+use rtt::zenoh_rtt;
+use runs::{acting_run, training_run};
+use stats::Pick;
+use table::thousands;
 
 /// The environment every measurement runs on.
 const ENV: &str = "bottleneck";
@@ -68,7 +73,8 @@ pub struct BenchArgs {
     /// Seconds of each acting-only measurement [default: 4; --quick: 1.5].
     #[arg(long, value_name = "SECONDS")]
     pub acting_seconds: Option<f64>,
-    /// Env steps of each training measurement [default: 100000; --quick: 20000].
+    /// Env steps of each 2-agent training measurement [default: 100000; --quick: 20000]
+    /// (the 4-agent row trains for 3 rollouts, 2 with --quick).
     #[arg(long, value_name = "STEPS", value_parser = bus::parse_steps)]
     pub train_steps: Option<u64>,
     /// Timed round trips of the raw zenoh figure, the reference of the lock-step target
@@ -88,6 +94,10 @@ pub struct BenchArgs {
     /// progress watcher keeps the defaults.
     #[arg(long = "zenoh-config", value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
+    /// Run the whole bench (or --quick) this many times and report every figure's median
+    /// and its range over the runs; the targets are judged on the medians.
+    #[arg(long, value_name = "R", default_value_t = 1)]
+    pub repeat: usize,
 }
 
 /// Flags of the hidden `launcher zenoh-echo`: the far end of the raw round trip.
@@ -99,7 +109,8 @@ pub struct EchoArgs {
     /// The pinging process's endpoint.
     #[arg(long)]
     pub connect: String,
-    /// Length of each reply in bytes (at least 8: the ping's sequence number).
+    /// Length of each reply in bytes (at least 16: the ping's sequence number and, where
+    /// the ping asks for it, the echo's CPU time).
     #[arg(long)]
     pub pong_bytes: usize,
     /// Which agent's keys to answer on (the fan-out round trip starts one echo per agent).
@@ -135,7 +146,7 @@ pub struct Machine {
 }
 
 /// The raw round trip's setup.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct RttSetup {
     /// Echo processes pinged at once (1: the plain round trip).
     pub echoes: usize,
@@ -147,8 +158,19 @@ pub struct RttSetup {
     pub pong_bytes: usize,
 }
 
+/// CPU time (user + system, all threads) per round trip of the processes of a raw round
+/// trip, µs, over the timed round trips (getrusage in each process).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct RttCpu {
+    /// This process, which pinged, waited for the replies and timed them.
+    pub pinger: f64,
+    /// Each echo process (by agent key), which answered straight from its subscriber
+    /// callback: a receive and a put, the least a lock-step costs an agent on the bus.
+    pub echoes: Vec<f64>,
+}
+
 /// Peak resident memory of the processes of one run, MB (10^6 bytes).
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct RunRss {
     /// The env server (its own `VmHWM` at the end of the run).
     pub env_server: f64,
@@ -157,7 +179,7 @@ pub struct RunRss {
 }
 
 /// CPU time of the processes of one run.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct RunCpu {
     /// The env server.
     pub env_server: f64,
@@ -166,7 +188,7 @@ pub struct RunCpu {
 }
 
 /// One acting-only measurement.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct ActingFigure {
     /// Agents N.
     pub agents: usize,
@@ -187,12 +209,16 @@ pub struct ActingFigure {
     /// CPU time (user + system, all threads) per timed lock-step, µs: what the lock-step
     /// costs whatever else runs on the machine.
     pub cpu_us_per_lock_step: RunCpu,
+    /// `cpu_us_per_lock_step` of each process divided by the echo's CPU time per raw
+    /// round trip (`zenoh_rtt_cpu_us_per_round_trip.echoes[0]`): how many times the bus's
+    /// own floor each process spends per lock-step (0 where either was not measured).
+    pub cpu_multiple_of_echo: RunCpu,
     /// Peak resident memory of the run's processes.
     pub peak_rss_mb: RunRss,
 }
 
 /// One training measurement.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainingFigure {
     /// Agents N.
     pub agents: usize,
@@ -226,7 +252,7 @@ pub struct TrainingFigure {
 }
 
 /// The largest peak resident memory of each kind of process over the whole bench, MB.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct PeakRss {
     /// This process (the launcher, which also pinged and watched every run).
     pub launcher: f64,
@@ -253,6 +279,62 @@ pub struct Target {
     pub kind: String,
     /// Whether the figure meets the bound.
     pub pass: bool,
+    /// How many runs of the bench met the bound with their own figures (in a run's own
+    /// targets: 1 or 0).
+    pub runs_passing: usize,
+}
+
+/// The figures of one run of the bench; in [`BenchReport`] also their medians, minima and
+/// maxima over the runs, under the same keys.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Figures {
+    /// Median raw zenoh round trip, µs.
+    pub zenoh_rtt_us_p50: f64,
+    /// 99th percentile of the same, µs.
+    pub zenoh_rtt_us_p99: f64,
+    /// How the round trip was measured.
+    pub zenoh_rtt: RttSetup,
+    /// CPU time per round trip of the pinging and the echo process, µs.
+    pub zenoh_rtt_cpu_us_per_round_trip: RttCpu,
+    /// Median raw zenoh fan-out round trip: one ping to each of 2 echo processes, until
+    /// both replied, µs. The bus's own floor for a lock-step of 2 agents (no env, no
+    /// learner, no encoding).
+    pub zenoh_fanout_us_p50: f64,
+    /// 99th percentile of the same, µs.
+    pub zenoh_fanout_us_p99: f64,
+    /// How the fan-out round trip was measured.
+    pub zenoh_fanout: RttSetup,
+    /// CPU time per fan-out round of the pinging and each echo process, µs.
+    pub zenoh_fanout_cpu_us_per_round_trip: RttCpu,
+    /// Acting-only figures, one per agents × copies.
+    pub acting: Vec<ActingFigure>,
+    /// Training figures, one per agents × copies.
+    pub training: Vec<TrainingFigure>,
+    /// Largest peak resident memory per kind of process.
+    pub peak_rss_mb: PeakRss,
+}
+
+/// One run of the bench.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunReport {
+    /// Its figures.
+    #[serde(flatten)]
+    pub figures: Figures,
+    /// The targets, judged on this run's figures.
+    pub targets: Vec<Target>,
+    /// 1-minute load average when the run started.
+    pub loadavg_start: f64,
+    /// Wall time of the run, seconds.
+    pub wall_seconds: f64,
+}
+
+/// The smallest and the largest value of every figure over the runs.
+#[derive(Clone, Debug, Serialize)]
+pub struct Spread {
+    /// Every figure's minimum.
+    pub min: Figures,
+    /// Every figure's maximum.
+    pub max: Figures,
 }
 
 /// Everything `launcher bench` measured.
@@ -266,30 +348,69 @@ pub struct BenchReport {
     pub env: String,
     /// Communication mode of the agents.
     pub comm: String,
-    /// Median raw zenoh round trip, µs.
-    pub zenoh_rtt_us_p50: f64,
-    /// 99th percentile of the same, µs.
-    pub zenoh_rtt_us_p99: f64,
-    /// How the round trip was measured.
-    pub zenoh_rtt: RttSetup,
-    /// Median raw zenoh fan-out round trip: one ping to each of 2 echo processes, until
-    /// both replied, µs. The bus's own floor for a lock-step of 2 agents (no env, no
-    /// learner, no encoding).
-    pub zenoh_fanout_us_p50: f64,
-    /// 99th percentile of the same, µs.
-    pub zenoh_fanout_us_p99: f64,
-    /// How the fan-out round trip was measured.
-    pub zenoh_fanout: RttSetup,
-    /// Acting-only figures, one per agents × copies.
-    pub acting: Vec<ActingFigure>,
-    /// Training figures, one per copies.
-    pub training: Vec<TrainingFigure>,
-    /// Largest peak resident memory per kind of process.
-    pub peak_rss_mb: PeakRss,
-    /// The issue's targets.
+    /// How many times the bench ran (`--repeat`).
+    pub repeat: usize,
+    /// Every figure, the median over the runs (with one run, that run's own): the keys of
+    /// [`Figures`] at the top level.
+    #[serde(flatten)]
+    pub figures: Figures,
+    /// The range of every figure over the runs.
+    pub spread: Spread,
+    /// The issue's targets, judged on the medians.
     pub targets: Vec<Target>,
+    /// Each run's own figures and targets, in the order they ran.
+    pub runs: Vec<RunReport>,
     /// Wall time of the whole bench, seconds.
     pub wall_seconds: f64,
+}
+
+impl BenchReport {
+    /// The report of `runs` (at least one): every figure's median, minimum and maximum over
+    /// them, the targets judged on the medians.
+    fn of_runs(
+        machine: Machine,
+        quick: bool,
+        comm: &str,
+        runs: Vec<RunReport>,
+        wall_seconds: f64,
+    ) -> Result<Self> {
+        let values = runs
+            .iter()
+            .map(|r| serde_json::to_value(&r.figures))
+            .collect::<Result<Vec<_>, _>>()?;
+        let values: Vec<&serde_json::Value> = values.iter().collect();
+        let pick = |p: Pick| -> Result<Figures> {
+            serde_json::from_value(stats::combine(&values, p))
+                .context("combining the figures of the runs")
+        };
+        let figures = pick(Pick::Median)?;
+        let mut targets = targets(figures.zenoh_rtt_us_p50, &figures.acting, &figures.training);
+        for t in &mut targets {
+            t.runs_passing = runs
+                .iter()
+                .filter(|r| {
+                    r.targets.iter().any(|u| {
+                        u.name == t.name && u.agents == t.agents && u.copies == t.copies && u.pass
+                    })
+                })
+                .count();
+        }
+        Ok(Self {
+            machine,
+            quick,
+            env: ENV.into(),
+            comm: comm.into(),
+            repeat: runs.len(),
+            spread: Spread {
+                min: pick(Pick::Min)?,
+                max: pick(Pick::Max)?,
+            },
+            figures,
+            targets,
+            runs,
+            wall_seconds,
+        })
+    }
 }
 
 /// Lock-steps of a Bottleneck agent's rollout: the agent's default `--num-steps` for
@@ -297,41 +418,73 @@ pub struct BenchReport {
 /// shorter than one rollout has no update to time.
 const BOTTLENECK_ROLLOUT: u64 = 64;
 
+/// Team size of the README's job, `launcher up --agents 4 --env bottleneck`.
+const JOB_AGENTS: usize = 4;
+
+/// One training measurement of a plan.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct TrainRow {
+    agents: usize,
+    copies: usize,
+    /// Training budget, env steps.
+    steps: u64,
+}
+
 /// What one bench measures: the grids and the lengths of the phases.
 #[derive(Clone, Debug, PartialEq)]
 struct Plan {
+    repeat: usize,
     pings: usize,
     acting: Vec<(usize, usize)>,
     acting_seconds: f64,
-    training: Vec<(usize, usize)>,
-    train_steps: u64,
+    training: Vec<TrainRow>,
 }
 
 impl Plan {
     fn new(a: &BenchArgs) -> Result<Self> {
         crate::experiment::check_comm(&a.comm)?;
-        let (acting, training) = if a.quick {
-            (vec![(2, 16), (2, 64)], vec![(2, 64)])
+        let (acting, pairs): (Vec<_>, &[usize]) = if a.quick {
+            (vec![(2, 16), (2, 64)], &[64])
         } else {
             (
                 [2, 4]
                     .iter()
                     .flat_map(|&n| [1, 16, 64].map(|b| (n, b)))
                     .collect(),
-                vec![(2, 16), (2, 64)],
+                &[16, 64],
             )
         };
+        let train_steps = a
+            .train_steps
+            .unwrap_or(if a.quick { 20_000 } else { 100_000 });
+        // The README's job: a few PPO updates are enough for its steady rate.
+        let job_copies = crate::experiment::default_copies(ENV, JOB_AGENTS);
+        let job_rollouts = if a.quick { 2 } else { 3 };
+        let training = pairs
+            .iter()
+            .map(|&copies| TrainRow {
+                agents: 2,
+                copies,
+                steps: train_steps,
+            })
+            .chain([TrainRow {
+                agents: JOB_AGENTS,
+                copies: job_copies,
+                steps: job_rollouts * BOTTLENECK_ROLLOUT * job_copies as u64,
+            }])
+            .collect();
         let p = Self {
+            repeat: a.repeat,
             pings: a.pings.unwrap_or(5000),
             acting,
             acting_seconds: a.acting_seconds.unwrap_or(if a.quick { 1.5 } else { 4.0 }),
             training,
-            train_steps: a
-                .train_steps
-                .unwrap_or(if a.quick { 20_000 } else { 100_000 }),
         };
         if p.pings == 0 {
             bail!("--pings must be at least 1");
+        }
+        if p.repeat == 0 {
+            bail!("--repeat must be at least 1");
         }
         if !(p.acting_seconds.is_finite() && p.acting_seconds > 0.0 && p.acting_seconds <= 3600.0) {
             bail!(
@@ -339,15 +492,14 @@ impl Plan {
                 p.acting_seconds
             );
         }
-        let copies = p.training.iter().map(|t| t.1 as u64).max().unwrap_or(1);
+        let copies = pairs.iter().copied().max().unwrap_or(1) as u64;
         let rollout = BOTTLENECK_ROLLOUT * copies;
-        if p.train_steps < rollout {
+        if train_steps < rollout {
             bail!(
-                "--train-steps {} ends before the first PPO update at {copies} copies (a \
-                 Bottleneck rollout is {BOTTLENECK_ROLLOUT} lock-steps × {copies} copies = \
-                 {rollout} env steps), so no update time could be measured: give at least \
-                 {rollout}, better several rollouts",
-                p.train_steps
+                "--train-steps {train_steps} ends before the first PPO update at {copies} \
+                 copies (a Bottleneck rollout is {BOTTLENECK_ROLLOUT} lock-steps × {copies} \
+                 copies = {rollout} env steps), so no update time could be measured: give at \
+                 least {rollout}, better several rollouts"
             );
         }
         Ok(p)
@@ -365,6 +517,8 @@ struct Ctx<'a> {
     zenoh_config: Option<PathBuf>,
     comm: String,
     cancel: &'a Arc<AtomicBool>,
+    /// Which run of several this is (` run 2/3`), empty for a single run.
+    label: String,
     stage: usize,
     stages: usize,
 }
@@ -372,7 +526,10 @@ struct Ctx<'a> {
 impl Ctx<'_> {
     fn announce(&mut self, what: &str) {
         self.stage += 1;
-        eprintln!("bench [{}/{}] {what}", self.stage, self.stages);
+        eprintln!(
+            "bench{} [{}/{}] {what}",
+            self.label, self.stage, self.stages
+        );
     }
 }
 
@@ -411,10 +568,11 @@ pub fn run(a: &BenchArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         zenoh_config: a.zenoh_config.clone(),
         comm: a.comm.clone(),
         cancel,
+        label: String::new(),
         stage: 0,
         stages: plan.stages(),
     };
-    match measure(&plan, a.quick, &mut ctx) {
+    match measure_all(&plan, a.quick, &dir, &mut ctx) {
         Ok(report) => {
             if temporary {
                 let _ = std::fs::remove_dir_all(&dir);
@@ -435,14 +593,20 @@ pub fn run(a: &BenchArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     }
 }
 
-fn measure(plan: &Plan, quick: bool, ctx: &mut Ctx) -> Result<BenchReport> {
+/// Runs the bench `plan.repeat` times (each run in a folder of its own under `dir` when
+/// there are several) and combines the runs.
+fn measure_all(plan: &Plan, quick: bool, dir: &Path, ctx: &mut Ctx) -> Result<BenchReport> {
     let start = Instant::now();
     let loadavg_start = loadavg();
+    let what = if plan.repeat > 1 {
+        format!("{} runs of {} stages", plan.repeat, plan.stages())
+    } else {
+        format!("{} stages", plan.stages())
+    };
     eprintln!(
-        "bench: {} stages on {} CPUs (load average {loadavg_start:.2}); run folders in {}",
-        plan.stages(),
+        "bench: {what} on {} CPUs (load average {loadavg_start:.2}); run folders in {}",
         nproc(),
-        ctx.dir.display()
+        dir.display()
     );
     if loadavg_start > 0.5 * nproc() as f64 {
         eprintln!(
@@ -450,25 +614,78 @@ fn measure(plan: &Plan, quick: bool, ctx: &mut Ctx) -> Result<BenchReport> {
             nproc()
         );
     }
+    let mut runs = Vec::with_capacity(plan.repeat);
+    for i in 1..=plan.repeat {
+        if plan.repeat > 1 {
+            ctx.dir = dir.join(format!("run-{i}"));
+            ctx.label = format!(" run {i}/{}", plan.repeat);
+            std::fs::create_dir_all(&ctx.dir)
+                .with_context(|| format!("creating {}", ctx.dir.display()))?;
+        }
+        ctx.stage = 0;
+        runs.push(measure(plan, ctx)?);
+    }
+    let machine = Machine {
+        nproc: nproc(),
+        cpu_model: cpu_model(),
+        loadavg_start,
+        loadavg_end: loadavg(),
+        launcher_profile: if cfg!(debug_assertions) {
+            "debug"
+        } else {
+            "release"
+        }
+        .into(),
+        bin_dir: ctx.bin_dir.clone(),
+        zenoh_config: ctx.zenoh_config.clone(),
+        zenoh_runtime: std::env::var("ZENOH_RUNTIME").ok(),
+    };
+    BenchReport::of_runs(
+        machine,
+        quick,
+        &ctx.comm,
+        runs,
+        start.elapsed().as_secs_f64(),
+    )
+}
+
+/// One run of the bench, in `ctx.dir`.
+fn measure(plan: &Plan, ctx: &mut Ctx) -> Result<RunReport> {
+    let start = Instant::now();
+    let loadavg_start = loadavg();
     ctx.announce(&format!(
         "raw zenoh round trip, 2 processes on loopback, {} pings",
         plan.pings
     ));
-    let (rtt, rtt_setup) = zenoh_rtt(ctx, plan.pings, 1)?;
-    eprintln!("        p50 {:.0} µs, p99 {:.0} µs", rtt.p50, rtt.p99);
+    let (rtt, rtt_setup, rtt_cpu) = zenoh_rtt(ctx, plan.pings, 1)?;
+    eprintln!(
+        "        p50 {:.0} µs, p99 {:.0} µs; CPU per round trip: pinger {:.1} µs, echo {}",
+        rtt.p50,
+        rtt.p99,
+        rtt_cpu.pinger,
+        table::us_list(&rtt_cpu.echoes)
+    );
     ctx.announce(&format!(
         "raw zenoh fan-out round trip, 1 + 2 processes on loopback, {} rounds",
         plan.pings
     ));
-    let (fan, fan_setup) = zenoh_rtt(ctx, plan.pings, 2)?;
-    eprintln!("        p50 {:.0} µs, p99 {:.0} µs", fan.p50, fan.p99);
+    let (fan, fan_setup, fan_cpu) = zenoh_rtt(ctx, plan.pings, 2)?;
+    eprintln!(
+        "        p50 {:.0} µs, p99 {:.0} µs; CPU per round: pinger {:.1} µs, echoes {}",
+        fan.p50,
+        fan.p99,
+        fan_cpu.pinger,
+        table::us_list(&fan_cpu.echoes)
+    );
+    let echo_cpu = rtt_cpu.echoes.first().copied().unwrap_or(0.0);
     let mut acting = Vec::new();
     for &(n, b) in &plan.acting {
         ctx.announce(&format!(
             "acting only, {n} agents, {b} copies, {:.1} s",
             plan.acting_seconds
         ));
-        let f = acting_run(ctx, n, b, plan.acting_seconds)?;
+        let mut f = acting_run(ctx, n, b, plan.acting_seconds)?;
+        f.cpu_multiple_of_echo = multiple_of(&f.cpu_us_per_lock_step, echo_cpu);
         eprintln!(
             "        lock-step p50 {:.0} µs, p99 {:.0} µs; {} env steps/s",
             f.lockstep_us_p50,
@@ -478,12 +695,22 @@ fn measure(plan: &Plan, quick: bool, ctx: &mut Ctx) -> Result<BenchReport> {
         acting.push(f);
     }
     let mut training = Vec::new();
-    for &(n, b) in &plan.training {
+    for t in &plan.training {
+        let job = if t.agents == JOB_AGENTS {
+            format!(
+                " ({} rollouts of `launcher up --agents {JOB_AGENTS} --env {ENV}`)",
+                t.steps / (BOTTLENECK_ROLLOUT * t.copies as u64)
+            )
+        } else {
+            String::new()
+        };
         ctx.announce(&format!(
-            "training, {n} agents, {b} copies, {} env steps",
-            thousands(plan.train_steps as f64)
+            "training, {} agents, {} copies, {} env steps{job}",
+            t.agents,
+            t.copies,
+            thousands(t.steps as f64)
         ));
-        let f = training_run(ctx, n, b, plan.train_steps)?;
+        let f = training_run(ctx, t.agents, t.copies, t.steps)?;
         eprintln!(
             "        {} env steps/s; PPO update {:.1} ms",
             thousands(f.training_env_steps_per_sec),
@@ -504,37 +731,41 @@ fn measure(plan: &Plan, quick: bool, ctx: &mut Ctx) -> Result<BenchReport> {
         peak.agent = r.agents.iter().copied().fold(peak.agent, f64::max);
     }
     let targets = targets(rtt.p50, &acting, &training);
-    Ok(BenchReport {
-        machine: Machine {
-            nproc: nproc(),
-            cpu_model: cpu_model(),
-            loadavg_start,
-            loadavg_end: loadavg(),
-            launcher_profile: if cfg!(debug_assertions) {
-                "debug"
-            } else {
-                "release"
-            }
-            .into(),
-            bin_dir: ctx.bin_dir.clone(),
-            zenoh_config: ctx.zenoh_config.clone(),
-            zenoh_runtime: std::env::var("ZENOH_RUNTIME").ok(),
+    Ok(RunReport {
+        figures: Figures {
+            zenoh_rtt_us_p50: rtt.p50,
+            zenoh_rtt_us_p99: rtt.p99,
+            zenoh_rtt: rtt_setup,
+            zenoh_rtt_cpu_us_per_round_trip: rtt_cpu,
+            zenoh_fanout_us_p50: fan.p50,
+            zenoh_fanout_us_p99: fan.p99,
+            zenoh_fanout: fan_setup,
+            zenoh_fanout_cpu_us_per_round_trip: fan_cpu,
+            acting,
+            training,
+            peak_rss_mb: peak,
         },
-        quick,
-        env: ENV.into(),
-        comm: ctx.comm.clone(),
-        zenoh_rtt_us_p50: rtt.p50,
-        zenoh_rtt_us_p99: rtt.p99,
-        zenoh_rtt: rtt_setup,
-        zenoh_fanout_us_p50: fan.p50,
-        zenoh_fanout_us_p99: fan.p99,
-        zenoh_fanout: fan_setup,
-        acting,
-        training,
-        peak_rss_mb: peak,
         targets,
+        loadavg_start,
         wall_seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// Each process's CPU time in `cpu` as a multiple of `unit` (0 where either is 0 or not
+/// finite: not measured).
+fn multiple_of(cpu: &RunCpu, unit: f64) -> RunCpu {
+    let x = |c: f64| {
+        let m = c / unit;
+        if c > 0.0 && m.is_finite() {
+            m
+        } else {
+            0.0
+        }
+    };
+    RunCpu {
+        env_server: x(cpu.env_server),
+        agents: cpu.agents.iter().map(|&c| x(c)).collect(),
+    }
 }
 
 fn targets(rtt_p50: f64, acting: &[ActingFigure], training: &[TrainingFigure]) -> Vec<Target> {
@@ -549,6 +780,7 @@ fn targets(rtt_p50: f64, acting: &[ActingFigure], training: &[TrainingFigure]) -
             goal: TARGET_LOCKSTEP_RATIO,
             kind: "max".into(),
             pass: ratio <= TARGET_LOCKSTEP_RATIO,
+            runs_passing: usize::from(ratio <= TARGET_LOCKSTEP_RATIO),
         });
     }
     if let Some(f) = acting.iter().find(|f| f.agents == 2 && f.copies == 64) {
@@ -560,6 +792,7 @@ fn targets(rtt_p50: f64, acting: &[ActingFigure], training: &[TrainingFigure]) -
             goal: TARGET_ACTING,
             kind: "min".into(),
             pass: f.acting_env_steps_per_sec >= TARGET_ACTING,
+            runs_passing: usize::from(f.acting_env_steps_per_sec >= TARGET_ACTING),
         });
     }
     if let Some(f) = training.iter().filter(|f| f.agents == 2).max_by(|x, y| {
@@ -574,745 +807,14 @@ fn targets(rtt_p50: f64, acting: &[ActingFigure], training: &[TrainingFigure]) -
             goal: TARGET_TRAINING,
             kind: "min".into(),
             pass: f.training_env_steps_per_sec >= TARGET_TRAINING,
+            runs_passing: usize::from(f.training_env_steps_per_sec >= TARGET_TRAINING),
         });
     }
     out
 }
 
 // ---------------------------------------------------------------------------------------
-// The raw round trip.
-
-/// Median and 99th percentile of a set of samples.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-struct Percentiles {
-    p50: f64,
-    p99: f64,
-}
-
-/// Nearest-rank percentiles (the env server's rule: index round((n − 1)·p)).
-fn percentiles(samples: &mut [f64]) -> Percentiles {
-    if samples.is_empty() {
-        return Percentiles::default();
-    }
-    samples.sort_unstable_by(f64::total_cmp);
-    let q = |p: f64| samples[((samples.len() - 1) as f64 * p).round() as usize];
-    Percentiles {
-        p50: q(0.5),
-        p99: q(0.99),
-    }
-}
-
-/// A child process that is killed and reaped when dropped.
-struct Reaped(Child);
-
-impl Drop for Reaped {
-    fn drop(&mut self) {
-        if let Ok(None) = self.0.try_wait() {
-            let _ = self.0.kill();
-        }
-        let _ = self.0.wait();
-    }
-}
-
-/// Sizes of a lock-step's payloads: an observation of `agents` agents' Bottleneck with
-/// `copies` copies, and the action message that answers it.
-fn payload_sizes(agents: usize, copies: usize) -> Result<(usize, usize)> {
-    let spec = EnvArgs::named(ENV, Some(agents)).to_config()?.spec();
-    let obs = Obs {
-        step: 1,
-        phase: Phase::Eval,
-        obs: vec![0; copies * spec.obs_dim],
-        rewards: vec![0.0; copies],
-        dones: vec![false; copies],
-        successes: vec![false; copies],
-        truncated: vec![false; copies],
-        final_obs: Vec::new(),
-        missed: false,
-    };
-    let act = Act {
-        step: 1,
-        actions: vec![0; copies],
-    };
-    Ok((encode(&obs).len(), encode(&act).len()))
-}
-
-/// Times `pings` round trips to `echoes` `launcher zenoh-echo` children (1: the plain
-/// round trip; 2: the fan-out of a 2-agent lock-step): each round puts one ping on every
-/// echo's observation key of a bench-only run and ends when every echo has replied on its
-/// action key. Bytes only (the first 8 carry a sequence number), published with the
-/// lock-step publishers' settings; the clock starts when the last put returns (as the env
-/// server's lock-step clock does) and stops when the last reply reaches the main thread
-/// through a channel (as actions reach the env server's step loop).
-fn zenoh_rtt(ctx: &Ctx, pings: usize, echoes: usize) -> Result<(Percentiles, RttSetup)> {
-    let (ping_bytes, pong_bytes) = payload_sizes(2, 16)?;
-    let keys = Keys::new(&format!("bench-rtt-{:08x}", rand::random::<u32>()))?;
-    let endpoint = format!(
-        "tcp/127.0.0.1:{}",
-        bus::free_port().context("finding a free port")?
-    );
-    let session = bus::open(&bus::ZenohArgs {
-        config: ctx.zenoh_config.clone(),
-        listen: vec![endpoint.clone()],
-        ..Default::default()
-    })
-    .context("opening the bench's zenoh session")?;
-    let shape = PingShape {
-        pings,
-        echoes,
-        ping_bytes,
-        pong_bytes,
-    };
-    let result = ping_echo(ctx, &session, &keys, &endpoint, &shape);
-    bus::close(session, Duration::from_secs(1));
-    let mut samples = result?;
-    Ok((
-        percentiles(&mut samples),
-        RttSetup {
-            echoes,
-            samples: pings,
-            ping_bytes,
-            pong_bytes,
-        },
-    ))
-}
-
-/// What [`ping_echo`] sends.
-struct PingShape {
-    pings: usize,
-    echoes: usize,
-    ping_bytes: usize,
-    pong_bytes: usize,
-}
-
-fn ping_echo(
-    ctx: &Ctx,
-    session: &bus::zenoh::Session,
-    keys: &Keys,
-    endpoint: &str,
-    shape: &PingShape,
-) -> Result<Vec<f64>> {
-    let n = shape.echoes;
-    let (tx, rx) = std::sync::mpsc::channel::<(usize, u64)>();
-    let mut replies = Vec::with_capacity(n);
-    for k in 0..n {
-        let tx = tx.clone();
-        replies.push(
-            session
-                .declare_subscriber(keys.act(k))
-                .callback(move |sample| {
-                    if let Some(seq) = read_seq(&sample.payload().to_bytes()) {
-                        let _ = tx.send((k, seq));
-                    }
-                })
-                .wait()
-                .map_err(z)?,
-        );
-    }
-    let up = Arc::new(std::sync::Mutex::new(vec![false; n]));
-    let u = up.clone();
-    let _watch = bus::watch_agents(session, keys, n, move |k, alive| {
-        if let Ok(mut u) = u.lock() {
-            u[k] = alive;
-        }
-    })?;
-    let all_up = || up.lock().map(|u| u.iter().all(|&a| a)).unwrap_or(false);
-    let publishers = (0..n)
-        .map(|k| bus::publisher(session, keys.obs(k)))
-        .collect::<bus::Result<Vec<_>>>()?;
-    let control = bus::publisher(session, keys.control())?;
-
-    let exe = std::env::current_exe().context("locating the launcher binary")?;
-    let mut children = Vec::with_capacity(n);
-    let mut logs = Vec::with_capacity(n);
-    for k in 0..n {
-        let log = ctx.dir.join(format!("zenoh-echo-{n}-{k}.log"));
-        let out =
-            std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
-        let mut cmd = Command::new(&exe);
-        cmd.args([
-            "zenoh-echo",
-            "--run",
-            keys.run(),
-            "--connect",
-            endpoint,
-            "--agent",
-            &k.to_string(),
-            "--pong-bytes",
-            &shape.pong_bytes.to_string(),
-        ]);
-        if let Some(c) = &ctx.zenoh_config {
-            cmd.arg("--zenoh-config").arg(c);
-        }
-        children.push(Reaped(
-            cmd.stdin(Stdio::null())
-                .stdout(out.try_clone()?)
-                .stderr(out)
-                .spawn()
-                .context("starting a zenoh echo process")?,
-        ));
-        logs.push(log);
-    }
-    let joined = Instant::now();
-    while !all_up() {
-        if ctx.cancel.load(Ordering::Relaxed) {
-            bail!("interrupted");
-        }
-        for (child, log) in children.iter_mut().zip(&logs) {
-            if let Ok(Some(status)) = child.0.try_wait() {
-                bail!(
-                    "a zenoh echo process exited at start ({status}):\n{}",
-                    run::tail(log, 20)
-                );
-            }
-        }
-        if joined.elapsed() > Duration::from_secs(30) {
-            bail!("the zenoh echo processes did not appear on the bus within 30 s");
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-
-    let mut ping = vec![0u8; shape.ping_bytes.max(8)];
-    let mut seq = 0u64;
-    let mut round = |seq: u64, timeout: Duration| -> Result<Option<Instant>> {
-        ping[..8].copy_from_slice(&seq.to_le_bytes());
-        for p in &publishers {
-            p.put(ping.clone()).wait().map_err(z)?;
-        }
-        let sent = Instant::now();
-        Ok(await_all(&rx, n, seq, timeout)?.then_some(sent))
-    };
-    // Warm-up: a ping may be lost while the declarations are still propagating, so an
-    // unanswered round is sent again.
-    let mut answered = 0;
-    while answered < WARMUP_PINGS {
-        if ctx.cancel.load(Ordering::Relaxed) {
-            bail!("interrupted");
-        }
-        if joined.elapsed() > Duration::from_secs(60) {
-            bail!(
-                "the zenoh echo processes answered only {answered} of the first rounds within 60 s"
-            );
-        }
-        seq += 1;
-        if round(seq, Duration::from_millis(500))?.is_some() {
-            answered += 1;
-        }
-    }
-    let mut samples = Vec::with_capacity(shape.pings);
-    for _ in 0..shape.pings {
-        if ctx.cancel.load(Ordering::Relaxed) {
-            bail!("interrupted");
-        }
-        seq += 1;
-        let Some(sent) = round(seq, Duration::from_secs(2))? else {
-            bail!("the zenoh echo processes did not all answer ping {seq} within 2 s");
-        };
-        samples.push(sent.elapsed().as_secs_f64() * 1e6);
-    }
-    bus::put(
-        &control,
-        &encode(&Control::Shutdown {
-            reason: "bench done".into(),
-        }),
-    );
-    let end = Instant::now();
-    while end.elapsed() < Duration::from_secs(3) {
-        if children
-            .iter_mut()
-            .all(|c| matches!(c.0.try_wait(), Ok(Some(_))))
-        {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    Ok(samples)
-}
-
-fn z(e: impl std::fmt::Display) -> anyhow::Error {
-    anyhow::anyhow!("zenoh: {e}")
-}
-
-/// Waits until each of the `n` echoes has sent the reply numbered `seq` (older ones are
-/// skipped); false on timeout.
-fn await_all(
-    rx: &std::sync::mpsc::Receiver<(usize, u64)>,
-    n: usize,
-    seq: u64,
-    timeout: Duration,
-) -> Result<bool> {
-    let end = Instant::now() + timeout;
-    let mut got = 0u64;
-    let all = (1u64 << n) - 1;
-    while got != all {
-        let left = end.saturating_duration_since(Instant::now());
-        match rx.recv_timeout(left) {
-            Ok((k, s)) if s == seq && k < n => got |= 1 << k,
-            Ok(_) => {}
-            Err(RecvTimeoutError::Timeout) => return Ok(false),
-            Err(RecvTimeoutError::Disconnected) => bail!("the reply subscription closed"),
-        }
-    }
-    Ok(true)
-}
-
-fn read_seq(bytes: &[u8]) -> Option<u64> {
-    let head: [u8; 8] = bytes.get(..8)?.try_into().ok()?;
-    Some(u64::from_le_bytes(head))
-}
-
-/// `launcher zenoh-echo`: answers every ping on agent `--agent`'s observation key of run `--run`
-/// with `--pong-bytes` bytes on its action key, straight from the subscriber callback;
-/// leaves at the run's shutdown message, a signal, or after `--lifetime-s`.
-pub fn echo(a: &EchoArgs, cancel: &AtomicBool) -> Result<()> {
-    let keys = Keys::new(&a.run)?;
-    let session = bus::open(&bus::ZenohArgs {
-        config: a.zenoh_config.clone(),
-        connect: vec![a.connect.clone()],
-        ..Default::default()
-    })
-    .context("opening the zenoh session")?;
-    let publisher = Arc::new(bus::publisher(&session, keys.act(a.agent))?);
-    let pong_len = a.pong_bytes.max(8);
-    let p = publisher.clone();
-    let pings = session
-        .declare_subscriber(keys.obs(a.agent))
-        .callback(move |sample| {
-            let mut pong = vec![0u8; pong_len];
-            if let Some(seq) = read_seq(&sample.payload().to_bytes()) {
-                pong[..8].copy_from_slice(&seq.to_le_bytes());
-            }
-            if let Err(e) = p.put(pong).wait() {
-                tracing::warn!(error = %e, "echo reply failed");
-            }
-        })
-        .wait()
-        .map_err(z)?;
-    let done = Arc::new(AtomicBool::new(false));
-    let d = done.clone();
-    let faults = Arc::new(bus::FaultLog::new("zenoh-echo", Duration::from_secs(2)));
-    let _control = bus::subscribe(
-        &session,
-        keys.control(),
-        protocol::Expect::default(),
-        faults,
-        move |_, _: Control| d.store(true, Ordering::Relaxed),
-    )?;
-    let token = bus::alive(&session, keys.alive(Role::Agent(a.agent)))?;
-    let start = Instant::now();
-    let lifetime = Duration::from_secs(a.lifetime_s);
-    while !cancel.load(Ordering::Relaxed)
-        && !done.load(Ordering::Relaxed)
-        && start.elapsed() < lifetime
-    {
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    drop(token);
-    drop(pings);
-    bus::close(session, Duration::from_secs(1));
-    Ok(())
-}
-
-// ---------------------------------------------------------------------------------------
-// Acting and training runs.
-
-fn endpoint() -> Result<String> {
-    Ok(format!(
-        "tcp/127.0.0.1:{}",
-        bus::free_port().context("finding a free port")?
-    ))
-}
-
-fn run_config(ctx: &Ctx, name: &str, agents: usize, copies: usize) -> Result<RunConfig> {
-    let run_dir = ctx.dir.join(name);
-    let zenoh_arg = ctx
-        .zenoh_config
-        .as_ref()
-        .map(|c| format!("--zenoh-config={}", c.display()));
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    Ok(RunConfig {
-        run_id: format!("bench-{name}-{:08x}", rand::random::<u32>()),
-        env: EnvArgs::named(ENV, Some(agents)),
-        agents,
-        comm: ctx.comm.clone(),
-        steps: 0,
-        copies,
-        seed: 0,
-        eval_episodes: 0,
-        listen: endpoint()?,
-        agent_listen: (0..agents).map(|_| endpoint()).collect::<Result<_>>()?,
-        run_dir,
-        agent_args: zenoh_arg.clone().into_iter().collect(),
-        env_args: zenoh_arg.into_iter().collect(),
-        resume: false,
-        bin_dir: ctx.bin_dir.clone(),
-        env_out: None,
-        faults: Default::default(),
-        build: bus::build_info::current(),
-    })
-}
-
-/// What one launched run left behind.
-struct Launched {
-    /// The env server's `env-stats.json`.
-    report: ServeReport,
-    /// Each agent's peak resident memory, MB, by id.
-    agent_rss: Vec<f64>,
-    /// CPU seconds (user + system) of the env server and of each agent within the
-    /// measured phase: the window of wall time that ended when the env server wrote its
-    /// report and lasted as long as the phase (0 where the samples do not cover it).
-    cpu: RunCpu,
-}
-
-/// Runs `cfg` as `launcher up` would (a quiet progress watcher on the bus included) while
-/// sampling the memory and CPU time of the children; their CPU time is measured over the
-/// last `phase(report)` seconds before the env server wrote its report.
-fn launch(ctx: &Ctx, cfg: &RunConfig, phase: fn(&ServeReport) -> f64) -> Result<Launched> {
-    summary::write_json(&cfg.run_dir.join("config.json"), cfg)?;
-    let keys = Keys::new(&cfg.run_id)?;
-    let session = bus::open(&bus::ZenohArgs {
-        connect: vec![cfg.listen.clone()],
-        ..Default::default()
-    })
-    .ok();
-    let sampler = Sampler::start(1 + cfg.agents);
-    let mut progress = Progress::new(session.as_ref(), &keys, cfg.steps, cfg.eval_episodes, true);
-    let outcome = run::launch(cfg, ctx.cancel, &mut progress);
-    drop(progress);
-    let procs = sampler.stop();
-    if let Some(s) = session {
-        bus::close(s, Duration::from_secs(1));
-    }
-    if outcome? == Outcome::Interrupted {
-        bail!("interrupted");
-    }
-    let path = cfg.run_dir.join("env-stats.json");
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let report: ServeReport =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-    // The report is written the moment the measured phase ends.
-    let secs = phase(&report);
-    let window = std::fs::metadata(&path)
-        .and_then(|m| m.modified())
-        .ok()
-        .and_then(|end| {
-            let len = Duration::try_from_secs_f64(secs).ok()?;
-            Some((end.checked_sub(len)?, end))
-        });
-    let mut agent_rss = vec![0.0; cfg.agents];
-    let mut cpu = RunCpu {
-        env_server: 0.0,
-        agents: vec![0.0; cfg.agents],
-    };
-    for p in procs.values() {
-        let used = window.and_then(|(a, b)| Some(cpu_at(&p.cpu, b)? - cpu_at(&p.cpu, a)?));
-        match p.kind {
-            Some(ChildKind::Agent(k)) if k < cfg.agents => {
-                agent_rss[k] = kb_to_mb(p.kb).max(agent_rss[k]);
-                cpu.agents[k] = used.unwrap_or(0.0);
-            }
-            Some(_) => cpu.env_server = used.unwrap_or(0.0),
-            None => {}
-        }
-    }
-    Ok(Launched {
-        report,
-        agent_rss,
-        cpu,
-    })
-}
-
-/// CPU seconds at time `t`, interpolated linearly between the samples around it; `None`
-/// when `t` is outside the samples.
-fn cpu_at(samples: &[(SystemTime, f64)], t: SystemTime) -> Option<f64> {
-    let i = samples.iter().position(|(at, _)| *at >= t)?;
-    let (t1, c1) = samples[i];
-    if i == 0 {
-        return (t1 == t).then_some(c1);
-    }
-    let (t0, c0) = samples[i - 1];
-    let span = t1.duration_since(t0).ok()?.as_secs_f64();
-    let part = t.duration_since(t0).ok()?.as_secs_f64();
-    Some(if span > 0.0 {
-        c0 + (c1 - c0) * part / span
-    } else {
-        c1
-    })
-}
-
-fn acting_run(ctx: &Ctx, agents: usize, copies: usize, seconds: f64) -> Result<ActingFigure> {
-    let mut cfg = run_config(ctx, &format!("acting-{agents}a-{copies}c"), agents, copies)?;
-    // Fresh agents in the evaluation phase: they act (and speak) but never learn; the
-    // episode count is out of reach, the time limit ends the phase.
-    cfg.eval_episodes = 1_000_000_000;
-    cfg.env_args
-        .extend(["--eval-seconds".into(), seconds.to_string()]);
-    let l = launch(ctx, &cfg, |r| r.eval_seconds)?;
-    let r = &l.report;
-    if r.eval_lock_steps == 0 || r.eval_seconds <= 0.0 || r.lockstep.samples == 0 {
-        bail!(
-            "the acting run {} timed nothing (lock-steps {}, {} s)",
-            cfg.run_dir.display(),
-            r.eval_lock_steps,
-            r.eval_seconds
-        );
-    }
-    Ok(ActingFigure {
-        agents,
-        copies,
-        lock_steps: r.eval_lock_steps,
-        seconds: r.eval_seconds,
-        lockstep_us_p50: r.lockstep.p50_us,
-        lockstep_us_p99: r.lockstep.p99_us,
-        acting_env_steps_per_sec: (r.eval_lock_steps * copies as u64) as f64 / r.eval_seconds,
-        missed_actions: r.counters.missed_actions.iter().sum(),
-        cpu_us_per_lock_step: RunCpu {
-            env_server: l.cpu.env_server * 1e6 / r.eval_lock_steps as f64,
-            agents: l
-                .cpu
-                .agents
-                .iter()
-                .map(|c| c * 1e6 / r.eval_lock_steps as f64)
-                .collect(),
-        },
-        peak_rss_mb: RunRss {
-            env_server: kb_to_mb(r.peak_rss_kb),
-            agents: l.agent_rss.clone(),
-        },
-    })
-}
-
-fn training_run(ctx: &Ctx, agents: usize, copies: usize, steps: u64) -> Result<TrainingFigure> {
-    let mut cfg = run_config(ctx, &format!("train-{agents}a-{copies}c"), agents, copies)?;
-    cfg.steps = steps;
-    let start = Instant::now();
-    let Launched {
-        report: r,
-        agent_rss,
-        cpu,
-    } = launch(ctx, &cfg, |r| r.train_seconds)?;
-    let per_step = |c: f64| c * 1e6 / r.train_env_steps.max(1) as f64;
-    // The same figure `launcher up` reports, from the same file.
-    let s = summary::write(&cfg, start.elapsed().as_secs_f64())?;
-    let mut all = Vec::new();
-    let mut per_agent = Vec::new();
-    let mut updates = Vec::new();
-    let mut share = 0.0;
-    for k in 0..agents {
-        let path = cfg.run_dir.join(format!("agent-{k}")).join("metrics.csv");
-        let text = std::fs::read_to_string(&path)
-            .with_context(|| format!("reading {}", path.display()))?;
-        let mut ms = csv_column(&text, "time/update_ms")
-            .with_context(|| format!("{} has no time/update_ms column", path.display()))?;
-        if ms.is_empty() {
-            bail!("{} has no update rows", path.display());
-        }
-        share += ms.iter().sum::<f64>() / 1e3 / r.train_seconds.max(1e-9);
-        all.extend_from_slice(&ms);
-        updates.push(ms.len() as u64);
-        per_agent.push(percentiles(&mut ms).p50);
-    }
-    Ok(TrainingFigure {
-        agents,
-        copies,
-        env_steps: s.env_steps,
-        seconds: r.train_seconds,
-        training_env_steps_per_sec: s.env_steps_per_sec,
-        ppo_update_ms: percentiles(&mut all).p50,
-        ppo_update_ms_per_agent: per_agent,
-        updates_per_agent: updates,
-        update_share: share / agents.max(1) as f64,
-        lockstep_us_p50: r.lockstep.p50_us,
-        lockstep_us_p99: r.lockstep.p99_us,
-        missed_actions: r.counters.missed_actions.iter().sum(),
-        cpu_us_per_env_step: RunCpu {
-            env_server: per_step(cpu.env_server),
-            agents: cpu.agents.iter().map(|&c| per_step(c)).collect(),
-        },
-        peak_rss_mb: RunRss {
-            env_server: kb_to_mb(r.peak_rss_kb),
-            agents: agent_rss,
-        },
-    })
-}
-
-/// The finite values of column `name` of a CSV text with a header line (empty cells, as
-/// `metrics.csv` writes NaN, are skipped); `None` without such a column.
-fn csv_column(text: &str, name: &str) -> Option<Vec<f64>> {
-    let mut lines = text.lines();
-    let col = lines.next()?.split(',').position(|c| c == name)?;
-    Some(
-        lines
-            .filter_map(|l| l.split(',').nth(col)?.trim().parse::<f64>().ok())
-            .filter(|v| v.is_finite())
-            .collect(),
-    )
-}
-
-// ---------------------------------------------------------------------------------------
-// Peak resident memory.
-
-/// What a child process runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum ChildKind {
-    /// An agent with this `--id`.
-    Agent(usize),
-    /// Anything else (the env server).
-    Other,
-}
-
-/// What the sampler saw of one child process.
-#[derive(Clone, Debug, Default)]
-struct ProcSamples {
-    /// `None` until the child has exec'd its binary (a fresh fork still runs ours).
-    kind: Option<ChildKind>,
-    /// Peak resident memory, KiB.
-    kb: u64,
-    /// (when, CPU seconds so far), every sample while it ran.
-    cpu: Vec<(SystemTime, f64)>,
-}
-
-/// Samples `VmHWM` and the CPU time of this process's children every 50 ms on a thread
-/// of its own (`VmHWM` is a high-water mark, so a sample just before the exit is the peak
-/// up to then).
-struct Sampler {
-    stop: Arc<AtomicBool>,
-    handle: JoinHandle<BTreeMap<u32, ProcSamples>>,
-}
-
-impl Sampler {
-    /// Starts sampling; the children are looked up in /proc until `expected` are found.
-    fn start(expected: usize) -> Self {
-        let stop = Arc::new(AtomicBool::new(false));
-        let s = stop.clone();
-        let handle = std::thread::spawn(move || {
-            let me = std::process::id();
-            let own = std::fs::read("/proc/self/cmdline").unwrap_or_default();
-            let tick = clock_tick();
-            let mut procs: BTreeMap<u32, ProcSamples> = BTreeMap::new();
-            while !s.load(Ordering::Relaxed) {
-                if procs.len() < expected {
-                    for pid in children_of(me) {
-                        procs.entry(pid).or_default();
-                    }
-                }
-                for (pid, p) in procs.iter_mut() {
-                    if p.kind.is_none() {
-                        p.kind = std::fs::read(format!("/proc/{pid}/cmdline"))
-                            .ok()
-                            .and_then(|c| classify(&c, &own));
-                    }
-                    if p.kind.is_none() {
-                        continue;
-                    }
-                    if let Some(kb) = vm_hwm_kb(&pid.to_string()) {
-                        p.kb = p.kb.max(kb);
-                    }
-                    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"));
-                    if let Some(ticks) = stat.ok().as_deref().and_then(cpu_ticks) {
-                        p.cpu.push((SystemTime::now(), ticks as f64 / tick));
-                    }
-                }
-                std::thread::sleep(Duration::from_millis(50));
-            }
-            procs
-        });
-        Self { stop, handle }
-    }
-
-    /// Stops sampling and returns what was seen, by pid.
-    fn stop(self) -> BTreeMap<u32, ProcSamples> {
-        self.stop.store(true, Ordering::Relaxed);
-        self.handle.join().unwrap_or_default()
-    }
-}
-
-/// Clock ticks per second of the CPU times in /proc/<pid>/stat.
-fn clock_tick() -> f64 {
-    // SAFETY: sysconf only reads a configuration value.
-    let t = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
-    if t > 0 {
-        t as f64
-    } else {
-        100.0
-    }
-}
-
-/// utime + stime (clock ticks, every thread of the process) in the text of
-/// /proc/<pid>/stat.
-fn cpu_ticks(stat: &str) -> Option<u64> {
-    let rest = &stat[stat.rfind(')')? + 1..];
-    let mut f = rest.split_whitespace().skip(11);
-    let utime: u64 = f.next()?.parse().ok()?;
-    let stime: u64 = f.next()?.parse().ok()?;
-    Some(utime + stime)
-}
-
-/// Pids whose parent is `parent` (from /proc/<pid>/stat).
-fn children_of(parent: u32) -> Vec<u32> {
-    let Ok(dir) = std::fs::read_dir("/proc") else {
-        return Vec::new();
-    };
-    dir.filter_map(|e| e.ok()?.file_name().to_str()?.parse::<u32>().ok())
-        .filter(|pid| {
-            std::fs::read_to_string(format!("/proc/{pid}/stat"))
-                .ok()
-                .and_then(|s| parent_pid(&s))
-                == Some(parent)
-        })
-        .collect()
-}
-
-/// The parent pid in the text of /proc/<pid>/stat (`pid (comm) state ppid …`; the command
-/// name may hold spaces and parentheses, so the fields are read after the last `)`).
-fn parent_pid(stat: &str) -> Option<u32> {
-    let rest = &stat[stat.rfind(')')? + 1..];
-    rest.split_whitespace().nth(1)?.parse().ok()
-}
-
-/// What a child runs, from its NUL-separated command line: an `agent` binary with its
-/// `--id`, or something else; `None` while it is still a fork of this process (`own`, our
-/// command line) or has no command line.
-fn classify(cmdline: &[u8], own: &[u8]) -> Option<ChildKind> {
-    if cmdline.is_empty() || cmdline == own {
-        return None;
-    }
-    let args: Vec<&[u8]> = cmdline.split(|&b| b == 0).collect();
-    let exe = Path::new(std::str::from_utf8(args.first()?).ok()?);
-    if exe.file_name().is_none_or(|n| n != "agent") {
-        return Some(ChildKind::Other);
-    }
-    let id = args
-        .iter()
-        .position(|a| *a == b"--id")
-        .and_then(|i| std::str::from_utf8(args.get(i + 1)?).ok()?.parse().ok());
-    Some(id.map_or(ChildKind::Other, ChildKind::Agent))
-}
-
-/// `VmHWM` of /proc/<pid>/status in KiB (`pid` may be `self`); `None` when the process is
-/// gone, a zombie, or the kernel does not say.
-fn vm_hwm_kb(pid: &str) -> Option<u64> {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    status_kb(&s, "VmHWM:")
-}
-
-fn status_kb(status: &str, field: &str) -> Option<u64> {
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix(field))?
-        .trim()
-        .trim_end_matches("kB")
-        .trim()
-        .parse()
-        .ok()
-}
-
-fn kb_to_mb(kb: u64) -> f64 {
-    kb as f64 * 1024.0 / 1e6
-}
-
-// ---------------------------------------------------------------------------------------
-// The machine and the human output.
+// The machine.
 
 fn nproc() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -1337,246 +839,9 @@ fn loadavg() -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-/// `1234567.8` → `1,234,568`.
-fn thousands(x: f64) -> String {
-    if !x.is_finite() {
-        return "–".into();
-    }
-    let digits = format!("{:.0}", x.abs());
-    let mut out = String::new();
-    for (i, c) in digits.chars().enumerate() {
-        if i > 0 && (digits.len() - i).is_multiple_of(3) {
-            out.push(',');
-        }
-        out.push(c);
-    }
-    if x < 0.0 && digits != "0" {
-        out.insert(0, '-');
-    }
-    out
-}
-
-fn mbs(xs: &[f64]) -> String {
-    xs.iter()
-        .map(|x| format!("{x:.0}"))
-        .collect::<Vec<_>>()
-        .join(" / ")
-}
-
-impl BenchReport {
-    /// The figures as Markdown tables, the machine first and the targets last.
-    pub fn table(&self) -> String {
-        let m = &self.machine;
-        let mut o = String::new();
-        o.push_str(&format!(
-            "launcher bench{}: {} CPUs ({}), load average {:.2} at the start and {:.2} at the end; launcher {} build; binaries from {}\n\n",
-            if self.quick { " --quick" } else { "" },
-            m.nproc,
-            m.cpu_model,
-            m.loadavg_start,
-            m.loadavg_end,
-            m.launcher_profile,
-            m.bin_dir.display()
-        ));
-        o.push_str(&format!(
-            "Raw zenoh round trip, 2 processes on loopback, one in flight ({} timed; {} B out, {} B back): p50 {:.0} µs, p99 {:.0} µs\n\n",
-            self.zenoh_rtt.samples,
-            self.zenoh_rtt.ping_bytes,
-            self.zenoh_rtt.pong_bytes,
-            self.zenoh_rtt_us_p50,
-            self.zenoh_rtt_us_p99
-        ));
-        o.push_str(&format!(
-            "Raw zenoh fan-out round trip, one ping to each of {} echo processes until all replied ({} timed, same bytes): p50 {:.0} µs, p99 {:.0} µs (the bus's own floor for a lock-step of {} agents)\n\n",
-            self.zenoh_fanout.echoes,
-            self.zenoh_fanout.samples,
-            self.zenoh_fanout_us_p50,
-            self.zenoh_fanout_us_p99,
-            self.zenoh_fanout.echoes
-        ));
-        o.push_str(&format!(
-            "Acting only ({}, comm {}, fresh agents in the evaluation phase, nobody learns):\n\n",
-            self.env, self.comm
-        ));
-        o.push_str("| agents | copies | lock-steps | lock-step p50 µs | lock-step p99 µs | env steps/s | missed actions | CPU µs per lock-step env-server; agents | peak RSS MB env-server; agents |\n");
-        o.push_str("|---:|---:|---:|---:|---:|---:|---:|---|---|\n");
-        for f in &self.acting {
-            o.push_str(&format!(
-                "| {} | {} | {} | {:.0} | {:.0} | {} | {} | {:.0}; {} | {:.0}; {} |\n",
-                f.agents,
-                f.copies,
-                thousands(f.lock_steps as f64),
-                f.lockstep_us_p50,
-                f.lockstep_us_p99,
-                thousands(f.acting_env_steps_per_sec),
-                f.missed_actions,
-                f.cpu_us_per_lock_step.env_server,
-                mbs(&f.cpu_us_per_lock_step.agents),
-                f.peak_rss_mb.env_server,
-                mbs(&f.peak_rss_mb.agents)
-            ));
-        }
-        o.push_str(&format!(
-            "\nTraining ({}, comm {}, defaults of `launcher up`):\n\n",
-            self.env, self.comm
-        ));
-        o.push_str("| agents | copies | env steps | env steps/s | PPO update ms, median (per agent) | updates per agent | time in updates | lock-step p50 / p99 µs | CPU µs per env step env-server; agents | peak RSS MB env-server; agents |\n");
-        o.push_str("|---:|---:|---:|---:|---|---|---:|---|---|---|\n");
-        for f in &self.training {
-            o.push_str(&format!(
-                "| {} | {} | {} | {} | {:.1} ({}) | {} | {:.0}% | {:.0} / {:.0} | {:.1}; {} | {:.0}; {} |\n",
-                f.agents,
-                f.copies,
-                thousands(f.env_steps as f64),
-                thousands(f.training_env_steps_per_sec),
-                f.ppo_update_ms,
-                f.ppo_update_ms_per_agent
-                    .iter()
-                    .map(|x| format!("{x:.1}"))
-                    .collect::<Vec<_>>()
-                    .join(" / "),
-                f.updates_per_agent
-                    .iter()
-                    .map(|x| x.to_string())
-                    .collect::<Vec<_>>()
-                    .join(" / "),
-                f.update_share * 100.0,
-                f.lockstep_us_p50,
-                f.lockstep_us_p99,
-                f.cpu_us_per_env_step.env_server,
-                f.cpu_us_per_env_step
-                    .agents
-                    .iter()
-                    .map(|x| format!("{x:.1}"))
-                    .collect::<Vec<_>>()
-                    .join(" / "),
-                f.peak_rss_mb.env_server,
-                mbs(&f.peak_rss_mb.agents)
-            ));
-        }
-        let p = &self.peak_rss_mb;
-        o.push_str(&format!(
-            "\nPeak resident memory (VmHWM), largest over the runs: launcher {:.0} MB, env-server {:.0} MB, agent {:.0} MB\n\n",
-            p.launcher, p.env_server, p.agent
-        ));
-        o.push_str("| target | agents | copies | measured | goal | result |\n");
-        o.push_str("|---|---:|---:|---:|---:|---|\n");
-        for t in &self.targets {
-            let (measured, goal) = if t.kind == "max" {
-                (format!("{:.2}×", t.measured), format!("≤ {:.2}×", t.goal))
-            } else {
-                (thousands(t.measured), format!("≥ {}", thousands(t.goal)))
-            };
-            o.push_str(&format!(
-                "| {} | {} | {} | {measured} | {goal} | {} |\n",
-                t.name,
-                t.agents,
-                t.copies,
-                if t.pass { "pass" } else { "FAIL" }
-            ));
-        }
-        if let Some(f) = self
-            .acting
-            .iter()
-            .find(|f| f.agents == self.zenoh_fanout.echoes && f.copies == 16)
-        {
-            o.push_str(&format!(
-                "\nLock-step p50 at {} agents, 16 copies, against the bus's fan-out floor: {:.2}× ({:.0} / {:.0} µs); the fan-out floor against the round trip: {:.2}×.\n",
-                f.agents,
-                f.lockstep_us_p50 / self.zenoh_fanout_us_p50.max(1e-9),
-                f.lockstep_us_p50,
-                self.zenoh_fanout_us_p50,
-                self.zenoh_fanout_us_p50 / self.zenoh_rtt_us_p50.max(1e-9)
-            ));
-        }
-        o.push_str(&format!("\nWall time {:.0} s.", self.wall_seconds));
-        o
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn percentiles_use_the_nearest_rank() {
-        let mut v: Vec<f64> = (1..=100).rev().map(f64::from).collect();
-        let p = percentiles(&mut v);
-        // Index round(99 · 0.5) = 50 → 51; round(99 · 0.99) = 98 → 99.
-        assert_eq!(p.p50, 51.0);
-        assert_eq!(p.p99, 99.0);
-        assert_eq!(percentiles(&mut []), Percentiles::default());
-    }
-
-    #[test]
-    fn thousands_groups_digits() {
-        assert_eq!(thousands(0.4), "0");
-        assert_eq!(thousands(999.0), "999");
-        assert_eq!(thousands(1000.0), "1,000");
-        assert_eq!(thousands(1_234_567.8), "1,234,568");
-        assert_eq!(thousands(-12_345.0), "-12,345");
-        assert_eq!(thousands(f64::NAN), "–");
-    }
-
-    #[test]
-    fn csv_column_skips_empty_cells() {
-        let text = "global_step,update,time/update_ms\n1024,1,12.5\n2048,2,\n3072,3,10\n";
-        assert_eq!(csv_column(text, "time/update_ms"), Some(vec![12.5, 10.0]));
-        assert_eq!(csv_column(text, "nope"), None);
-        assert_eq!(csv_column("", "time/update_ms"), None);
-    }
-
-    #[test]
-    fn proc_fields_are_read_after_the_command_name() {
-        assert_eq!(parent_pid("42 (a (b) c) S 7 42 42 0"), Some(7));
-        assert_eq!(parent_pid("garbage"), None);
-        let stat = "42 (my prog) S 1 42 42 0 -1 4194560 100 0 0 0 250 30 0 0 20 0 9";
-        assert_eq!(cpu_ticks(stat), Some(280));
-        assert_eq!(cpu_ticks("42 (x) S 1"), None);
-        let status = "Name:\tagent\nVmPeak:\t 1000 kB\nVmHWM:\t  151932 kB\n";
-        assert_eq!(status_kb(status, "VmHWM:"), Some(151_932));
-        assert_eq!(status_kb(status, "VmRSS:"), None);
-        assert!(vm_hwm_kb("self").is_some_and(|kb| kb > 0));
-    }
-
-    #[test]
-    fn children_are_classified_once_they_run_their_binary() {
-        let own = b"/bin/launcher\0bench\0";
-        assert_eq!(classify(own, own), None, "a fork that has not exec'd yet");
-        assert_eq!(classify(b"", own), None);
-        assert_eq!(
-            classify(b"/x/agent\0--run\0r\0--id\x003\0", own),
-            Some(ChildKind::Agent(3))
-        );
-        assert_eq!(
-            classify(b"/x/env-server\0serve\0--id\x003\0", own),
-            Some(ChildKind::Other)
-        );
-        assert_eq!(
-            classify(b"/x/agent\0--id\0x\0", own),
-            Some(ChildKind::Other)
-        );
-    }
-
-    #[test]
-    fn echo_payloads_carry_the_sequence_number() {
-        assert_eq!(read_seq(&7u64.to_le_bytes()), Some(7));
-        assert_eq!(read_seq(&[1, 2, 3]), None);
-        let (ping, pong) = payload_sizes(2, 16).expect("bottleneck has 2 agents");
-        assert!(ping > 16 * 25 && pong > 16, "{ping} {pong}");
-    }
-
-    #[test]
-    fn cpu_time_is_interpolated_between_samples() {
-        let t0 = SystemTime::UNIX_EPOCH + Duration::from_secs(100);
-        let at = |ms: u64| t0 + Duration::from_millis(ms);
-        let samples = [(at(0), 1.0), (at(100), 1.5), (at(200), 1.5)];
-        assert_eq!(cpu_at(&samples, at(0)), Some(1.0));
-        assert_eq!(cpu_at(&samples, at(50)), Some(1.25));
-        assert_eq!(cpu_at(&samples, at(150)), Some(1.5));
-        assert_eq!(cpu_at(&samples, at(300)), None, "after the last sample");
-        assert_eq!(cpu_at(&samples, at(0) - Duration::from_millis(1)), None);
-    }
 
     fn figure(agents: usize, copies: usize, p50: f64, sps: f64) -> ActingFigure {
         ActingFigure {
@@ -1589,8 +854,115 @@ mod tests {
             acting_env_steps_per_sec: sps,
             missed_actions: 0,
             cpu_us_per_lock_step: RunCpu::default(),
+            cpu_multiple_of_echo: RunCpu::default(),
             peak_rss_mb: RunRss::default(),
         }
+    }
+
+    #[test]
+    fn cpu_is_counted_in_echo_round_trips() {
+        let cpu = RunCpu {
+            env_server: 60.0,
+            agents: vec![45.0, 0.0],
+        };
+        let m = multiple_of(&cpu, 15.0);
+        assert_eq!(m.env_server, 4.0);
+        assert_eq!(m.agents, vec![3.0, 0.0], "an unmeasured process stays 0");
+        let m = multiple_of(&cpu, 0.0);
+        assert_eq!(m.env_server, 0.0, "no echo figure: no multiple");
+    }
+
+    fn setup() -> RttSetup {
+        RttSetup {
+            echoes: 1,
+            samples: 10,
+            ping_bytes: 4509,
+            pong_bytes: 22,
+        }
+    }
+
+    fn run_of(rtt: f64, p50: f64, sps: f64) -> RunReport {
+        let figures = Figures {
+            zenoh_rtt_us_p50: rtt,
+            zenoh_rtt_us_p99: 2.0 * rtt,
+            zenoh_rtt: setup(),
+            zenoh_rtt_cpu_us_per_round_trip: RttCpu {
+                pinger: rtt / 2.0,
+                echoes: vec![rtt / 4.0],
+            },
+            zenoh_fanout_us_p50: rtt,
+            zenoh_fanout_us_p99: rtt,
+            zenoh_fanout: setup(),
+            zenoh_fanout_cpu_us_per_round_trip: RttCpu::default(),
+            acting: vec![figure(2, 16, p50, 10_000.0), figure(2, 64, p50, sps)],
+            training: Vec::new(),
+            peak_rss_mb: PeakRss::default(),
+        };
+        RunReport {
+            targets: targets(rtt, &figures.acting, &figures.training),
+            figures,
+            loadavg_start: f64::NAN,
+            wall_seconds: 1.0,
+        }
+    }
+
+    fn machine() -> Machine {
+        Machine {
+            nproc: 2,
+            cpu_model: "test".into(),
+            loadavg_start: 0.5,
+            loadavg_end: 0.5,
+            launcher_profile: "release".into(),
+            bin_dir: PathBuf::from("/bin"),
+            zenoh_config: None,
+            zenoh_runtime: None,
+        }
+    }
+
+    #[test]
+    fn repeated_runs_report_medians_and_ranges_and_judge_the_medians() {
+        let runs = vec![
+            run_of(100.0, 190.0, 150_000.0),
+            run_of(100.0, 210.0, 90_000.0),
+            run_of(50.0, 150.0, 120_000.0),
+        ];
+        let r = BenchReport::of_runs(machine(), true, "cluster", runs, 9.0).expect("combines");
+        assert_eq!(r.repeat, 3);
+        assert_eq!(r.figures.zenoh_rtt_us_p50, 100.0);
+        assert_eq!(r.figures.zenoh_rtt_cpu_us_per_round_trip.echoes, vec![25.0]);
+        assert_eq!(r.figures.acting[0].lockstep_us_p50, 190.0);
+        assert_eq!(r.figures.acting[1].acting_env_steps_per_sec, 120_000.0);
+        assert_eq!(r.spread.min.zenoh_rtt_us_p50, 50.0);
+        assert_eq!(r.spread.max.acting[0].lockstep_us_p50, 210.0);
+        assert_eq!(r.spread.min.acting[1].acting_env_steps_per_sec, 90_000.0);
+        // Judged on the medians: 190 / 100 = 1.9 passes, though only the first run's own
+        // ratio (1.9; then 2.1, 3.0) did; 120k passes, as two runs did on their own.
+        assert!(r.targets[0].pass && (r.targets[0].measured - 1.9).abs() < 1e-12);
+        assert_eq!(r.targets[0].runs_passing, 1);
+        assert!(r.targets[1].pass);
+        assert_eq!(r.targets[1].runs_passing, 2);
+        let table = r.table();
+        assert!(table.contains("median of 3 runs"), "{table}");
+        assert!(table.contains("| 190 (150–210) |"), "{table}");
+        assert!(table.contains("| 1 of 3 |"), "{table}");
+        // The JSON keeps the single run's keys at the top, the medians, and every run.
+        let v = serde_json::to_value(&r).expect("serializes");
+        assert_eq!(v["zenoh_rtt_us_p50"], 100.0);
+        assert_eq!(v["spread"]["max"]["zenoh_rtt_us_p50"], 100.0);
+        assert_eq!(v["runs"][2]["zenoh_rtt_us_p50"], 50.0);
+        assert_eq!(v["runs"][1]["targets"][0]["pass"], false);
+        assert_eq!(v["acting"][0]["lock_steps"], 1, "integers stay integers");
+        // One run: its own figures, no ranges in the table.
+        let one = BenchReport::of_runs(
+            machine(),
+            true,
+            "cluster",
+            vec![run_of(40.0, 70.0, 1e5)],
+            3.0,
+        )
+        .expect("combines");
+        assert_eq!(one.figures.acting[0].lockstep_us_p50, 70.0);
+        assert!(one.table().contains("| 70 |"), "{}", one.table());
     }
 
     #[test]
@@ -1620,8 +992,14 @@ mod tests {
             bin_dir: None,
             zenoh_config: None,
             comm: "cluster".into(),
+            repeat: 1,
         };
         let p = Plan::new(&a).expect("defaults are valid");
+        assert!(Plan::new(&BenchArgs {
+            repeat: 0,
+            ..a.clone()
+        })
+        .is_err_and(|e| e.to_string().contains("--repeat must be at least 1")));
         assert_eq!(
             p.pings, 5000,
             "the reference round trip is as long as the full bench's"
@@ -1638,14 +1016,22 @@ mod tests {
             ..a.clone()
         })
         .is_ok());
-        assert!(p.training.iter().any(|&(n, _)| n == 2));
+        assert!(p
+            .training
+            .iter()
+            .any(|t| t.agents == 2 && t.steps == 20_000));
+        // The README's job: 4 agents at its default copies, a few rollouts.
+        let job = p.training.last().copied().expect("a training row");
+        assert_eq!((job.agents, job.copies, job.steps), (4, 64, 2 * 64 * 64));
         let full = Plan::new(&BenchArgs {
             quick: false,
             ..a.clone()
         })
         .expect("valid");
         assert_eq!(full.acting.len(), 6);
-        assert_eq!(full.stages(), 10);
+        assert_eq!(full.stages(), 11);
+        assert_eq!(full.training.len(), 3);
+        assert_eq!(full.training[2].steps, 3 * 64 * 64);
         assert!(Plan::new(&BenchArgs {
             acting_seconds: Some(0.0),
             ..a.clone()

@@ -8,7 +8,7 @@ use std::time::Duration;
 use e2e::*;
 use serde_json::Value;
 
-/// How long the quick bench may take (it takes about 20 s on 2 busy cores, debug build).
+/// How long the quick bench may take (about 30 s on 2 busy cores, release build).
 const BENCH_TIMEOUT: Duration = Duration::from_secs(150);
 
 fn launcher_bin() -> PathBuf {
@@ -67,7 +67,7 @@ fn quick_bench_reports_every_figure() {
     // Progress went to stderr, one line per stage.
     let err = child.stderr();
     assert!(
-        err.contains("bench [1/5]") && err.contains("bench [5/5]"),
+        err.contains("bench [1/6]") && err.contains("bench [6/6]"),
         "{err}"
     );
 
@@ -83,6 +83,16 @@ fn quick_bench_reports_every_figure() {
         );
     }
     assert_eq!(v["quick"], Value::Bool(true));
+    // One run: the top-level figures are its own, with an empty range, and it is listed.
+    assert_eq!(json_u64(&v, "/repeat"), 1);
+    let runs = array(&v, "/runs");
+    assert_eq!(runs.len(), 1, "{v:#}");
+    for key in ["zenoh_rtt_us_p50", "acting", "training", "peak_rss_mb"] {
+        assert_eq!(runs[0][key], v[key], "{key}");
+        assert_eq!(v["spread"]["min"][key], v[key], "{key}");
+        assert_eq!(v["spread"]["max"][key], v[key], "{key}");
+    }
+    assert_eq!(array(&runs[0], "/targets").len(), 3, "{v:#}");
     let rtt50 = positive(&v, "/zenoh_rtt_us_p50");
     let rtt99 = positive(&v, "/zenoh_rtt_us_p99");
     assert!(rtt99 >= rtt50, "p99 {rtt99} < p50 {rtt50}");
@@ -95,6 +105,21 @@ fn quick_bench_reports_every_figure() {
     assert!(fan99 >= fan50, "fan-out p99 {fan99} < p50 {fan50}");
     assert_eq!(json_u64(&v, "/zenoh_fanout/echoes"), 2);
     assert_eq!(json_u64(&v, "/zenoh_fanout/samples"), 5000);
+    // CPU time per round trip of both ends (getrusage in each process, timed rounds only).
+    positive(&v, "/zenoh_rtt_cpu_us_per_round_trip/pinger");
+    let echo_cpu = positive(&v, "/zenoh_rtt_cpu_us_per_round_trip/echoes/0");
+    assert_eq!(
+        array(&v, "/zenoh_rtt_cpu_us_per_round_trip/echoes").len(),
+        1,
+        "{v:#}"
+    );
+    positive(&v, "/zenoh_fanout_cpu_us_per_round_trip/pinger");
+    for k in 0..2 {
+        positive(
+            &v,
+            &format!("/zenoh_fanout_cpu_us_per_round_trip/echoes/{k}"),
+        );
+    }
 
     let acting = array(&v, "/acting");
     let grid: Vec<(u64, u64)> = acting
@@ -116,9 +141,14 @@ fn quick_bench_reports_every_figure() {
             "acting phase of {secs} s: {f:#}"
         );
         positive(f, "/peak_rss_mb/env_server");
-        positive(f, "/cpu_us_per_lock_step/env_server");
+        // Each process's CPU per lock-step, also counted in echo round trips.
+        let env_cpu = positive(f, "/cpu_us_per_lock_step/env_server");
+        let env_x = positive(f, "/cpu_multiple_of_echo/env_server");
+        assert!((env_x - env_cpu / echo_cpu).abs() <= 1e-9 * env_x, "{f:#}");
         for k in 0..2 {
-            positive(f, &format!("/cpu_us_per_lock_step/agents/{k}"));
+            let cpu = positive(f, &format!("/cpu_us_per_lock_step/agents/{k}"));
+            let x = positive(f, &format!("/cpu_multiple_of_echo/agents/{k}"));
+            assert!((x - cpu / echo_cpu).abs() <= 1e-9 * x, "{f:#}");
         }
         let rss = array(f, "/peak_rss_mb/agents");
         assert_eq!(rss.len(), 2, "{f:#}");
@@ -127,25 +157,32 @@ fn quick_bench_reports_every_figure() {
         }
     }
 
+    // 2 agents at 64 copies, then two rollouts of the README's job (4 agents, 64 copies).
     let training = array(&v, "/training");
-    assert_eq!(training.len(), 1);
-    let t = &training[0];
-    assert_eq!(json_u64(t, "/agents"), 2);
-    assert!(json_u64(t, "/env_steps") >= 20_000, "{t:#}");
-    positive(t, "/training_env_steps_per_sec");
-    positive(t, "/ppo_update_ms");
-    for k in 0..2 {
-        positive(t, &format!("/ppo_update_ms_per_agent/{k}"));
-        positive(t, &format!("/peak_rss_mb/agents/{k}"));
-        positive(t, &format!("/cpu_us_per_env_step/agents/{k}"));
-        assert!(
-            json_u64(t, &format!("/updates_per_agent/{k}")) >= 1,
-            "{t:#}"
-        );
+    let grid: Vec<(u64, u64)> = training
+        .iter()
+        .map(|f| (json_u64(f, "/agents"), json_u64(f, "/copies")))
+        .collect();
+    assert_eq!(grid, vec![(2, 64), (4, 64)]);
+    assert!(json_u64(&training[0], "/env_steps") >= 20_000, "{v:#}");
+    assert!(json_u64(&training[1], "/env_steps") >= 2 * 64 * 64, "{v:#}");
+    for t in training {
+        let n = json_u64(t, "/agents");
+        positive(t, "/training_env_steps_per_sec");
+        positive(t, "/ppo_update_ms");
+        for k in 0..n {
+            positive(t, &format!("/ppo_update_ms_per_agent/{k}"));
+            positive(t, &format!("/peak_rss_mb/agents/{k}"));
+            positive(t, &format!("/cpu_us_per_env_step/agents/{k}"));
+            assert!(
+                json_u64(t, &format!("/updates_per_agent/{k}")) >= 1,
+                "{t:#}"
+            );
+        }
+        positive(t, "/cpu_us_per_env_step/env_server");
+        let share = positive(t, "/update_share");
+        assert!(share < 1.0, "{t:#}");
     }
-    positive(t, "/cpu_us_per_env_step/env_server");
-    let share = positive(t, "/update_share");
-    assert!(share < 1.0, "{t:#}");
 
     for p in ["launcher", "env_server", "agent"] {
         positive(&v, &format!("/peak_rss_mb/{p}"));
@@ -156,6 +193,11 @@ fn quick_bench_reports_every_figure() {
         positive(t, "/measured");
         positive(t, "/goal");
         assert!(t["pass"].is_boolean(), "{t:#}");
+        assert_eq!(
+            json_u64(t, "/runs_passing"),
+            u64::from(t["pass"] == true),
+            "{t:#}"
+        );
     }
     positive(&v, "/wall_seconds");
     // Given --dir, the run folders and the report stay there.
@@ -176,6 +218,18 @@ fn bench_refuses_an_empty_measurement_and_a_used_folder() {
     assert!(!out.status.success());
     assert!(
         out.stderr.contains("--pings must be at least 1"),
+        "{}",
+        out.stderr
+    );
+    let out = run_cli(
+        &launcher_bin(),
+        &["bench", "--repeat", "0"],
+        scratch.path(),
+        "bench-repeat",
+    );
+    assert!(!out.status.success());
+    assert!(
+        out.stderr.contains("--repeat must be at least 1"),
         "{}",
         out.stderr
     );
