@@ -18,6 +18,7 @@ use std::collections::HashMap;
 use tch::Tensor;
 
 use crate::net::NetShape;
+use crate::sparse::SparseRows;
 use crate::{Error, Result};
 
 /// tanh by the rational approximation of Eigen (`ptanh_float`): a few ULP from the exact
@@ -103,7 +104,7 @@ fn mask16(ch: &[f32; 16]) -> u32 {
 /// compare, no branch per entry, which would mispredict on one-hot data); only the set
 /// bits are visited.
 #[inline(always)]
-fn nonzeros(x: &[f32], nz: &mut [u32]) -> usize {
+pub(crate) fn nonzeros(x: &[f32], nz: &mut [u32]) -> usize {
     const W: usize = 16;
     let mut n = 0;
     let (chunks, tail) = x.as_chunks::<W>();
@@ -185,17 +186,40 @@ impl Dense {
         debug_assert_eq!(x.len(), self.n_in);
         debug_assert_eq!(out.len(), self.n_out);
         let n = nonzeros(x, nz);
-        let rows = &nz[..n];
+        self.sum_rows::<FMA>(&nz[..n], |_, i| x[i], out);
+    }
+
+    /// `out = W x + b` for one row given by its non-zero inputs: positions `rows` and
+    /// their values `vals` (all 1 when `None`). The same sums as [`Dense::forward`] of the
+    /// dense row, in the same order.
+    #[inline(always)]
+    fn forward_sparse<const FMA: bool>(&self, rows: &[u32], vals: Option<&[f32]>, out: &mut [f32]) {
+        debug_assert_eq!(out.len(), self.n_out);
+        match vals {
+            Some(v) => self.sum_rows::<FMA>(rows, |k, _| v[k], out),
+            None => self.sum_rows::<FMA>(rows, |_, _| 1.0, out),
+        }
+    }
+
+    /// `out = b + Σ x_i · W[i]` over the inputs `rows`, `value(k, i)` giving the value of
+    /// the `k`-th of them, input `i`.
+    #[inline(always)]
+    fn sum_rows<const FMA: bool>(
+        &self,
+        rows: &[u32],
+        value: impl Fn(usize, usize) -> f32,
+        out: &mut [f32],
+    ) {
         // The usual widths get a fixed-size accumulator, which stays in registers instead
         // of being loaded and stored for every input row (2–3× on this loop).
         match self.n_out {
-            32 => self.rows_fixed::<32, FMA>(x, rows, out),
-            64 => self.rows_fixed::<64, FMA>(x, rows, out),
+            32 => self.rows_fixed::<32, FMA>(rows, value, out),
+            64 => self.rows_fixed::<64, FMA>(rows, value, out),
             _ => {
                 out.copy_from_slice(&self.bias);
-                for &i in rows {
+                for (k, &i) in rows.iter().enumerate() {
                     let i = i as usize;
-                    let xi = x[i];
+                    let xi = value(k, i);
                     let w = &self.wt[i * self.n_out..(i + 1) * self.n_out];
                     for (o, &wo) in out.iter_mut().zip(w) {
                         *o = madd::<FMA>(*o, xi, wo);
@@ -205,21 +229,21 @@ impl Dense {
         }
     }
 
-    /// [`Dense::forward`]'s sum for `n_out == N`. The weights as rows of `N`: one bounds
+    /// [`Dense::sum_rows`] for `n_out == N`. The weights as rows of `N`: one bounds
     /// check per input row, none per weight.
     #[inline(always)]
     fn rows_fixed<const N: usize, const FMA: bool>(
         &self,
-        x: &[f32],
         rows: &[u32],
+        value: impl Fn(usize, usize) -> f32,
         out: &mut [f32],
     ) {
         let mut acc = [0.0f32; N];
         acc.copy_from_slice(&self.bias[..N]);
         let (wt, _) = self.wt.as_chunks::<N>();
-        for &i in rows {
+        for (k, &i) in rows.iter().enumerate() {
             let i = i as usize;
-            let xi = x[i];
+            let xi = value(k, i);
             let w = &wt[i];
             for o in 0..N {
                 acc[o] = madd::<FMA>(acc[o], xi, w[o]);
@@ -317,6 +341,26 @@ impl Mlp {
         out: &mut [f32],
     ) {
         self.l1.forward::<FMA>(x, nz, tmp);
+        self.finish::<FMA>(nz, tmp, out);
+    }
+
+    /// [`Mlp::forward`] of a row given by its non-zero inputs (see [`Dense::forward_sparse`]).
+    #[inline(always)]
+    fn forward_sparse<const FMA: bool>(
+        &self,
+        rows: &[u32],
+        vals: Option<&[f32]>,
+        nz: &mut [u32],
+        tmp: &mut [f32],
+        out: &mut [f32],
+    ) {
+        self.l1.forward_sparse::<FMA>(rows, vals, tmp);
+        self.finish::<FMA>(nz, tmp, out);
+    }
+
+    /// The rest of the encoder after the first layer's sum in `tmp`.
+    #[inline(always)]
+    fn finish<const FMA: bool>(&self, nz: &mut [u32], tmp: &mut [f32], out: &mut [f32]) {
         tmp.iter_mut().for_each(|v| *v = tanh_approx(*v));
         self.l2.forward::<FMA>(tmp, nz, out);
         out.iter_mut().for_each(|v| *v = tanh_approx(*v));
@@ -422,6 +466,42 @@ impl ActNet {
             return unsafe { self.encode_wide(obs, rows, z) };
         }
         self.encode_rows::<false>(obs, rows, z)
+    }
+
+    /// [`ActNet::encode`] of rows stored by their non-zero inputs (`obs.cols()` must be
+    /// the network's obs_in), into `z` (`obs.rows()` × hidden): the same sums as
+    /// [`ActNet::encode`] of the dense rows, so the same representations.
+    pub fn encode_sparse(&mut self, obs: &SparseRows, z: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if self.wide {
+            // SAFETY: `wide` is only ever true where the CPU has AVX2 and FMA (`has_avx2_fma`).
+            return unsafe { self.encode_sparse_wide(obs, z) };
+        }
+        self.encode_sparse_rows::<false>(obs, z)
+    }
+
+    /// [`ActNet::encode_sparse`] compiled for AVX2 and FMA, like [`ActNet::encode_wide`].
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn encode_sparse_wide(&mut self, obs: &SparseRows, z: &mut [f32]) {
+        self.encode_sparse_rows::<true>(obs, z)
+    }
+
+    #[inline(always)]
+    fn encode_sparse_rows<const FMA: bool>(&mut self, obs: &SparseRows, z: &mut [f32]) {
+        let h = self.shape.hidden as usize;
+        debug_assert_eq!(obs.cols(), self.shape.obs_in as usize);
+        debug_assert_eq!(z.len(), obs.rows() * h);
+        for (c, zc) in z.chunks_exact_mut(h).enumerate() {
+            let Some((rows, vals)) = obs.row(c) else {
+                break;
+            };
+            self.obs_enc
+                .forward_sparse::<FMA>(rows, vals, &mut self.nz, &mut self.tmp, zc);
+            if let Some(r) = self.radius {
+                scale_row(zc, r);
+            }
+        }
     }
 
     /// [`ActNet::encode`] compiled for AVX2 and FMA (its callees are all
@@ -601,6 +681,13 @@ mod tests {
         let mut z_only = vec![0.0; b * h];
         net.encode(&obs_v, b, &mut z_only);
         assert_eq!(z_only, z, "encode and forward give the same representation");
+        let rows = SparseRows::from_dense(&obs_v, shape.obs_in as usize).unwrap();
+        let mut z_sparse = vec![0.0; b * h];
+        net.encode_sparse(&rows, &mut z_sparse);
+        assert_eq!(
+            z_sparse, z,
+            "encode_sparse and encode give the same representation"
+        );
         // The AVX2 + FMA and the SSE2 builds agree up to the rounding of the fused
         // multiply-adds (where this CPU has both; else both calls take the same path).
         let wide = net.wide();

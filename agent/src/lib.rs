@@ -3,8 +3,9 @@
 //! Main types: [`learner::Learner`] (network, Adam, codebook, rollout and the PPO update),
 //! [`config::AgentConfig`] (every hyperparameter, CleanRL style) and
 //! [`config::CommMode`]; [`kmeans::Codebook`] is the Mini-Batch K-Means codebook,
-//! [`comm`] builds the message-encoder input, [`checkpoint`] writes and reads atomic
-//! checkpoints and [`metrics`] the per-update CSV. The agent binary adds the bus.
+//! [`comm`] builds the message-encoder input, [`sparse`] stores one-hot observations by
+//! their non-zero inputs, [`checkpoint`] writes and reads atomic checkpoints and
+//! [`metrics`] the per-update CSV. The agent binary adds the bus.
 //!
 //! The learner does no I/O; agents share no parameters — only protocol messages cross a
 //! process boundary.
@@ -20,6 +21,7 @@ pub mod learner;
 pub mod metrics;
 pub mod net;
 pub mod ppo;
+pub mod sparse;
 
 /// Everything the agent library can fail with.
 #[derive(Debug, thiserror::Error)]

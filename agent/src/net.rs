@@ -3,9 +3,18 @@
 //! and a value head beside it on the concatenation. Orthogonal init as in CleanRL
 //! (√2 for hidden layers, 0.01 for the actor, 1 for the value head). Parameters are named
 //! hierarchically (`obs_enc/l1`, `msg_enc/l2`, `actor`, `critic`, `scale_norm/r`).
+//!
+//! The PPO update feeds φ_o the observation rows by their non-zero inputs
+//! ([`Policy::encode_obs_sparse`]): its first layer is then a sum of weight rows, on the
+//! CPU by the kernels of [`crate::sparse`] with the weight gradient added by
+//! [`Policy::backward_sparse`], elsewhere by libtorch's `embedding_bag`. The parameters
+//! are the same `nn::Linear` ones either way.
 
 use tch::nn::{self, Module};
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
+
+use crate::sparse::{gather_sum, scatter_grad, SparseRows};
+use crate::{Error, Result};
 
 /// Sizes of a [`Policy`].
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -22,11 +31,53 @@ pub struct NetShape {
     pub spherical: bool,
 }
 
+/// Two tanh layers: the observation or message encoder.
+#[derive(Debug)]
+struct Mlp {
+    l1: nn::Linear,
+    l2: nn::Linear,
+}
+
+impl Mlp {
+    /// `tanh(W2 tanh(W1 x + b1) + b2)`.
+    fn forward(&self, x: &Tensor) -> Tensor {
+        self.after_l1(&self.l1.forward(x))
+    }
+
+    /// The encoder from the first layer's output `W1 x + b1` on.
+    fn after_l1(&self, pre: &Tensor) -> Tensor {
+        self.l2.forward(&pre.tanh()).tanh()
+    }
+}
+
+/// How [`Policy::encode_obs_sparse_with`] computes φ_o's first layer over sparse rows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SparseKernel {
+    /// The weight rows summed on the host ([`crate::sparse::gather_sum`]) and the weight
+    /// gradient added by [`Policy::backward_sparse`] ([`crate::sparse::scatter_grad`]):
+    /// the CPU's way (libtorch's sparse operators are slower there than the dense matmul).
+    Host,
+    /// libtorch's `embedding_bag` (sum mode) on the transposed weight, on the parameters'
+    /// device, differentiated by libtorch.
+    EmbeddingBag,
+}
+
+/// φ_o of sparse rows ([`Policy::encode_obs_sparse`]); hand it to
+/// [`Policy::backward_sparse`] with the loss built on `z`.
+#[derive(Debug)]
+pub struct SparseEncoding<'a> {
+    /// φ_o of the rows ([rows, hidden]).
+    pub z: Tensor,
+    /// With [`SparseKernel::Host`]: the first layer's product (a leaf that collects its
+    /// gradient), the rows and which of them.
+    host: Option<(Tensor, &'a SparseRows, Vec<usize>)>,
+}
+
 /// The network of one agent.
 #[derive(Debug)]
 pub struct Policy {
-    obs_enc: nn::Sequential,
-    msg_enc: Option<nn::Sequential>,
+    obs_enc: Mlp,
+    msg_enc: Option<Mlp>,
     actor: nn::Linear,
     critic: nn::Linear,
     radius: Option<Tensor>,
@@ -47,13 +98,12 @@ fn linear(p: nn::Path, i: i64, o: i64, gain: f64) -> nn::Linear {
     )
 }
 
-fn mlp(p: nn::Path, i: i64, h: i64) -> nn::Sequential {
+fn mlp(p: nn::Path, i: i64, h: i64) -> Mlp {
     let g = 2f64.sqrt();
-    nn::seq()
-        .add(linear(&p / "l1", i, h, g))
-        .add_fn(|x| x.tanh())
-        .add(linear(&p / "l2", h, h, g))
-        .add_fn(|x| x.tanh())
+    Mlp {
+        l1: linear(&p / "l1", i, h, g),
+        l2: linear(&p / "l2", h, h, g),
+    }
 }
 
 impl Policy {
@@ -81,11 +131,129 @@ impl Policy {
 
     /// φ_o: the representation that is clustered and sent ([n, hidden]).
     pub fn encode_obs(&self, obs: &Tensor) -> Tensor {
-        let z = self.obs_enc.forward(obs);
+        self.normalise(self.obs_enc.forward(obs))
+    }
+
+    /// ScaleNorm in the spherical mode.
+    fn normalise(&self, z: Tensor) -> Tensor {
         match &self.radius {
             Some(r) => scale_norm(&z, r),
             None => z,
         }
+    }
+
+    /// [`Policy::encode_obs`] of the rows `select` of `obs` (one observation row each, by
+    /// its non-zero inputs), with the kernel for the parameters' device: the host sums on
+    /// the CPU, `embedding_bag` elsewhere. The loss built on it must be differentiated by
+    /// [`Policy::backward_sparse`].
+    pub fn encode_obs_sparse<'a>(
+        &self,
+        obs: &'a SparseRows,
+        select: &[i64],
+    ) -> Result<SparseEncoding<'a>> {
+        let kernel = if self.obs_enc.l1.ws.device() == Device::Cpu {
+            SparseKernel::Host
+        } else {
+            SparseKernel::EmbeddingBag
+        };
+        self.encode_obs_sparse_with(obs, select, kernel)
+    }
+
+    /// [`Policy::encode_obs_sparse`] with a given kernel (both give the dense layer's
+    /// values and gradients up to float rounding).
+    pub fn encode_obs_sparse_with<'a>(
+        &self,
+        obs: &'a SparseRows,
+        select: &[i64],
+        kernel: SparseKernel,
+    ) -> Result<SparseEncoding<'a>> {
+        if obs.cols() as i64 != self.shape.obs_in {
+            return Err(Error::Config(format!(
+                "sparse rows of {} inputs for an encoder of {}",
+                obs.cols(),
+                self.shape.obs_in
+            )));
+        }
+        let rows = obs.check_rows(select)?;
+        let l1 = &self.obs_enc.l1;
+        let bias = l1
+            .bs
+            .as_ref()
+            .ok_or_else(|| Error::Config("obs_enc.l1 has no bias".into()))?;
+        let h = self.shape.hidden;
+        let device = l1.ws.device();
+        let (product, host) = match kernel {
+            SparseKernel::Host => {
+                let wt = Vec::<f32>::try_from(l1.ws.detach().tr().contiguous().flatten(0, -1))?;
+                let mut out = vec![0.0f32; rows.len() * h as usize];
+                gather_sum(obs, &rows, &wt, h as usize, &mut out);
+                let product = Tensor::from_slice(&out)
+                    .view([rows.len() as i64, h])
+                    .to_device(device)
+                    .set_requires_grad(true);
+                (product.shallow_clone(), Some((product, obs, rows)))
+            }
+            SparseKernel::EmbeddingBag => {
+                let (idx, offsets, vals) = obs.bags(&rows);
+                let idx = Tensor::from_slice(&idx).to_device(device);
+                let offsets = Tensor::from_slice(&offsets).to_device(device);
+                let vals = vals.map(|v| Tensor::from_slice(&v).to_device(device));
+                let (sum, _, _, _) = Tensor::f_embedding_bag(
+                    &l1.ws.tr().contiguous(),
+                    &idx,
+                    &offsets,
+                    false,
+                    0,
+                    false,
+                    vals.as_ref(),
+                    false,
+                )?;
+                (sum, None)
+            }
+        };
+        let z = self.normalise(self.obs_enc.after_l1(&(product + bias)));
+        Ok(SparseEncoding { z, host })
+    }
+
+    /// Differentiates `loss` (built on `enc.z`): the gradients of every parameter, φ_o's
+    /// first layer included, accumulate as `loss.backward()` of the dense network would.
+    /// With [`SparseKernel::Host`] the first layer's weight gradient is computed on the
+    /// host from its output's and added to the weight's.
+    pub fn backward_sparse(&self, loss: &Tensor, enc: &SparseEncoding) -> Result<()> {
+        loss.f_backward()?;
+        let Some((product, obs, rows)) = &enc.host else {
+            return Ok(());
+        };
+        let g = product.grad();
+        if !g.defined() {
+            // The loss does not depend on the observation.
+            return Ok(());
+        }
+        let g = Vec::<f32>::try_from(g.contiguous().flatten(0, -1))?;
+        let (cols, h) = (self.shape.obs_in, self.shape.hidden);
+        let mut dwt = vec![0.0f32; (cols * h) as usize];
+        scatter_grad(obs, rows, &g, h as usize, &mut dwt);
+        // In libtorch's layout, [h, cols].
+        let (cols, h) = (cols as usize, h as usize);
+        let mut dw = vec![0.0f32; cols * h];
+        for (i, row) in dwt.chunks_exact(h).enumerate() {
+            for (o, &v) in row.iter().enumerate() {
+                dw[o * cols + i] = v;
+            }
+        }
+        let ws = &self.obs_enc.l1.ws;
+        let dw = Tensor::from_slice(&dw)
+            .view([h as i64, cols as i64])
+            .to_device(ws.device());
+        let mut grad = ws.grad();
+        if grad.defined() {
+            let _ = tch::no_grad(|| grad.f_add_(&dw))?;
+        } else {
+            // The weight's first gradient: d/dW Σ W ∘ dW = dW, exactly, and libtorch
+            // creates the gradient tensor as for any other parameter.
+            (ws * dw).sum(Kind::Float).f_backward()?;
+        }
+        Ok(())
     }
 
     /// Action logits and values from a representation and the message input.
@@ -164,6 +332,170 @@ mod tests {
         for n in norms {
             assert!((n - 8f32.sqrt()).abs() < 1e-4);
         }
+    }
+
+    /// Every parameter's gradient, by name.
+    fn grads(vs: &nn::VarStore) -> Vec<(String, Vec<f32>)> {
+        let mut out: Vec<(String, Vec<f32>)> = vs
+            .variables()
+            .into_iter()
+            .map(|(name, v)| {
+                let g = v.grad();
+                assert!(g.defined(), "{name} has no gradient");
+                (name, Vec::try_from(g.flatten(0, -1)).unwrap())
+            })
+            .collect();
+        out.sort_by(|a, b| a.0.cmp(&b.0));
+        for (_, v) in vs.variables() {
+            let _ = v.grad().detach_().zero_();
+        }
+        out
+    }
+
+    /// Random one-hot rows like the real ones (one of 11 channels per cell, or a hidden
+    /// cell), rows 0 and 3 without any input; values 2 here and there unless `binary`.
+    fn one_hot_rows(rows: usize, cols: usize, binary: bool) -> Vec<f32> {
+        let cells = Tensor::randint(
+            12,
+            [(rows * cols.div_ceil(11)) as i64],
+            tch::kind::INT64_CPU,
+        );
+        let cells: Vec<i64> = Vec::try_from(cells).unwrap();
+        let mut x = vec![0.0f32; rows * cols];
+        for (j, &c) in cells.iter().enumerate() {
+            let (r, cell) = (j / cols.div_ceil(11), j % cols.div_ceil(11));
+            let i = cell * 11 + c as usize;
+            if c < 11 && i < cols && r != 0 && r != 3 {
+                x[r * cols + i] = if !binary && j % 7 == 0 { 2.0 } else { 1.0 };
+            }
+        }
+        x
+    }
+
+    /// A loss that reaches every parameter, from φ_o, the logits and the values.
+    fn loss_of(p: &Policy, z: &Tensor, msg: &Tensor, coef: &[Tensor; 3]) -> Tensor {
+        let m = (p.shape.msg_in > 0).then(|| msg.shallow_clone());
+        let (logits, value) = p.heads(z, m.as_ref());
+        (z * &coef[0]).sum(Kind::Float)
+            + (logits.log_softmax(-1, Kind::Float) * &coef[1]).sum(Kind::Float)
+            + (value * &coef[2]).sum(Kind::Float)
+    }
+
+    /// The sparse first layer, with both kernels, against the dense one: the same loss and
+    /// every parameter's gradient to 1e-5, over random one-hot batches with empty rows
+    /// (and a batch of nothing but empty rows), rows picked twice, values other than 1,
+    /// both fixed-width host sums and the general one, with and without ScaleNorm.
+    #[test]
+    fn the_sparse_first_layer_gives_the_dense_losses_and_gradients() {
+        let shapes = [
+            (825, 9, 32, 5, false, true),
+            (825, 0, 32, 5, false, false),
+            (120, 18, 64, 4, true, false),
+            (60, 0, 7, 3, true, true),
+        ];
+        let cpu = (Kind::Float, Device::Cpu);
+        for (obs_in, msg_in, hidden, actions, spherical, binary) in shapes {
+            let shape = NetShape {
+                obs_in,
+                msg_in,
+                hidden,
+                actions,
+                spherical,
+            };
+            for kernel in [SparseKernel::Host, SparseKernel::EmbeddingBag] {
+                for empty in [false, true] {
+                    let what = format!("{shape:?} {kernel:?} empty {empty}");
+                    let vs = nn::VarStore::new(Device::Cpu);
+                    let rows = 23usize;
+                    let (p, x, msg, coef) = with_torch_rng(obs_in + hidden, || {
+                        let p = Policy::new(&vs.root(), shape);
+                        tch::no_grad(|| {
+                            for (_, mut v) in vs.variables() {
+                                let _ = v.g_add_(&(Tensor::randn(v.size(), cpu) * 0.1));
+                            }
+                        });
+                        let mut x = one_hot_rows(rows, obs_in as usize, binary);
+                        if empty {
+                            x.fill(0.0);
+                        }
+                        let select: Vec<i64> = (0..rows as i64).rev().chain([5, 0, 5]).collect();
+                        let n = select.len() as i64;
+                        let msg = Tensor::randn([n, msg_in], cpu);
+                        let coef = [
+                            Tensor::randn([n, hidden], cpu),
+                            Tensor::randn([n, actions], cpu),
+                            Tensor::randn([n], cpu),
+                        ];
+                        (p, (x, select), msg, coef)
+                    });
+                    let (x, select) = x;
+                    let sparse = SparseRows::from_dense(&x, obs_in as usize).unwrap();
+                    assert_eq!(sparse.is_binary(), binary || empty, "{what}");
+                    // Sparse first, while no gradient exists yet.
+                    let enc = p.encode_obs_sparse_with(&sparse, &select, kernel).unwrap();
+                    let loss_s = loss_of(&p, &enc.z, &msg, &coef);
+                    p.backward_sparse(&loss_s, &enc).unwrap();
+                    let g_s = grads(&vs);
+                    let dense = Tensor::from_slice(&x)
+                        .view([rows as i64, obs_in])
+                        .index_select(0, &Tensor::from_slice(&select));
+                    let loss_d = loss_of(&p, &p.encode_obs(&dense), &msg, &coef);
+                    loss_d.backward();
+                    let g_d = grads(&vs);
+                    let (ls, ld) = (loss_s.double_value(&[]), loss_d.double_value(&[]));
+                    assert!(
+                        (ls - ld).abs() <= 1e-5 * ld.abs().max(1.0),
+                        "{what}: {ls} vs {ld}"
+                    );
+                    assert_eq!(g_s.len(), g_d.len());
+                    for ((name, a), (_, b)) in g_s.iter().zip(&g_d) {
+                        assert_eq!(a.len(), b.len(), "{what} {name}");
+                        for (i, (u, v)) in a.iter().zip(b).enumerate() {
+                            assert!(
+                                (u - v).abs() <= 1e-5 * v.abs().max(1.0),
+                                "{what}: {name}[{i}] sparse {u} vs dense {v}"
+                            );
+                        }
+                        // Not vacuous: the first layer's gradient is there.
+                        if name == "obs_enc.l1.weight" && !empty {
+                            assert!(b.iter().any(|v| v.abs() > 1e-3), "{what}");
+                        }
+                    }
+                    // Onto gradients that exist, a sparse pass accumulates as a dense one.
+                    let enc = p.encode_obs_sparse_with(&sparse, &select, kernel).unwrap();
+                    p.backward_sparse(&loss_of(&p, &enc.z, &msg, &coef), &enc)
+                        .unwrap();
+                    loss_of(&p, &p.encode_obs(&dense), &msg, &coef).backward();
+                    let twice = grads(&vs);
+                    for ((name, a), (_, b)) in twice.iter().zip(&g_d) {
+                        for (u, v) in a.iter().zip(b) {
+                            assert!(
+                                (u - 2.0 * v).abs() <= 2e-5 * v.abs().max(1.0),
+                                "{what}: twice {name} {u} vs {v}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn sparse_rows_of_another_width_or_out_of_range_are_refused() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let shape = NetShape {
+            obs_in: 4,
+            msg_in: 0,
+            hidden: 8,
+            actions: 3,
+            spherical: false,
+        };
+        let p = with_torch_rng(0, || Policy::new(&vs.root(), shape));
+        let rows = SparseRows::from_dense(&[0.0, 1.0, 0.0, 0.0, 1.0], 5).unwrap();
+        assert!(p.encode_obs_sparse(&rows, &[0]).is_err());
+        let rows = SparseRows::from_dense(&[0.0, 1.0, 0.0, 0.0], 4).unwrap();
+        assert!(p.encode_obs_sparse(&rows, &[0]).is_ok());
+        assert!(p.encode_obs_sparse(&rows, &[1]).is_err());
     }
 
     #[test]
