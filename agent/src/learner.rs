@@ -24,6 +24,7 @@ use crate::fastnet::ActNet;
 use crate::kmeans::{churn, Codebook};
 use crate::net::{logprob_entropy, with_torch_rng, NetShape, Policy};
 use crate::ppo::{explained_variance, gae, ppo_losses, LossCoefs};
+use crate::sparse::SparseRows;
 use crate::{Error, Result};
 
 /// What the learner must know about its place in the run.
@@ -116,7 +117,9 @@ impl UpdateStats {
 /// Rollout storage, step-major: entry `t * B + b`.
 #[derive(Debug, Default)]
 struct Rollout {
-    obs: Vec<f32>,
+    /// The stacked frames by their non-zero cells (one-hot: a dozen times smaller than
+    /// the dense rows).
+    obs: SparseRows,
     msg: Vec<f32>,
     actions: Vec<i64>,
     logprobs: Vec<f32>,
@@ -216,7 +219,8 @@ pub struct Learner {
     ep_return: Vec<f32>,
     ep_len: Vec<u32>,
     finished: Vec<(f32, u32)>,
-    probe: Option<Tensor>,
+    /// The churn probe set: the first observations of the first update's rollout.
+    probe: Option<SparseRows>,
     update: u64,
     global_step: u64,
     episodes: u64,
@@ -276,7 +280,10 @@ impl Learner {
             rng: Pcg64Mcg::seed_from_u64(spec.seed),
             frames: vec![0.0; b * obs_in],
             started: false,
-            rollout: Rollout::default(),
+            rollout: Rollout {
+                obs: SparseRows::new(obs_in)?,
+                ..Rollout::default()
+            },
             pending: false,
             skipped: false,
             ep_return: vec![0.0; b],
@@ -611,7 +618,7 @@ impl Learner {
             CommMode::None | CommMode::Random => {}
         }
         if train {
-            self.rollout.obs.extend_from_slice(&self.frames);
+            self.rollout.obs.push_dense(&self.frames);
             self.rollout.msg.extend_from_slice(msg);
             self.rollout.indices.extend_from_slice(&self.indices);
             self.rollout.steps += 1;
@@ -620,14 +627,19 @@ impl Learner {
         }
     }
 
-    /// The indices the probe set maps to now (None without a fitted codebook).
-    fn probe_indices(&self) -> Option<Vec<u8>> {
-        let (probe, cb) = (self.probe.as_ref()?, self.codebook.as_ref()?);
+    /// The indices the probe set maps to now (None without a fitted codebook), by the
+    /// acting copy `fast`: call it while that holds the weights in question.
+    fn probe_indices(
+        fast: &mut ActNet,
+        probe: Option<&SparseRows>,
+        codebook: Option<&Codebook>,
+    ) -> Option<Vec<u8>> {
+        let (probe, cb) = (probe?, codebook?);
         if !cb.is_ready() {
             return None;
         }
-        let z = tch::no_grad(|| self.net.encode_obs(probe));
-        let z: Vec<f32> = Vec::try_from(z.flatten(0, 1)).ok()?;
+        let mut z = vec![0.0; probe.rows() * fast.shape().hidden as usize];
+        fast.encode_sparse(probe, &mut z);
         let mut out = Vec::new();
         cb.assign(&z, &mut out);
         Some(out)
@@ -665,7 +677,6 @@ impl Learner {
         // Flatten.
         // On the update's device (`to_device` is a no-op on the CPU).
         let dev = self.device;
-        let b_obs = matrix(&self.rollout.obs, n, self.obs_in, dev);
         let b_msg = (self.msg_in > 0).then(|| matrix(&self.rollout.msg, n, self.msg_in, dev));
         let b_actions = Tensor::from_slice(&self.rollout.actions).to_device(dev);
         let b_logprobs = Tensor::from_slice(&self.rollout.logprobs).to_device(dev);
@@ -673,10 +684,11 @@ impl Learner {
         let b_ret = Tensor::from_slice(&ret).to_device(dev);
         let b_values = Tensor::from_slice(&self.rollout.values).to_device(dev);
         if self.probe.is_none() && self.codebook.is_some() {
-            let k = n.min(c.base.churn_probe.max(1)) as i64;
-            self.probe = Some(b_obs.narrow(0, 0, k).copy());
+            self.probe = Some(self.rollout.obs.head(c.base.churn_probe.max(1)));
         }
-        let before = self.probe_indices();
+        // The acting copy still holds the weights before this update.
+        let before =
+            Self::probe_indices(&mut self.fast, self.probe.as_ref(), self.codebook.as_ref());
         let coefs = LossCoefs {
             clip_coef: c.base.clip_coef,
             clip_vloss: c.base.clip_vloss,
@@ -694,10 +706,10 @@ impl Learner {
             }
             for mb in order.chunks(mb_size) {
                 let idx = Tensor::from_slice(mb).to_device(dev);
-                let mb_obs = b_obs.index_select(0, &idx);
+                // φ_o's first layer as a sum of the weight rows of the non-zero cells.
+                let enc = self.net.encode_obs_sparse(&self.rollout.obs, mb)?;
                 let mb_msg = b_msg.as_ref().map(|m| m.index_select(0, &idx));
-                let z = self.net.encode_obs(&mb_obs);
-                let (logits, new_value) = self.net.heads(&z, mb_msg.as_ref());
+                let (logits, new_value) = self.net.heads(&enc.z, mb_msg.as_ref());
                 let (new_logprob, entropy) =
                     logprob_entropy(&logits, &b_actions.index_select(0, &idx));
                 let l = ppo_losses(
@@ -711,7 +723,7 @@ impl Learner {
                     coefs,
                 );
                 self.opt.zero_grad();
-                l.loss.backward();
+                self.net.backward_sparse(&l.loss, &enc)?;
                 self.opt.clip_grad_norm(c.base.max_grad_norm);
                 self.opt.step(lr);
                 clipfracs.push(l.clipfrac);
@@ -738,12 +750,13 @@ impl Learner {
             // By the updated weights, through the acting copy (sparse inputs: several times
             // cheaper than libtorch's dense pass over the whole rollout).
             let mut z = vec![0.0; n * self.cfg.base.hidden];
-            self.fast.encode(&self.rollout.obs, n, &mut z);
+            self.fast.encode_sparse(&self.rollout.obs, &mut z);
             if let Some(cb) = self.codebook.as_mut() {
                 cb.update(&z, &mut self.rng);
             }
         }
-        let after = self.probe_indices();
+        let after =
+            Self::probe_indices(&mut self.fast, self.probe.as_ref(), self.codebook.as_ref());
         let index_churn = match (&before, &after) {
             (Some(x), Some(y)) => churn(x, y),
             _ => f64::NAN,
@@ -793,7 +806,9 @@ impl Learner {
             .collect();
         tensors.extend(self.opt.state());
         if let Some(p) = &self.probe {
-            tensors.push(("probe".into(), p.shallow_clone()));
+            let dense =
+                Tensor::from_slice(&p.to_dense()).view([p.rows() as i64, self.obs_in as i64]);
+            tensors.push(("probe".into(), dense));
         }
         // Checkpoints hold CPU tensors whatever the device (a no-op on the CPU).
         for (_, t) in tensors.iter_mut() {
@@ -832,10 +847,24 @@ impl Learner {
         }
         self.opt.load_state(tensors).map_err(Error::Checkpoint)?;
         self.opt.t = state.adam_t;
-        self.probe = tensors
-            .iter()
-            .find(|(n, _)| n == "probe")
-            .map(|(_, t)| t.to_device(self.device));
+        self.probe = match tensors.iter().find(|(n, _)| n == "probe") {
+            Some((_, t)) => {
+                if t.dim() != 2 || t.size()[1] != self.obs_in as i64 {
+                    return Err(Error::Checkpoint(format!(
+                        "probe: shape {:?}, this agent needs [_, {}]",
+                        t.size(),
+                        self.obs_in
+                    )));
+                }
+                let dense = Vec::<f32>::try_from(
+                    t.to_device(Device::Cpu)
+                        .to_kind(tch::Kind::Float)
+                        .flatten(0, -1),
+                )?;
+                Some(SparseRows::from_dense(&dense, self.obs_in)?)
+            }
+            None => None,
+        };
         if let (Some(cb), Some(saved)) = (&self.codebook, &state.codebook) {
             if cb.k != saved.k || cb.dim != saved.dim {
                 return Err(Error::Checkpoint(format!(
@@ -1032,6 +1061,44 @@ mod tests {
             v0.iter().zip(&want).any(|(a, b)| (a - b).abs() > 1e-4),
             "the updates changed nothing: {v0:?} vs {want:?}"
         );
+    }
+
+    /// The rollout and the probe set hold the stacked frames by their non-zero cells,
+    /// values other than 1 included (the test frames have 2s), and a checkpoint carries
+    /// the probe set as the dense rows it always held.
+    #[test]
+    fn the_rollout_and_the_probe_keep_the_frames_by_their_non_zero_cells() {
+        let cfg = AgentConfig {
+            comm: CommMode::Cluster,
+            num_steps: Some(4),
+            ..AgentConfig::default()
+        };
+        let mut l = learner_with(cfg.clone(), 0, 5);
+        let msg = vec![0.0f32; 3 * l.msg_in()];
+        let mut seen = Vec::new();
+        for t in 0..3u8 {
+            let frame: Vec<u8> = (0..12).map(|i| (i + t) % 3).collect();
+            l.step(&frame, &[0.0; 3], &[false; 3], false, &msg, true)
+                .unwrap();
+            seen.extend_from_slice(&l.frames);
+        }
+        assert_eq!(l.rollout.obs.to_dense(), seen);
+        assert!(!l.rollout.obs.is_binary());
+        drive(&mut l, 6);
+        assert_eq!(l.updates(), 2);
+        let probe = l.probe.as_ref().map(|p| p.to_dense()).unwrap();
+        assert_eq!(probe.len(), 4 * 3 * l.obs_in);
+        let (mut tensors, state) = l.snapshot();
+        let mut r = learner_with(cfg, 0, 6);
+        r.restore(&tensors, state.clone()).unwrap();
+        assert_eq!(r.probe.as_ref().map(|p| p.to_dense()), Some(probe));
+        for (name, t) in tensors.iter_mut() {
+            if name == "probe" {
+                *t = Tensor::zeros([2, l.obs_in as i64 + 1], tch::kind::FLOAT_CPU);
+            }
+        }
+        let e = r.restore(&tensors, state).unwrap_err().to_string();
+        assert!(e.contains("probe"), "{e}");
     }
 
     #[test]
