@@ -32,12 +32,15 @@ use serde::{Deserialize, Serialize};
 use crate::run;
 use crate::summary;
 
+mod baseline;
 mod procfs;
 mod rtt;
 mod runs;
 mod stats;
 mod table;
 
+use baseline::Baseline;
+pub use baseline::{BaselineReport, Comparison, Range};
 use procfs::{kb_to_mb, vm_hwm_kb};
 pub use rtt::echo;
 use rtt::zenoh_rtt;
@@ -98,6 +101,11 @@ pub struct BenchArgs {
     /// and its range over the runs; the targets are judged on the medians.
     #[arg(long, value_name = "R", default_value_t = 1)]
     pub repeat: usize,
+    /// Folder of another build's launcher, env-server and agent binaries: run the same
+    /// bench with them too (through their own `launcher bench`, alternating with this
+    /// build's runs under --repeat) and compare figure by figure.
+    #[arg(long, value_name = "BIN_DIR")]
+    pub baseline: Option<PathBuf>,
 }
 
 /// Flags of the hidden `launcher zenoh-echo`: the far end of the raw round trip.
@@ -360,18 +368,22 @@ pub struct BenchReport {
     pub targets: Vec<Target>,
     /// Each run's own figures and targets, in the order they ran.
     pub runs: Vec<RunReport>,
+    /// The baseline's figures and the comparison (`--baseline`; null without one).
+    pub baseline: Option<BaselineReport>,
     /// Wall time of the whole bench, seconds.
     pub wall_seconds: f64,
 }
 
 impl BenchReport {
     /// The report of `runs` (at least one): every figure's median, minimum and maximum over
-    /// them, the targets judged on the medians.
+    /// them, the targets judged on the medians; with a baseline, its runs' reports
+    /// combined the same way and compared.
     fn of_runs(
         machine: Machine,
         quick: bool,
         comm: &str,
         runs: Vec<RunReport>,
+        baseline: Option<(&Baseline, Vec<serde_json::Value>)>,
         wall_seconds: f64,
     ) -> Result<Self> {
         let values = runs
@@ -384,6 +396,21 @@ impl BenchReport {
                 .context("combining the figures of the runs")
         };
         let figures = pick(Pick::Median)?;
+        let spread = Spread {
+            min: pick(Pick::Min)?,
+            max: pick(Pick::Max)?,
+        };
+        let baseline = match baseline {
+            Some((b, reports)) => {
+                let [median, min, max] = [
+                    serde_json::to_value(&figures)?,
+                    serde_json::to_value(&spread.min)?,
+                    serde_json::to_value(&spread.max)?,
+                ];
+                Some(b.report(reports, [&median, &min, &max]))
+            }
+            None => None,
+        };
         let mut targets = targets(figures.zenoh_rtt_us_p50, &figures.acting, &figures.training);
         for t in &mut targets {
             t.runs_passing = runs
@@ -401,13 +428,11 @@ impl BenchReport {
             env: ENV.into(),
             comm: comm.into(),
             repeat: runs.len(),
-            spread: Spread {
-                min: pick(Pick::Min)?,
-                max: pick(Pick::Max)?,
-            },
+            spread,
             figures,
             targets,
             runs,
+            baseline,
             wall_seconds,
         })
     }
@@ -437,6 +462,8 @@ struct Plan {
     pings: usize,
     acting: Vec<(usize, usize)>,
     acting_seconds: f64,
+    /// Budget of the 2-agent training rows, env steps.
+    train_steps: u64,
     training: Vec<TrainRow>,
 }
 
@@ -478,6 +505,7 @@ impl Plan {
             pings: a.pings.unwrap_or(5000),
             acting,
             acting_seconds: a.acting_seconds.unwrap_or(if a.quick { 1.5 } else { 4.0 }),
+            train_steps,
             training,
         };
         if p.pings == 0 {
@@ -537,6 +565,11 @@ impl Ctx<'_> {
 /// `--json`) on stdout and the progress on stderr.
 pub fn run(a: &BenchArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     let plan = Plan::new(a)?;
+    let baseline = a
+        .baseline
+        .as_deref()
+        .map(|d| Baseline::new(d, a, &plan))
+        .transpose()?;
     let (dir, temporary) = match &a.dir {
         Some(d) => {
             // Agents append to an existing metrics.csv: old rows would count as new.
@@ -572,7 +605,7 @@ pub fn run(a: &BenchArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         stage: 0,
         stages: plan.stages(),
     };
-    match measure_all(&plan, a.quick, &dir, &mut ctx) {
+    match measure_all(&plan, a.quick, &dir, baseline.as_ref(), &mut ctx) {
         Ok(report) => {
             if temporary {
                 let _ = std::fs::remove_dir_all(&dir);
@@ -593,16 +626,27 @@ pub fn run(a: &BenchArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     }
 }
 
-/// Runs the bench `plan.repeat` times (each run in a folder of its own under `dir` when
-/// there are several) and combines the runs.
-fn measure_all(plan: &Plan, quick: bool, dir: &Path, ctx: &mut Ctx) -> Result<BenchReport> {
+/// Runs the bench `plan.repeat` times, each followed by a run of the baseline where there is
+/// one (each run in a folder of its own under `dir` when there are several: `run-<i>`,
+/// `baseline-<i>`), and combines the runs.
+fn measure_all(
+    plan: &Plan,
+    quick: bool,
+    dir: &Path,
+    baseline: Option<&Baseline>,
+    ctx: &mut Ctx,
+) -> Result<BenchReport> {
     let start = Instant::now();
     let loadavg_start = loadavg();
-    let what = if plan.repeat > 1 {
+    let mut what = if plan.repeat > 1 {
         format!("{} runs of {} stages", plan.repeat, plan.stages())
     } else {
         format!("{} stages", plan.stages())
     };
+    if baseline.is_some() {
+        what.push_str(", each run followed by one of the baseline");
+    }
+    let nested = plan.repeat > 1 || baseline.is_some();
     eprintln!(
         "bench: {what} on {} CPUs (load average {loadavg_start:.2}); run folders in {}",
         nproc(),
@@ -615,8 +659,9 @@ fn measure_all(plan: &Plan, quick: bool, dir: &Path, ctx: &mut Ctx) -> Result<Be
         );
     }
     let mut runs = Vec::with_capacity(plan.repeat);
+    let mut baseline_runs = Vec::with_capacity(plan.repeat);
     for i in 1..=plan.repeat {
-        if plan.repeat > 1 {
+        if nested {
             ctx.dir = dir.join(format!("run-{i}"));
             ctx.label = format!(" run {i}/{}", plan.repeat);
             std::fs::create_dir_all(&ctx.dir)
@@ -624,6 +669,10 @@ fn measure_all(plan: &Plan, quick: bool, dir: &Path, ctx: &mut Ctx) -> Result<Be
         }
         ctx.stage = 0;
         runs.push(measure(plan, ctx)?);
+        if let Some(b) = baseline {
+            let label = format!(" baseline run {i}/{}", plan.repeat);
+            baseline_runs.push(b.run(&dir.join(format!("baseline-{i}")), &label, ctx.cancel)?);
+        }
     }
     let machine = Machine {
         nproc: nproc(),
@@ -645,6 +694,7 @@ fn measure_all(plan: &Plan, quick: bool, dir: &Path, ctx: &mut Ctx) -> Result<Be
         quick,
         &ctx.comm,
         runs,
+        baseline.map(|b| (b, baseline_runs)),
         start.elapsed().as_secs_f64(),
     )
 }
@@ -926,7 +976,8 @@ mod tests {
             run_of(100.0, 210.0, 90_000.0),
             run_of(50.0, 150.0, 120_000.0),
         ];
-        let r = BenchReport::of_runs(machine(), true, "cluster", runs, 9.0).expect("combines");
+        let r =
+            BenchReport::of_runs(machine(), true, "cluster", runs, None, 9.0).expect("combines");
         assert_eq!(r.repeat, 3);
         assert_eq!(r.figures.zenoh_rtt_us_p50, 100.0);
         assert_eq!(r.figures.zenoh_rtt_cpu_us_per_round_trip.echoes, vec![25.0]);
@@ -958,6 +1009,7 @@ mod tests {
             true,
             "cluster",
             vec![run_of(40.0, 70.0, 1e5)],
+            None,
             3.0,
         )
         .expect("combines");
@@ -993,6 +1045,7 @@ mod tests {
             zenoh_config: None,
             comm: "cluster".into(),
             repeat: 1,
+            baseline: None,
         };
         let p = Plan::new(&a).expect("defaults are valid");
         assert!(Plan::new(&BenchArgs {

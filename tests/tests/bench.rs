@@ -93,6 +93,11 @@ fn quick_bench_reports_every_figure() {
         assert_eq!(v["spread"]["max"][key], v[key], "{key}");
     }
     assert_eq!(array(&runs[0], "/targets").len(), 3, "{v:#}");
+    assert!(
+        v["baseline"].is_null(),
+        "no --baseline: {:#}",
+        v["baseline"]
+    );
     let rtt50 = positive(&v, "/zenoh_rtt_us_p50");
     let rtt99 = positive(&v, "/zenoh_rtt_us_p99");
     assert!(rtt99 >= rtt50, "p99 {rtt99} < p50 {rtt50}");
@@ -244,6 +249,27 @@ fn bench_refuses_an_empty_measurement_and_a_used_folder() {
     assert!(
         out.stderr.contains("ends before the first PPO update")
             && out.stderr.contains("at least 4096"),
+        "{}",
+        out.stderr
+    );
+    // A baseline folder without the three binaries, refused before anything starts.
+    let partial = scratch.join("partial");
+    std::fs::create_dir_all(&partial).expect("a folder");
+    std::fs::copy(launcher_bin(), partial.join("launcher")).expect("a copy of the launcher");
+    let out = run_cli(
+        &launcher_bin(),
+        &[
+            "bench",
+            "--quick",
+            "--baseline",
+            &partial.display().to_string(),
+        ],
+        scratch.path(),
+        "bench-baseline",
+    );
+    assert!(!out.status.success());
+    assert!(
+        out.stderr.contains("no executable env-server, agent in it"),
         "{}",
         out.stderr
     );

@@ -1,6 +1,6 @@
 //! The human form of the report: Markdown tables.
 
-use super::{BenchReport, Figures};
+use super::{BaselineReport, BenchReport, Figures, Range};
 
 /// `1234567.8` → `1,234,568`.
 pub(super) fn thousands(x: f64) -> String {
@@ -41,6 +41,15 @@ fn tenths(xs: &[f64]) -> String {
         .join(" / ")
 }
 
+/// A median and, with several runs, its range.
+fn range(r: &Range, several: bool, fmt: fn(f64) -> String) -> String {
+    if several {
+        format!("{} ({}–{})", fmt(r.median), fmt(r.min), fmt(r.max))
+    } else {
+        fmt(r.median)
+    }
+}
+
 /// One decimal of µs or ms.
 fn one(x: f64) -> String {
     format!("{x:.1}")
@@ -64,6 +73,43 @@ impl BenchReport {
             }
             _ => fmt(m),
         }
+    }
+
+    /// This build against the baseline, figure by figure.
+    fn baseline_table(&self, b: &BaselineReport) -> String {
+        let several = self.repeat > 1;
+        let mut o = format!(
+            "\nAgainst the baseline {} (its own `launcher bench`, {}{}); ratio = this build / the baseline: above 1 is better for env steps/s, below 1 for the others:\n\n",
+            b.bin_dir.display(),
+            if several {
+                format!("{} runs, each after one of this build's", self.repeat)
+            } else {
+                "run after this build's".into()
+            },
+            if several { "; medians (min–max)" } else { "" }
+        );
+        o.push_str("| figure | agents | copies | this build | baseline | ratio |\n");
+        o.push_str("|---|---:|---:|---:|---:|---:|\n");
+        for c in &b.comparison {
+            let fmt: fn(f64) -> String = if c.figure.ends_with("_ms") {
+                one
+            } else {
+                thousands
+            };
+            let opt = |x: Option<u64>| x.map_or("–".into(), |x| x.to_string());
+            o.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {} |\n",
+                c.label,
+                opt(c.agents),
+                opt(c.copies),
+                range(&c.current, several, fmt),
+                c.baseline
+                    .as_ref()
+                    .map_or("–".into(), |r| range(r, several, fmt)),
+                c.ratio.map_or("–".into(), |r| format!("{r:.2}×"))
+            ));
+        }
+        o
     }
 
     /// The figures as Markdown tables, the machine first and the targets last.
@@ -212,6 +258,9 @@ impl BenchReport {
                 fig.zenoh_fanout_us_p50,
                 fig.zenoh_fanout_us_p50 / fig.zenoh_rtt_us_p50.max(1e-9)
             ));
+        }
+        if let Some(b) = &self.baseline {
+            o.push_str(&self.baseline_table(b));
         }
         o.push_str(&format!("\nWall time {:.0} s.", self.wall_seconds));
         o
