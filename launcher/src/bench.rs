@@ -5,10 +5,12 @@
 //! 1. the raw zenoh round trip between two processes on loopback ([`zenoh_rtt`]): this
 //!    process pings a `launcher zenoh-echo` child ([`echo`]) with an observation-sized
 //!    payload and times the action-sized reply, one in flight, no encoding — the floor of
-//!    one lock-step;
+//!    one lock-step — and the CPU time each end spends per round trip; then the same with
+//!    two echoes (the fan-out of a 2-agent lock-step);
 //! 2. acting only (agents started fresh, evaluation phase, nobody learns) on Bottleneck for
 //!    each agents × copies of the grid: the lock-step latency (obs published → all actions
-//!    in, measured by the env server) and env steps per second;
+//!    in, measured by the env server), env steps per second, and each process's CPU time
+//!    per lock-step (also as a multiple of the echo's per round trip);
 //! 3. short training runs on Bottleneck with 2 agents, and the first rollouts of the
 //!    README's job (`launcher up --agents 4 --env bottleneck`, its default 64 copies): env
 //!    steps per second over the training phase (`summary.json`'s figure) and the PPO
@@ -17,9 +19,11 @@
 //!    in `env-stats.json`; the agents' is sampled from `/proc` while they run.
 //!
 //! Every run is a real one: [`crate::run::launch`] starts the `env-server` and `agent`
-//! binaries, which talk only over zenoh. [`BenchReport`] holds the figures under stable
-//! JSON keys (`--json`); [`BenchReport::table`] is the human form, with the targets of the
-//! issue next to the figures.
+//! binaries, which talk only over zenoh. `--repeat R` measures it all R times and reports
+//! every figure's median and range; `--baseline BIN_DIR` runs another build's bench after
+//! each run and compares (`bench/baseline.rs`). [`BenchReport`] holds the figures under
+//! stable JSON keys (`--json`); [`BenchReport::table`] is the human form, with the targets
+//! of the issue next to the figures.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -65,8 +69,9 @@ pub struct BenchArgs {
     /// Print one JSON object with every figure instead of the tables.
     #[arg(long)]
     pub json: bool,
-    /// A short run (well under a minute): acting with 2 agents at 16 and 64 copies, one
-    /// training run at 64 copies, shorter phases; the figures are noisier.
+    /// A short run (well under a minute): acting with 2 agents at 16 and 64 copies,
+    /// training with 2 agents at 64 copies and 2 rollouts of the 4-agent job, shorter
+    /// phases; the figures are noisier.
     #[arg(long)]
     pub quick: bool,
     /// Communication mode of the agents in every run (the targets are for `cluster`, the
