@@ -13,7 +13,7 @@
 //! that their statistics are finite.
 
 use agent::config::{AgentConfig, CommMode};
-use agent::learner::{Learner, LearnerSpec, UpdateStats};
+use agent::learner::{Learner, LearnerSpec, Observed, UpdateStats};
 use rand::{Rng, SeedableRng};
 
 /// One frame's observation length: a 5 × 5 view of 11 channels.
@@ -44,6 +44,7 @@ fn run_updates(
     let mut msg = vec![0.0f32; copies * msg_in];
     let mut rewards = vec![0.0f32; copies];
     let mut dones = vec![false; copies];
+    let no_cut = vec![false; copies];
     let mut out = Vec::new();
     while out.len() < updates {
         frame.fill(0);
@@ -62,7 +63,15 @@ fn run_updates(
             *r = rng.random_range(-1.0..1.0);
         }
         let cpu = thread_cpu_ms();
-        match l.step(&frame, &rewards, &dones, false, &msg, true) {
+        let o = Observed {
+            frame: &frame,
+            rewards: &rewards,
+            dones: &dones,
+            truncated: &no_cut,
+            final_obs: &[],
+            missed: false,
+        };
+        match l.step(&o, &msg, &msg, true) {
             Ok(Some(stats)) => out.push((stats, thread_cpu_ms() - cpu)),
             Ok(None) => {}
             Err(e) => panic!("step: {e}"),

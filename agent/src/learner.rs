@@ -614,7 +614,9 @@ impl Learner {
             let n = self.rollout.actions.len();
             if o.missed {
                 // The env applied the no-op, not what the policy chose.
-                self.rollout.chosen[n - b..].iter_mut().for_each(|w| *w = 0.0);
+                self.rollout.chosen[n - b..]
+                    .iter_mut()
+                    .for_each(|w| *w = 0.0);
             }
             let base = self.rollout.rewards.len();
             self.rollout.rewards.extend_from_slice(rewards);
@@ -1121,7 +1123,12 @@ mod tests {
     }
 
     /// An observation of 3 copies with no truncated episode.
-    fn seen<'a>(frame: &'a [u8], rewards: &'a [f32], dones: &'a [bool], missed: bool) -> Observed<'a> {
+    fn seen<'a>(
+        frame: &'a [u8],
+        rewards: &'a [f32],
+        dones: &'a [bool],
+        missed: bool,
+    ) -> Observed<'a> {
         Observed {
             frame,
             rewards,
@@ -1165,7 +1172,11 @@ mod tests {
         // the no-op, which the policy did not choose.
         plain_step(&mut l, &frame, &[0.1; 3], &[false; 3], true);
         assert_eq!(&l.rollout.chosen[..3], &[0.0; 3]);
-        assert_eq!(&l.rollout.actions[..3], &sampled[..], "what was sampled stays");
+        assert_eq!(
+            &l.rollout.actions[..3],
+            &sampled[..],
+            "what was sampled stays"
+        );
         // A step that did not miss stays in.
         plain_step(&mut l, &frame, &[0.1; 3], &[false; 3], false);
         assert_eq!(&l.rollout.chosen[3..6], &[1.0; 3]);
@@ -1182,8 +1193,12 @@ mod tests {
         let acted = l.rollout.actions.clone();
         // Step 1 is skipped for a newer one: its rewards finish step 0's transition, and
         // copy 0's episode ended there.
-        l.skip(&seen(&frame, &[1.0, 2.0, 3.0], &[true, false, false], false), &none, true)
-            .unwrap();
+        l.skip(
+            &seen(&frame, &[1.0, 2.0, 3.0], &[true, false, false], false),
+            &none,
+            true,
+        )
+        .unwrap();
         assert_eq!(l.rollout.rewards, [1.0, 2.0, 3.0]);
         assert_eq!(l.rollout.terminal, [true, false, false]);
         assert_eq!(l.rollout.span, [1, 1, 1]);
@@ -1192,7 +1207,13 @@ mod tests {
         // 1: they fold into step 0's transition where its episode had not ended (copy 1's
         // ends on the no-op, so its transition is terminal), and count in the episodes;
         // the missed flag is about step 1, not step 0's action.
-        plain_step(&mut l, &frame, &[10.0, 20.0, 30.0], &[false, true, false], true);
+        plain_step(
+            &mut l,
+            &frame,
+            &[10.0, 20.0, 30.0],
+            &[false, true, false],
+            true,
+        );
         assert_eq!(
             l.rollout.rewards,
             [1.0, 2.0 + gamma * 20.0, 3.0 + gamma * 30.0]
@@ -1211,7 +1232,11 @@ mod tests {
         assert_eq!((l.ep_return[0], l.ep_len[0]), (10.5, 2));
         // Wrong sizes are refused, as by step.
         assert!(l
-            .skip(&seen(&frame[..4], &[0.0; 3], &[false; 3], false), &none, true)
+            .skip(
+                &seen(&frame[..4], &[0.0; 3], &[false; 3], false),
+                &none,
+                true
+            )
             .is_err());
     }
 
@@ -1313,7 +1338,11 @@ mod tests {
         assert_eq!(s.action_share.len(), 5);
         assert!((s.action_share.iter().sum::<f64>() - 1.0).abs() < 1e-9);
         // A fresh policy is close to uniform over 5 actions: entropy near ln 5.
-        assert!((s.policy_entropy - 5f64.ln()).abs() < 0.05, "{}", s.policy_entropy);
+        assert!(
+            (s.policy_entropy - 5f64.ln()).abs() < 0.05,
+            "{}",
+            s.policy_entropy
+        );
         let names: Vec<String> = s.named().into_iter().map(|(k, _)| k).collect();
         assert_eq!(names, UpdateStats::columns(5));
         assert!(names.contains(&"policy/action_share_4".to_string()));
@@ -1383,14 +1412,14 @@ mod tests {
         };
         let mut l = learner_with(cfg.clone(), 0, 5);
         let msg = vec![0.0f32; 3 * l.msg_in()];
-        let mut seen = Vec::new();
+        let mut stacked = Vec::new();
         for t in 0..3u8 {
             let frame: Vec<u8> = (0..12).map(|i| (i + t) % 3).collect();
-            l.step(&frame, &[0.0; 3], &[false; 3], false, &msg, true)
-                .unwrap();
-            seen.extend_from_slice(&l.frames);
+            let o = seen(&frame, &[0.0; 3], &[false; 3], false);
+            l.step(&o, &msg, &msg, true).unwrap();
+            stacked.extend_from_slice(&l.frames);
         }
-        assert_eq!(l.rollout.obs.to_dense(), seen);
+        assert_eq!(l.rollout.obs.to_dense(), stacked);
         assert!(!l.rollout.obs.is_binary());
         drive(&mut l, 6);
         assert_eq!(l.updates(), 2);

@@ -978,11 +978,24 @@ impl Node {
             match self.mode {
                 CommMode::Cluster | CommMode::ClusterSpherical => {
                     let none: [Option<&[u8]>; protocol::MAX_AGENTS] = [None; protocol::MAX_AGENTS];
-                    discrete_input(&mut self.final_msg_in, &none[..others], &self.no_fresh, b, self.k);
+                    discrete_input(
+                        &mut self.final_msg_in,
+                        &none[..others],
+                        &self.no_fresh,
+                        b,
+                        self.k,
+                    );
                 }
                 CommMode::Latent | CommMode::Centroid => {
-                    let none: [Option<Heard<'_>>; protocol::MAX_AGENTS] = [None; protocol::MAX_AGENTS];
-                    latent_input(&mut self.final_msg_in, &none[..others], &self.no_fresh, b, self.hidden);
+                    let none: [Option<Heard<'_>>; protocol::MAX_AGENTS] =
+                        [None; protocol::MAX_AGENTS];
+                    latent_input(
+                        &mut self.final_msg_in,
+                        &none[..others],
+                        &self.no_fresh,
+                        b,
+                        self.hidden,
+                    );
                 }
                 CommMode::None | CommMode::Random => {}
             }

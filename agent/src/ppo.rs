@@ -27,10 +27,20 @@ pub struct Transitions<'a> {
 /// observations that follow the last step. Each transition discounts its successor by its
 /// own `discount` (γ^span), and the λ-trace with it. Returns `(advantages, returns)`.
 #[allow(clippy::needless_range_loop)] // b indexes the interleaved rollout, not one slice
-pub fn gae(tr: Transitions<'_>, next_values: &[f32], copies: usize, lambda: f32) -> (Vec<f32>, Vec<f32>) {
+pub fn gae(
+    tr: Transitions<'_>,
+    next_values: &[f32],
+    copies: usize,
+    lambda: f32,
+) -> (Vec<f32>, Vec<f32>) {
     let n = tr.rewards.len();
     assert_eq!(n % copies, 0, "rollout length is a multiple of the copies");
-    for len in [tr.values.len(), tr.terminal.len(), tr.bootstrap.len(), tr.discount.len()] {
+    for len in [
+        tr.values.len(),
+        tr.terminal.len(),
+        tr.bootstrap.len(),
+        tr.discount.len(),
+    ] {
         assert_eq!(len, n, "one entry per transition");
     }
     let steps = n / copies;
@@ -273,7 +283,10 @@ mod tests {
         let (adv, _) = gae(tr, &[2.0], 1, 0.5);
         // t=1: δ = 2 + 0.5·2 − 1 = 2;              A1 = 2
         // t=0: δ = 1 + 0.25·1 − 0.5 = 0.75;        A0 = 0.75 + 0.25·0.5·2 = 1
-        assert!((adv[1] - 2.0).abs() < 1e-6 && (adv[0] - 1.0).abs() < 1e-6, "{adv:?}");
+        assert!(
+            (adv[1] - 2.0).abs() < 1e-6 && (adv[0] - 1.0).abs() < 1e-6,
+            "{adv:?}"
+        );
     }
 
     #[test]

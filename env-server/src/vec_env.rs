@@ -209,7 +209,10 @@ impl VecEnv {
     /// frame of `obs_dim` bytes per truncated copy, in copy order (empty for an agent that
     /// does not exist).
     pub fn final_obs(&self, agent: usize) -> &[u8] {
-        self.final_obs.get(agent).map(|v| v.as_slice()).unwrap_or(&[])
+        self.final_obs
+            .get(agent)
+            .map(|v| v.as_slice())
+            .unwrap_or(&[])
     }
 
     /// Running returns of the current episodes, `B * agents`, copy-major.
@@ -380,7 +383,11 @@ mod tests {
                 truncated: false
             }
         );
-        assert!(VecEnv::new(&c, 1, 0).unwrap().truncated().iter().all(|&t| !t));
+        assert!(VecEnv::new(&c, 1, 0)
+            .unwrap()
+            .truncated()
+            .iter()
+            .all(|&t| !t));
     }
 
     #[test]

@@ -170,6 +170,9 @@ mod tests {
         assert_eq!((p.point, p.lo, p.hi), (1.0, 1.0, 1.0));
         // Overlapping runs: an interval around the point, inside [0, 1].
         let p = prob_improvement_ci(&[1.0, 2.0, 3.0, 4.0], &[2.5, 3.5, 0.5], 2000, 3);
-        assert!(p.lo < p.point && p.point < p.hi && p.lo >= 0.0 && p.hi <= 1.0, "{p:?}");
+        assert!(
+            p.lo < p.point && p.point < p.hi && p.lo >= 0.0 && p.hi <= 1.0,
+            "{p:?}"
+        );
     }
 }

@@ -16,7 +16,13 @@ fn launcher_bin() -> PathBuf {
 }
 
 /// Trains and evaluates one team with `launcher up` and returns its summary.json.
-fn train(scratch: &Scratch, env: &[&str], comm: &str, extra: &[&str], timeout: Duration) -> serde_json::Value {
+fn train(
+    scratch: &Scratch,
+    env: &[&str],
+    comm: &str,
+    extra: &[&str],
+    timeout: Duration,
+) -> serde_json::Value {
     // Named as a user would ("--env-…" also works: the launcher strips leading dashes).
     let dir = scratch.join(format!("{}-{comm}", env.join("-").trim_start_matches('-')));
     let dir_s = dir.display().to_string();
@@ -29,7 +35,11 @@ fn train(scratch: &Scratch, env: &[&str], comm: &str, extra: &[&str], timeout: D
     let mut child = Child::spawn(cmd, scratch.path(), &format!("up-{comm}"));
     match child.wait_timeout(timeout) {
         Some(s) if s.success() => {}
-        Some(s) => panic!("`launcher {}` failed ({s}):\n{}", args.join(" "), child.log_tail(40)),
+        Some(s) => panic!(
+            "`launcher {}` failed ({s}):\n{}",
+            args.join(" "),
+            child.log_tail(40)
+        ),
         None => panic!(
             "`launcher {}` did not finish within {timeout:?}:\n{}",
             args.join(" "),
@@ -69,8 +79,14 @@ fn closedrooms_is_solved_with_clustercomm_and_not_without_a_channel() {
     let cluster = train(&scratch, &env, "cluster", &eval, Duration::from_secs(600));
     let none = train(&scratch, &env, "none", &eval, Duration::from_secs(600));
     let (c, n) = (success(&cluster), success(&none));
-    assert!(c >= 0.95, "ClusterComm evaluated at {c:.3} success on ClosedRooms (want ≥ 0.95)");
-    assert!(n <= 0.6, "NoComm evaluated at {n:.3} success on ClosedRooms (want ≤ 0.6)");
+    assert!(
+        c >= 0.95,
+        "ClusterComm evaluated at {c:.3} success on ClosedRooms (want ≥ 0.95)"
+    );
+    assert!(
+        n <= 0.6,
+        "NoComm evaluated at {n:.3} success on ClosedRooms (want ≤ 0.6)"
+    );
 }
 
 /// Bottleneck with 4 agents (opt-in: a few minutes): ClusterComm solves it.
@@ -90,7 +106,10 @@ fn bottleneck_with_four_agents_is_solved_with_clustercomm() {
         Duration::from_secs(1800),
     );
     let c = success(&s);
-    assert!(c >= 0.9, "ClusterComm evaluated at {c:.3} success on Bottleneck-4 (want ≥ 0.9)");
+    assert!(
+        c >= 0.9,
+        "ClusterComm evaluated at {c:.3} success on Bottleneck-4 (want ≥ 0.9)"
+    );
 }
 
 /// Level-based Foraging (opt-in: several minutes): NoComm must beat the random policy

@@ -194,10 +194,7 @@ mod tests {
         assert!(!res.done, "speaker on goal alone ends nothing");
         assert_eq!(rew, [0.0, 0.0]);
         let res = e.step(&[0, R], &mut r, &mut rew);
-        assert_eq!(
-            res,
-            StepResult::terminated(true)
-        );
+        assert_eq!(res, StepResult::terminated(true));
         let want = 1.0 - 0.9 * 3.0 / 16.0;
         assert_eq!(rew, [want, want]);
     }
@@ -213,10 +210,7 @@ mod tests {
         assert!(!e.step(&[L, 0], &mut r, &mut rew).done);
         assert!(!e.step(&[L, 0], &mut r, &mut rew).done);
         let res = e.step(&[L, 0], &mut r, &mut rew);
-        assert_eq!(
-            res,
-            StepResult::terminated(true)
-        );
+        assert_eq!(res, StepResult::terminated(true));
         assert_eq!(rew[0], 1.0 - 0.9 * 6.0 / 16.0);
     }
 
@@ -229,10 +223,7 @@ mod tests {
         e.step(&[L, R], &mut r, &mut rew);
         let res = e.step(&[L, R], &mut r, &mut rew);
         assert_eq!(e.grid.agent_pos(0), (1, 1));
-        assert_eq!(
-            res,
-            StepResult::terminated(false)
-        );
+        assert_eq!(res, StepResult::terminated(false));
         assert_eq!(rew, [0.0, 0.0]);
     }
 

@@ -305,10 +305,7 @@ mod tests {
         assert_eq!(e.grid.agent_pos(0), (4, 5));
         assert_eq!(e.grid.agent_pos(1), (5, 4));
         let res = e.step(&[LOAD, LOAD], &mut r, &mut rew);
-        assert_eq!(
-            res,
-            StepResult::terminated(true)
-        );
+        assert_eq!(res, StepResult::terminated(true));
         assert_eq!(rew, [0.5 - 1.0 / 128.0; 2]);
         assert_eq!(e.steps(), 8);
     }

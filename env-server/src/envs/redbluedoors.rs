@@ -265,10 +265,7 @@ mod tests {
         assert_eq!(rew, [0.0, 0.0]);
         e.step(&[0, 0], &mut r, &mut rew);
         let res = e.step(&[0, TOGGLE], &mut r, &mut rew);
-        assert_eq!(
-            res,
-            StepResult::terminated(true)
-        );
+        assert_eq!(res, StepResult::terminated(true));
         let want = 1.0 - 0.9 * 3.0 / 512.0;
         assert_eq!(rew, [want, want]);
     }
@@ -279,10 +276,7 @@ mod tests {
         let mut r = rng(0);
         let mut rew = [1.0f32; 2];
         let res = e.step(&[0, TOGGLE], &mut r, &mut rew);
-        assert_eq!(
-            res,
-            StepResult::terminated(false)
-        );
+        assert_eq!(res, StepResult::terminated(false));
         assert_eq!(rew, [0.0, 0.0]);
     }
 
@@ -295,10 +289,7 @@ mod tests {
         e.step(&[TOGGLE, 0], &mut r, &mut rew);
         assert!(!e.is_open(e.red));
         let res = e.step(&[0, TOGGLE], &mut r, &mut rew);
-        assert_eq!(
-            res,
-            StepResult::terminated(false)
-        );
+        assert_eq!(res, StepResult::terminated(false));
     }
 
     #[test]
