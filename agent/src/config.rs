@@ -196,18 +196,18 @@ impl AgentConfig {
         // Measured here: 3-4 agents in the bottleneck collapse their entropy before they
         // find the team solution with the 2-agent settings.
         let crowded = env == "bottleneck" && agents >= 3;
-        let k = self.k.unwrap_or(if small { 8 } else { 16 });
+        let k = self
+            .k
+            .unwrap_or_else(|| protocol::defaults::codebook_size(env));
         if !(2..=protocol::MAX_K).contains(&k) {
             return Err(crate::Error::Config(format!(
                 "--k must be between 2 and {}, got {k}",
                 protocol::MAX_K
             )));
         }
-        let num_steps = self.num_steps.unwrap_or(match env {
-            "closedrooms" => 32,
-            "bottleneck" => 64,
-            _ => 128,
-        });
+        let num_steps = self
+            .num_steps
+            .unwrap_or_else(|| protocol::defaults::rollout_steps(env));
         if num_steps == 0 || self.num_minibatches == 0 || self.update_epochs == 0 {
             return Err(crate::Error::Config(
                 "--num-steps, --num-minibatches and --update-epochs must be at least 1".into(),

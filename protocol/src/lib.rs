@@ -14,6 +14,7 @@
 
 mod codec;
 pub mod counters;
+pub mod defaults;
 mod keys;
 mod payload;
 
