@@ -292,11 +292,6 @@ pub struct BenchReport {
     pub wall_seconds: f64,
 }
 
-/// Lock-steps of a Bottleneck agent's rollout: the agent's default `--num-steps` for
-/// Bottleneck (`agent/src/config.rs`), which the training runs keep. A training phase
-/// shorter than one rollout has no update to time.
-const BOTTLENECK_ROLLOUT: u64 = 64;
-
 /// What one bench measures: the grids and the lengths of the phases.
 #[derive(Clone, Debug, PartialEq)]
 struct Plan {
@@ -339,17 +334,15 @@ impl Plan {
                 p.acting_seconds
             );
         }
-        let copies = p.training.iter().map(|t| t.1 as u64).max().unwrap_or(1);
-        let rollout = BOTTLENECK_ROLLOUT * copies;
-        if p.train_steps < rollout {
-            bail!(
-                "--train-steps {} ends before the first PPO update at {copies} copies (a \
-                 Bottleneck rollout is {BOTTLENECK_ROLLOUT} lock-steps × {copies} copies = \
-                 {rollout} env steps), so no update time could be measured: give at least \
-                 {rollout}, better several rollouts",
-                p.train_steps
-            );
-        }
+        // A training phase shorter than one rollout (the agents' defaults: the training
+        // runs pass no --num-steps) has no update to time.
+        let copies = p.training.iter().map(|t| t.1).max().unwrap_or(1);
+        crate::settings::Rollout::of(ENV, &[], copies)?.check(
+            "--train-steps",
+            p.train_steps,
+            "no update time could be measured",
+            "",
+        )?;
         Ok(p)
     }
 

@@ -12,4 +12,5 @@ pub mod faults;
 pub mod progress;
 pub mod report;
 pub mod run;
+pub mod settings;
 pub mod summary;

@@ -12,6 +12,7 @@ use launcher::experiment::{self, check_comm, default_copies, default_steps, EnvS
 use launcher::faults::{Fault, FaultPlan};
 use launcher::progress::Progress;
 use launcher::run::{self, Outcome, RunConfig};
+use launcher::settings::check_training_budget;
 use launcher::summary;
 use protocol::Keys;
 
@@ -295,6 +296,11 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     if steps == 0 && a.eval_episodes == 0 {
         bail!("nothing to do: --steps and --eval-episodes are both 0");
     }
+    let agent_args: Vec<String> = device_arg(&a.device)
+        .into_iter()
+        .chain(a.extra.agent_args.iter().cloned())
+        .collect();
+    check_training_budget(spec.name.as_str(), &a.comm, steps, copies, &agent_args)?;
     let run_dir = a.run_dir.clone().unwrap_or_else(|| {
         let t = chrono_like_now();
         PathBuf::from("runs").join(format!(
@@ -325,10 +331,7 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
             .map(|_| endpoint())
             .collect::<Result<_>>()?,
         run_dir: run_dir.clone(),
-        agent_args: device_arg(&a.device)
-            .into_iter()
-            .chain(a.extra.agent_args.iter().cloned())
-            .collect(),
+        agent_args,
         env_args: a.extra.env_args.clone(),
         resume: false,
         bin_dir: match &a.bin_dir {
@@ -407,6 +410,19 @@ fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         quiet: a.quiet,
         report_only: a.report_only,
     };
+    if !cfg.report_only {
+        // Every cell's budget against its rollout, before any cell runs.
+        for cell in experiment::cells(&cfg).iter().filter(|c| c.seed == 0) {
+            check_training_budget(
+                &cell.env.name,
+                &cell.comm,
+                cell.steps,
+                cell.copies,
+                &a.extra.agent_args,
+            )
+            .map_err(|e| anyhow::anyhow!("{} × {}: {e}", cell.env.label(), cell.comm))?;
+        }
+    }
     let r = experiment::run(&cfg, cancel)?;
     if r.interrupted {
         eprintln!(

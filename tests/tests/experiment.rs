@@ -164,6 +164,18 @@ fn experiment_rejects_bad_grids_before_running() {
             "telepathy",
         ),
         (vec!["--env", "bottleneck:2", "--kill", "5@1k"], "agent 5"),
+        // One ClosedRooms rollout: 32 lock-steps × 16 copies.
+        (
+            vec![
+                "--env",
+                "closedrooms",
+                "--comm",
+                "random,cluster",
+                "--steps",
+                "500",
+            ],
+            "512 env steps",
+        ),
     ] {
         let mut a = vec!["experiment", "--out", &out, "--quiet"];
         a.extend(args);
@@ -172,6 +184,62 @@ fn experiment_rejects_bad_grids_before_running() {
         assert!(r.stderr.contains(needle), "{a:?}: {}", r.stderr);
     }
     assert!(!scratch.join("exp/runs").exists());
+}
+
+/// A training budget that ends before the first PPO update is refused before anything
+/// starts, with the rollout's numbers; `--comm random`, which learns nothing, has no
+/// minimum.
+#[test]
+fn up_refuses_a_budget_shorter_than_one_rollout() {
+    let scratch = Scratch::new("short-budget");
+    let run = scratch.join("run");
+    let run_s = run.display().to_string();
+    let up = |extra: &[&str], name: &str| {
+        let mut a = vec![
+            "up",
+            "--env",
+            "closedrooms",
+            "--eval-episodes",
+            "20",
+            "--run-dir",
+            &run_s,
+            "--quiet",
+        ];
+        a.extend(extra);
+        launcher(&a, scratch.path(), name, Duration::from_secs(60))
+    };
+    let r = up(&["--steps", "500"], "short");
+    assert!(!r.status.success(), "a 500-step budget was accepted");
+    for part in ["--steps 500", "32 lock-steps", "16 copies", "512 env steps"] {
+        assert!(r.stderr.contains(part), "{part:?} missing:\n{}", r.stderr);
+    }
+    assert!(!run.exists(), "the run folder was created");
+    // The agents' own rollout length counts: 8 × 64 copies = 512 again.
+    let r = up(
+        &[
+            "--steps",
+            "500",
+            "--copies",
+            "64",
+            "--agent-arg=--num-steps=8",
+        ],
+        "short-num-steps",
+    );
+    assert!(!r.status.success(), "a 500-step budget was accepted");
+    assert!(
+        r.stderr
+            .contains("8 lock-steps (--agent-arg=--num-steps) × 64 copies"),
+        "{}",
+        r.stderr
+    );
+    assert!(!run.exists(), "the run folder was created");
+    // Random agents learn nothing: any budget is theirs to take.
+    let r = up(&["--steps", "160", "--comm", "random"], "random");
+    assert!(r.status.success(), "a random run was refused\n{}", r.stderr);
+    assert_eq!(
+        json_u64(&read_json(&run.join("summary.json")), "/env_steps"),
+        160
+    );
 }
 
 /// CentroidComm evaluates by exchanging the centres once and sending indices; the
