@@ -125,6 +125,17 @@ fn read_one(path: &Path) -> Result<(Vec<(String, Tensor)>, CheckpointState)> {
 /// A loaded checkpoint: its folder, its tensors and its state.
 pub type Loaded = (PathBuf, Vec<(String, Tensor)>, CheckpointState);
 
+/// Loads the checkpoint an agent started with `--resume` goes on from. Where the run
+/// trains (`trains`), none is a fresh start, `Ok(None)` (an agent restarted before its
+/// first checkpoint); a run that only evaluates has nothing to evaluate without one:
+/// [`Error::NoCheckpoint`].
+pub fn load_to_resume(dir: &Path, trains: bool) -> Result<Option<Loaded>> {
+    match load(dir)? {
+        None if !trains => Err(Error::NoCheckpoint(dir.to_owned())),
+        loaded => Ok(loaded),
+    }
+}
+
 /// Loads the newest readable checkpoint in `dir`; `Ok(None)` when there is none.
 pub fn load(dir: &Path) -> Result<Option<Loaded>> {
     let mut candidates = Vec::new();
@@ -148,5 +159,22 @@ pub fn load(dir: &Path) -> Result<Option<Loaded>> {
             dir.display()
         ))),
         None => Ok(None),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_evaluation_without_a_checkpoint_is_an_error_and_training_starts_fresh() {
+        let dir = tempfile::tempdir().unwrap();
+        let ckpt = dir.path().join("checkpoints");
+        assert!(load_to_resume(&ckpt, true).unwrap().is_none());
+        let err = load_to_resume(&ckpt, false).unwrap_err();
+        assert!(matches!(err, Error::NoCheckpoint(_)), "{err}");
+        let msg = err.to_string();
+        assert!(msg.contains(&ckpt.display().to_string()), "{msg}");
+        assert!(msg.contains("train"), "{msg}");
     }
 }

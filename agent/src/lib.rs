@@ -30,6 +30,14 @@ pub enum Error {
     /// A checkpoint is missing, damaged or does not fit this agent.
     #[error("checkpoint: {0}")]
     Checkpoint(String),
+    /// `--resume` in a run that only evaluates, and no checkpoint to evaluate.
+    #[error(
+        "nothing to evaluate: no checkpoint in {} (this run only evaluates, so --resume \
+         needs a trained agent): train it first (`launcher up`); if its run was cut before \
+         its first checkpoint, train it again",
+        .0.display()
+    )]
+    NoCheckpoint(std::path::PathBuf),
     /// libtorch failed.
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),

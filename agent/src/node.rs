@@ -586,7 +586,7 @@ pub fn run(args: Args) -> Result<()> {
     };
     let mut learner = Learner::new(cfg.clone(), spec.clone())?;
     if args.resume {
-        match checkpoint::load(&ckpt_dir)? {
+        match checkpoint::load_to_resume(&ckpt_dir, info.train_steps > 0)? {
             Some((path, tensors, state)) => {
                 if state.spec.agents != spec.agents
                     || state.spec.obs_dim != spec.obs_dim

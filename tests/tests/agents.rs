@@ -368,6 +368,31 @@ fn cluster_agents_train_write_metrics_and_checkpoints_and_resume() {
     }
 }
 
+/// `--resume` in a run that only evaluates: an agent with no checkpoint refuses instead of
+/// evaluating freshly initialised weights, and says where it looked and what to do.
+#[test]
+fn an_evaluation_without_a_checkpoint_is_refused() {
+    let scratch = Scratch::new("eval-no-ckpt");
+    let run = run_id("eval-no-ckpt");
+    let env = serve(&scratch, "env-server", &run, 0, 20);
+    let mut procs = agents(&scratch, &env, &run, "cluster", &["--resume"], "");
+    for (k, p) in procs.iter_mut().enumerate() {
+        let status = p
+            .wait_timeout(START_TIMEOUT)
+            .unwrap_or_else(|| panic!("agent {k} evaluated without a checkpoint"));
+        assert!(!status.success(), "agent {k} exited with {status}");
+        let err = p.stderr();
+        let dir = agent_dir(&scratch, k).join("checkpoints");
+        for part in [
+            "nothing to evaluate",
+            &dir.display().to_string(),
+            "train it first",
+        ] {
+            assert!(err.contains(part), "agent {k}: {part:?} missing\n{err}");
+        }
+    }
+}
+
 #[test]
 fn no_comm_publishes_nothing_on_the_message_topics() {
     let _serial = heavy_lock();
