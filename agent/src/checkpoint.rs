@@ -11,6 +11,7 @@ use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use protocol::layout::{checkpoints, CHECKPOINT_PREFIX, LATEST, STATE, TENSORS};
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
@@ -30,10 +31,6 @@ pub struct CheckpointState {
     /// The learner spec.
     pub spec: LearnerSpec,
 }
-
-const TENSORS: &str = "tensors.safetensors";
-const STATE: &str = "state.json";
-const LATEST: &str = "LATEST";
 
 fn fsync_dir(dir: &Path) {
     if let Ok(f) = fs::File::open(dir) {
@@ -56,7 +53,7 @@ pub fn save(
     state: &CheckpointState,
 ) -> Result<PathBuf> {
     fs::create_dir_all(dir)?;
-    let name = format!("ckpt-{update:08}");
+    let name = format!("{CHECKPOINT_PREFIX}{update:08}");
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
     if tmp.exists() {
         fs::remove_dir_all(&tmp)?;
@@ -80,26 +77,8 @@ pub fn save(
     Ok(dst)
 }
 
-fn complete_checkpoints(dir: &Path) -> Vec<PathBuf> {
-    let mut v: Vec<PathBuf> = fs::read_dir(dir)
-        .into_iter()
-        .flatten()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| {
-            p.file_name()
-                .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with("ckpt-"))
-                && p.join(TENSORS).is_file()
-                && p.join(STATE).is_file()
-        })
-        .collect();
-    v.sort();
-    v
-}
-
 fn prune(dir: &Path, keep: usize) {
-    let all = complete_checkpoints(dir);
+    let all = checkpoints(dir);
     let latest = fs::read_to_string(dir.join(LATEST)).unwrap_or_default();
     for p in all.iter().rev().skip(keep) {
         if p.file_name().and_then(|n| n.to_str()) != Some(latest.trim()) {
@@ -110,7 +89,9 @@ fn prune(dir: &Path, keep: usize) {
     for e in fs::read_dir(dir).into_iter().flatten().flatten() {
         let n = e.file_name();
         let n = n.to_string_lossy();
-        if n.starts_with(".ckpt-") && !n.ends_with(&format!("-{}", std::process::id())) {
+        if n.starts_with(&format!(".{CHECKPOINT_PREFIX}"))
+            && !n.ends_with(&format!("-{}", std::process::id()))
+        {
             let _ = fs::remove_dir_all(e.path());
         }
     }
@@ -142,7 +123,7 @@ pub fn load(dir: &Path) -> Result<Option<Loaded>> {
     if let Ok(name) = fs::read_to_string(dir.join(LATEST)) {
         candidates.push(dir.join(name.trim()));
     }
-    candidates.extend(complete_checkpoints(dir).into_iter().rev());
+    candidates.extend(checkpoints(dir).into_iter().rev());
     let mut last_err = None;
     for c in candidates {
         match read_one(&c) {

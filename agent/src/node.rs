@@ -551,7 +551,7 @@ pub fn run(args: Args) -> Result<()> {
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("agent-{me}")));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    let ckpt_dir = run_dir.join("checkpoints");
+    let ckpt_dir = run_dir.join(protocol::layout::CHECKPOINTS);
 
     let cancel = Arc::new(AtomicBool::new(false));
     let (tx, rx) = std::sync::mpsc::channel::<Event>();

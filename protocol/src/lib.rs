@@ -16,6 +16,7 @@ mod codec;
 pub mod counters;
 pub mod defaults;
 mod keys;
+pub mod layout;
 mod payload;
 
 pub use codec::{
