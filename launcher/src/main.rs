@@ -481,6 +481,7 @@ fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    check_checkpoints(&trained)?;
     let eval_dir = a.run_dir.join(format!("eval-{}", chrono_like_now()));
     std::fs::create_dir_all(&eval_dir)?;
     // Agents read their checkpoints from the trained run's agent folders.
@@ -530,6 +531,41 @@ fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     Ok(())
 }
 
+/// Refuses to evaluate a run in which an agent has no checkpoint: its process would
+/// evaluate freshly initialised weights as if they were the trained ones.
+fn check_checkpoints(trained: &RunConfig) -> Result<()> {
+    let agent_dir = |k: usize| trained.run_dir.join(format!("agent-{k}"));
+    let missing: Vec<usize> = (0..trained.agents)
+        .filter(|&k| {
+            protocol::layout::checkpoints(&agent_dir(k).join(protocol::layout::CHECKPOINTS))
+                .is_empty()
+        })
+        .collect();
+    if missing.is_empty() {
+        return Ok(());
+    }
+    let names: Vec<String> = missing.iter().map(|k| format!("agent {k}")).collect();
+    let folders: Vec<String> = missing
+        .iter()
+        .map(|&k| {
+            agent_dir(k)
+                .join(protocol::layout::CHECKPOINTS)
+                .display()
+                .to_string()
+        })
+        .collect();
+    bail!(
+        "cannot evaluate {}: {} {} no checkpoint (nothing in {}), so {} would evaluate \
+         untrained weights. Train the run first (`launcher up`; a run with --steps 0 trains \
+         nothing); if it was cut before its first checkpoint, train it again",
+        trained.run_dir.display(),
+        names.join(", "),
+        if missing.len() == 1 { "has" } else { "have" },
+        folders.join(", "),
+        if missing.len() == 1 { "it" } else { "they" },
+    )
+}
+
 /// `YYYYmmdd-HHMMSS` in UTC, without a date crate.
 fn chrono_like_now() -> String {
     let secs = std::time::SystemTime::now()
@@ -571,7 +607,39 @@ fn device_arg(device: &str) -> Option<String> {
 
 #[cfg(test)]
 mod tests {
-    use super::{device_arg, parse_device};
+    use super::{check_checkpoints, device_arg, parse_device, RunConfig};
+
+    #[test]
+    fn an_agent_without_a_checkpoint_is_named_before_an_evaluation() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg: RunConfig = serde_json::from_value(serde_json::json!({
+            "run_id": "x", "env": env_server::cli::EnvArgs::named("closedrooms", Some(2)),
+            "agents": 2, "comm": "cluster", "steps": 512, "copies": 16, "seed": 0,
+            "eval_episodes": 10, "listen": "tcp/127.0.0.1:1", "agent_listen": [],
+            "run_dir": dir.path(), "agent_args": [], "env_args": [], "resume": false,
+            "bin_dir": "/"
+        }))
+        .unwrap();
+        let ckpt = |k: usize| {
+            let d = dir
+                .path()
+                .join(format!("agent-{k}/checkpoints/ckpt-00000001"));
+            std::fs::create_dir_all(&d).unwrap();
+            for f in [protocol::layout::TENSORS, protocol::layout::STATE] {
+                std::fs::write(d.join(f), b"x").unwrap();
+            }
+        };
+        let msg = check_checkpoints(&cfg).unwrap_err().to_string();
+        assert!(msg.contains("agent 0, agent 1 have no checkpoint"), "{msg}");
+        ckpt(0);
+        let msg = check_checkpoints(&cfg).unwrap_err().to_string();
+        assert!(msg.contains("agent 1 has no checkpoint"), "{msg}");
+        assert!(!msg.contains("agent 0"), "{msg}");
+        assert!(msg.contains("agent-1/checkpoints"), "{msg}");
+        assert!(msg.contains("launcher up"), "{msg}");
+        ckpt(1);
+        check_checkpoints(&cfg).expect("both agents have a checkpoint");
+    }
 
     #[test]
     fn device_values_are_checked_and_the_default_is_not_passed_on() {

@@ -242,6 +242,64 @@ fn up_refuses_a_budget_shorter_than_one_rollout() {
     );
 }
 
+/// `launcher eval` of a run whose agents have no checkpoint (here: trained for 0 steps)
+/// refuses before it starts anything, and names the agents and the folders.
+#[test]
+fn eval_refuses_a_run_without_checkpoints() {
+    let scratch = Scratch::new("eval-untrained");
+    let run = scratch.join("run");
+    let run_s = run.display().to_string();
+    let r = launcher(
+        &[
+            "up",
+            "--env",
+            "closedrooms",
+            "--steps",
+            "0",
+            "--eval-episodes",
+            "20",
+            "--run-dir",
+            &run_s,
+            "--quiet",
+        ],
+        scratch.path(),
+        "untrained",
+        Duration::from_secs(60),
+    );
+    assert!(
+        r.status.success(),
+        "an untrained evaluation failed\n{}",
+        r.stderr
+    );
+    let r = launcher(
+        &["eval", &run_s, "--episodes", "20"],
+        scratch.path(),
+        "eval",
+        CLI_TIMEOUT,
+    );
+    assert!(
+        !r.status.success(),
+        "an untrained run was evaluated\n{}",
+        r.stdout
+    );
+    for part in [
+        "agent 0, agent 1 have no checkpoint",
+        &run.join("agent-1")
+            .join("checkpoints")
+            .display()
+            .to_string(),
+        "launcher up",
+    ] {
+        assert!(r.stderr.contains(part), "{part:?} missing\n{}", r.stderr);
+    }
+    let evals = std::fs::read_dir(&run)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with("eval-"))
+        .count();
+    assert_eq!(evals, 0, "an evaluation folder was created");
+}
+
 /// CentroidComm evaluates by exchanging the centres once and sending indices; the
 /// receivers look the vectors up, so the behaviour is exactly that of sending vectors.
 #[test]
