@@ -111,6 +111,15 @@ struct ServeArgs {
     /// Folder for episodes.csv and env-stats.json.
     #[arg(long)]
     run_dir: Option<PathBuf>,
+    /// The run's communication mode (the agents' --comm), served in the run information:
+    /// an agent with another one refuses to join. Unchecked when absent (`launcher up`
+    /// always sets it).
+    #[arg(long, value_name = "MODE")]
+    comm: Option<String>,
+    /// The run's codebook size K (the agents' --k), served in the run information: an
+    /// agent with a codebook of another size refuses to join. Unchecked when absent.
+    #[arg(long)]
+    k: Option<u16>,
     #[command(flatten)]
     zenoh: bus::ZenohArgs,
 }
@@ -215,6 +224,19 @@ fn render(env: &EnvArgs, seed: u64, steps: usize) -> Result<()> {
 
 fn serve(a: ServeArgs) -> Result<()> {
     check_copies(a.copies)?;
+    if let Some(c) = &a.comm {
+        if c.is_empty() || c.len() > protocol::MAX_COMM_NAME {
+            bail!(
+                "--comm must name a communication mode of at most {} characters, got {c:?}",
+                protocol::MAX_COMM_NAME
+            );
+        }
+    }
+    if let Some(k) = a.k {
+        if !(2..=protocol::MAX_K).contains(&(k as usize)) {
+            bail!("--k must be between 2 and {}, got {k}", protocol::MAX_K);
+        }
+    }
     let eval_time_limit = match a.eval_seconds {
         None => None,
         Some(s) => match Duration::try_from_secs_f64(s) {
@@ -260,6 +282,8 @@ fn serve(a: ServeArgs) -> Result<()> {
         noop_action: spec.noop_action,
         max_steps: spec.max_steps,
         train_steps: a.train_steps,
+        comm: a.comm.clone(),
+        k: a.k,
     };
     let zbus = Arc::new(ZenohServerBus::new(&session, &keys, spec.agents)?);
     let server = Arc::new(Server::new(&cfg, zbus.clone(), cancel)?);
@@ -267,7 +291,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         let s = server.clone();
         zbus.listen(&session, &keys, &info, expect, move |ev| s.handle(ev))?
     };
-    tracing::info!(run = %a.run, env = spec.name.as_str(), agents = spec.agents, copies = a.copies, "serving");
+    tracing::info!(run = %a.run, env = spec.name.as_str(), agents = spec.agents, copies = a.copies, comm = ?a.comm, k = ?a.k, "serving");
     let report = server.run()?;
     tracing::info!(
         steps = report.steps,

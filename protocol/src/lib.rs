@@ -27,7 +27,7 @@ pub use keys::{KeyError, Keys, Role};
 pub use payload::*;
 
 /// Wire format version; a payload with another version is rejected.
-pub const VERSION: u8 = 2;
+pub const VERSION: u8 = 3;
 /// Two magic bytes that open every payload.
 pub const MAGIC: [u8; 2] = *b"CC";
 /// The reserved cluster index that means "no message" (silence).

@@ -463,7 +463,18 @@ pub struct RunInfo {
     pub max_steps: u32,
     /// Training budget in env steps (lock-steps × copies).
     pub train_steps: u64,
+    /// The run's communication mode (`cluster`, `latent`, …: the agents' `--comm`), as
+    /// the env server was told (`--comm`; the launcher always tells it); `None` where it
+    /// was not told, and then the agents check nothing. An agent with another mode
+    /// refuses to join.
+    pub comm: Option<String>,
+    /// The run's codebook size K (the agents' `--k`), as the env server was told; `None`
+    /// where it was not told. An agent with a codebook and another K refuses to join.
+    pub k: Option<u16>,
 }
+
+/// Longest communication mode name accepted in [`RunInfo`].
+pub const MAX_COMM_NAME: usize = 32;
 
 impl Payload for RunInfo {
     const KIND: Kind = Kind::RunInfo;
@@ -490,6 +501,12 @@ impl Payload for RunInfo {
                 action: self.noop_action,
                 actions: self.actions as usize,
             });
+        }
+        if let Some(comm) = &self.comm {
+            check_bounded("comm", comm.len(), MAX_COMM_NAME)?;
+        }
+        if let Some(k) = self.k {
+            check_bounded("k", k as usize, crate::MAX_K)?;
         }
         Ok(())
     }

@@ -89,6 +89,20 @@ fn every_type_roundtrips() {
         noop_action: 0,
         max_steps: 16,
         train_steps: 1000,
+        comm: Some("cluster".into()),
+        k: Some(8),
+    });
+    roundtrip(&RunInfo {
+        env: "closedrooms".into(),
+        agents: 2,
+        copies: 16,
+        obs_dim: 300,
+        actions: 5,
+        noop_action: 0,
+        max_steps: 16,
+        train_steps: 1000,
+        comm: None,
+        k: None,
     });
     roundtrip(&Control::Shutdown {
         reason: "done".into(),
@@ -436,6 +450,8 @@ fn each_invalid_field_is_rejected() {
         noop_action: 0,
         max_steps: 1,
         train_steps: 0,
+        comm: None,
+        k: None,
     };
     assert!(matches!(
         bad(encode(&info)),
@@ -449,6 +465,24 @@ fn each_invalid_field_is_rejected() {
     assert!(matches!(
         bad(encode(&info)),
         DecodeError::ActionOutOfRange { .. }
+    ));
+    let ok = RunInfo {
+        noop_action: 0,
+        ..info.clone()
+    };
+    assert!(matches!(
+        bad(encode(&RunInfo {
+            comm: Some("x".repeat(MAX_COMM_NAME + 1)),
+            ..ok.clone()
+        })),
+        DecodeError::TooMany { field: "comm", .. }
+    ));
+    assert!(matches!(
+        bad(encode(&RunInfo {
+            k: Some(MAX_K as u16 + 1),
+            ..ok.clone()
+        })),
+        DecodeError::TooMany { field: "k", .. }
     ));
     assert!(matches!(
         bad(encode(&EnvCounters {
@@ -755,9 +789,22 @@ fn any_run_info() -> impl Strategy<Value = RunInfo> {
         0u8..10,
         any::<u32>(),
         any::<u64>(),
+        proptest::option::of("[a-z-]{0,40}"),
+        proptest::option::of(prop_oneof![3 => 0u16..300, 1 => any::<u16>()]),
     )
         .prop_map(
-            |(env, agents, copies, obs_dim, actions, noop_action, max_steps, train_steps)| {
+            |(
+                env,
+                agents,
+                copies,
+                obs_dim,
+                actions,
+                noop_action,
+                max_steps,
+                train_steps,
+                comm,
+                k,
+            )| {
                 RunInfo {
                     env,
                     agents,
@@ -767,6 +814,8 @@ fn any_run_info() -> impl Strategy<Value = RunInfo> {
                     noop_action,
                     max_steps,
                     train_steps,
+                    comm,
+                    k,
                 }
             },
         )
