@@ -174,6 +174,15 @@ impl Default for AgentConfig {
     }
 }
 
+/// Where a value of an agent's configuration came from, for messages.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Origin {
+    /// Given on the agent's command line.
+    Flag,
+    /// The agent's default.
+    Default,
+}
+
 /// An [`AgentConfig`] with every environment-dependent value filled in.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Resolved {
@@ -250,10 +259,117 @@ impl AgentConfig {
     }
 }
 
+impl Resolved {
+    /// Checks this agent's communication mode and codebook size against its run's, as
+    /// the env server serves them in `protocol::RunInfo` (`None`: not told, not checked).
+    /// K counts only where this agent keeps a codebook. `env` is the run's environment and
+    /// `comm_origin` says where this agent's `--comm` came from (both for the message).
+    pub fn check_run(
+        &self,
+        env: &str,
+        comm_origin: Origin,
+        run_comm: Option<&str>,
+        run_k: Option<u16>,
+    ) -> crate::Result<()> {
+        let mine = self.base.comm.as_str();
+        let mut differ = Vec::new();
+        if let Some(theirs) = run_comm.filter(|&c| c != mine) {
+            let from = match comm_origin {
+                Origin::Flag => "its --comm".to_owned(),
+                Origin::Default => "its default: no --comm given".to_owned(),
+            };
+            differ.push(format!(
+                "its communication mode is {mine} ({from}), the run's is {theirs}"
+            ));
+        }
+        let k_differs = run_k.filter(|&k| self.base.comm.uses_codebook() && k as usize != self.k);
+        if let Some(theirs) = k_differs {
+            let from = match self.base.k {
+                Some(_) => "its --k".to_owned(),
+                None => format!("its default for {env}: no --k given"),
+            };
+            differ.push(format!(
+                "its codebook size K is {} ({from}), the run's is {theirs}",
+                self.k
+            ));
+        }
+        if differ.is_empty() {
+            return Ok(());
+        }
+        let mut fix = Vec::new();
+        if let Some(c) = run_comm.filter(|&c| c != mine) {
+            fix.push(format!("--comm {c}"));
+        }
+        if let Some(k) = k_differs {
+            fix.push(format!("--k {k}"));
+        }
+        Err(crate::Error::RunMismatch(format!(
+            "{}. The run's values are those of the env server's run information (`env-server \
+             serve --comm/--k`, which `launcher up` sets from its --comm and the agents' --k). \
+             Every agent of a run needs the same mode and K: start this one with {} (with the \
+             launcher, an --agent-arg reaches every agent), or the env server with this \
+             agent's values",
+            differ.join("; "),
+            fix.join(" ")
+        )))
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::AgentConfig;
+    use super::{AgentConfig, CommMode, Origin};
     use clap::Parser;
+
+    #[test]
+    fn an_agent_that_differs_from_its_run_says_what_and_where_from() {
+        let cfg = AgentConfig::default().resolve("closedrooms", 2).unwrap();
+        // Matching values, or none served: nothing to say.
+        cfg.check_run("closedrooms", Origin::Default, Some("cluster"), Some(8))
+            .unwrap();
+        cfg.check_run("closedrooms", Origin::Default, None, None)
+            .unwrap();
+        let msg = cfg
+            .check_run("closedrooms", Origin::Default, Some("latent"), Some(4))
+            .unwrap_err()
+            .to_string();
+        for part in [
+            "communication mode is cluster (its default: no --comm given), the run's is latent",
+            "K is 8 (its default for closedrooms: no --k given), the run's is 4",
+            "start this one with --comm latent --k 4",
+        ] {
+            assert!(msg.contains(part), "{part:?} missing: {msg}");
+        }
+        let given = AgentConfig {
+            comm: CommMode::Latent,
+            k: Some(4),
+            ..AgentConfig::default()
+        }
+        .resolve("closedrooms", 2)
+        .unwrap();
+        let msg = given
+            .check_run("closedrooms", Origin::Flag, Some("cluster"), Some(4))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("is latent (its --comm)"), "{msg}");
+        assert!(!msg.contains("codebook"), "{msg}");
+        // K matters only to an agent with a codebook.
+        given
+            .check_run("closedrooms", Origin::Flag, Some("latent"), Some(8))
+            .unwrap();
+        let centroid = AgentConfig {
+            comm: CommMode::Centroid,
+            k: Some(4),
+            ..AgentConfig::default()
+        }
+        .resolve("closedrooms", 2)
+        .unwrap();
+        let msg = centroid
+            .check_run("closedrooms", Origin::Flag, Some("centroid"), Some(8))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("K is 4 (its --k), the run's is 8"), "{msg}");
+        assert!(msg.contains("start this one with --k 8"), "{msg}");
+    }
 
     #[derive(clap::Parser)]
     struct P {

@@ -30,6 +30,9 @@ pub enum Error {
     /// A checkpoint is missing, damaged or does not fit this agent.
     #[error("checkpoint: {0}")]
     Checkpoint(String),
+    /// This agent's communication mode or K differs from its run's.
+    #[error("this agent does not fit its run: {0}")]
+    RunMismatch(String),
     /// `--resume` in a run that only evaluates, and no checkpoint to evaluate.
     #[error(
         "nothing to evaluate: no checkpoint in {} (this run only evaluates, so --resume \

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use agent::checkpoint::{self, CheckpointState};
 use agent::comm::{discrete_input, latent_input, Heard};
-use agent::config::{AgentConfig, CommMode};
+use agent::config::{AgentConfig, CommMode, Origin};
 use agent::learner::{Learner, LearnerSpec, UpdateStats};
 use agent::metrics::MetricsWriter;
 use anyhow::{bail, Context, Result};
@@ -543,7 +543,8 @@ fn run_loop(
 }
 
 /// Runs one agent until the env server says the run is over or a signal arrives.
-pub fn run(args: Args) -> Result<()> {
+/// `comm_origin`: where `args.cfg.comm` came from (for a mismatch with the run's).
+pub fn run(args: Args, comm_origin: Origin) -> Result<()> {
     let keys = Keys::new(&args.run)?;
     let me = args.id;
     let run_dir = args
@@ -574,6 +575,15 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     let cfg = args.cfg.resolve(&info.env, info.agents as usize)?;
+    if info.comm.is_none() || info.k.is_none() {
+        tracing::info!(
+            agent = me,
+            "the env server names no communication mode or K for the run (env-server serve \
+             --comm/--k): this agent's are not checked against the others'"
+        );
+    }
+    cfg.check_run(&info.env, comm_origin, info.comm.as_deref(), info.k)
+        .map_err(|e| anyhow::anyhow!("agent {me} of run {}: {e}", args.run))?;
     let spec = LearnerSpec {
         agent: me,
         agents: n,

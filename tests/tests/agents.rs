@@ -18,8 +18,20 @@ fn serve(
     train_steps: u64,
     eval_episodes: u64,
 ) -> EnvServer {
+    serve_with(scratch, name, run, train_steps, eval_episodes, &[])
+}
+
+/// [`serve`] with extra env-server flags.
+fn serve_with(
+    scratch: &Scratch,
+    name: &str,
+    run: &str,
+    train_steps: u64,
+    eval_episodes: u64,
+    extra: &[&str],
+) -> EnvServer {
     let run_dir = scratch.join(format!("{name}-run"));
-    let args = [
+    let mut args = vec![
         "--env".to_string(),
         "closedrooms".into(),
         "--copies".into(),
@@ -31,6 +43,7 @@ fn serve(
         "--run-dir".into(),
         run_dir.display().to_string(),
     ];
+    args.extend(extra.iter().map(|s| s.to_string()));
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     start_env_server(scratch.path(), name, run, &args)
 }
@@ -391,6 +404,55 @@ fn an_evaluation_without_a_checkpoint_is_refused() {
             assert!(err.contains(part), "agent {k}: {part:?} missing\n{err}");
         }
     }
+}
+
+/// The env server names the run's communication mode and K; an agent whose own differ
+/// refuses to join, and says which values differ and where they came from.
+#[test]
+fn an_agent_with_another_comm_mode_or_k_refuses_to_join() {
+    let scratch = Scratch::new("mismatch");
+    let run = run_id("mismatch");
+    let keys = Keys::new(&run).unwrap();
+    let env = serve_with(
+        &scratch,
+        "env-server",
+        &run,
+        4096,
+        0,
+        &["--comm", "cluster", "--k", "8"],
+    );
+    let info = query_run_info(&env.bus, &keys);
+    assert_eq!(
+        (info.comm.as_deref(), info.k),
+        (Some("cluster"), Some(8)),
+        "{info:?}"
+    );
+    let refused = |flags: &[&str], name: &str| -> String {
+        let mut cmd = command(&agent_bin());
+        cmd.args(["--run", &run, "--id", "0"])
+            .arg("--run-dir")
+            .arg(agent_dir(&scratch, 0))
+            .args(["--connect", &env.endpoint])
+            .args(flags);
+        let mut p = Child::spawn(cmd, scratch.path(), name);
+        let status = p
+            .wait_timeout(START_TIMEOUT)
+            .unwrap_or_else(|| panic!("{name}: an agent with {flags:?} joined the run"));
+        assert!(!status.success(), "{name} exited with {status}");
+        p.stderr()
+    };
+    let err = refused(&["--comm", "latent"], "agent-latent");
+    assert!(
+        err.contains("its communication mode is latent (its --comm), the run's is cluster"),
+        "{err}"
+    );
+    assert!(err.contains("start this one with --comm cluster"), "{err}");
+    let err = refused(&["--k", "4"], "agent-k4");
+    assert!(
+        err.contains("its codebook size K is 4 (its --k), the run's is 8"),
+        "{err}"
+    );
+    assert!(!err.contains("communication mode"), "{err}");
 }
 
 #[test]
