@@ -250,6 +250,16 @@ pub fn launch(
         ]
         .map(String::from),
     );
+    // The agents' communication mode and K, for the run information: an agent started
+    // with others (by hand, on another host) refuses to join.
+    let env_name = cfg.env.to_config()?.spec().name;
+    let k = crate::settings::codebook_size(env_name.as_str(), &cfg.agent_args)?;
+    env_args.extend([
+        "--comm".to_owned(),
+        cfg.comm.clone(),
+        "--k".to_owned(),
+        k.value.to_string(),
+    ]);
     env_args.extend(cfg.env_args.iter().cloned());
 
     // Fresh logs (a restarted agent appends to its own).

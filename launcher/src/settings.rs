@@ -1,8 +1,8 @@
 //! What the launcher must know of the agents' settings before it starts them: the length
 //! of one rollout (an agent updates its policy once per rollout, so a training budget
-//! shorter than one learns nothing). The default comes from [`protocol::defaults`],
-//! where the agents take theirs from; `--num-steps` given to the agents (`--agent-arg`)
-//! overrides it, as in the agents.
+//! shorter than one learns nothing) and the codebook size K. The defaults come from
+//! [`protocol::defaults`], where the agents take theirs from; `--num-steps` and `--k`
+//! given to the agents (`--agent-arg`) override them, as in the agents.
 
 use anyhow::{bail, Result};
 
@@ -129,6 +129,24 @@ pub fn check_training_budget(
     )
 }
 
+/// The codebook size K of agents started with `agent_args` on `env`.
+pub fn codebook_size(env: &str, agent_args: &[String]) -> Result<Setting> {
+    let k = Setting::read(
+        agent_args,
+        "--k",
+        env,
+        protocol::defaults::codebook_size(env),
+    )?;
+    if !(2..=protocol::MAX_K).contains(&k.value) {
+        bail!(
+            "--agent-arg=--k must be between 2 and {}, got {}",
+            protocol::MAX_K,
+            k.value
+        );
+    }
+    Ok(k)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -188,5 +206,17 @@ mod tests {
         assert!(check_training_budget("lbf", "random", 1, 64, &[]).is_ok());
         // A broken --num-steps is still refused.
         assert!(check_training_budget("lbf", "random", 1, 64, &args(&["--num-steps=0"])).is_err());
+    }
+
+    #[test]
+    fn the_codebook_size_is_the_agents_default_or_their_flag() {
+        let k = codebook_size("closedrooms", &[]).unwrap();
+        assert_eq!(k.value, 8);
+        assert_eq!(k.origin, "the agents' default for closedrooms");
+        assert_eq!(codebook_size("lbf", &[]).unwrap().value, 16);
+        let k = codebook_size("lbf", &args(&["--k=4"])).unwrap();
+        assert_eq!((k.value, k.origin.as_str()), (4, "--agent-arg=--k"));
+        assert!(codebook_size("lbf", &args(&["--k=1"])).is_err());
+        assert!(codebook_size("lbf", &args(&["--k=256"])).is_err());
     }
 }

@@ -242,6 +242,39 @@ fn up_refuses_a_budget_shorter_than_one_rollout() {
     );
 }
 
+/// The launcher tells the env server the agents' communication mode and K, an
+/// --agent-arg=--k included (else the agents, with K = 4, would refuse the run's 8).
+#[test]
+fn up_serves_the_agents_comm_mode_and_k() {
+    let scratch = Scratch::new("run-k");
+    let run = scratch.join("run");
+    let run_s = run.display().to_string();
+    let r = launcher(
+        &[
+            "up",
+            "--env",
+            "closedrooms",
+            "--steps",
+            "512",
+            "--eval-episodes",
+            "20",
+            "--agent-arg=--k=4",
+            "--run-dir",
+            &run_s,
+            "--quiet",
+        ],
+        scratch.path(),
+        "k4",
+        Duration::from_secs(90),
+    );
+    assert!(r.status.success(), "a run with K = 4 failed\n{}", r.stderr);
+    let log = std::fs::read_to_string(run.join("logs/env-server.log")).unwrap();
+    assert!(
+        log.contains("comm=Some(\"cluster\") k=Some(4)"),
+        "the env server was not told the run's mode and K:\n{log}"
+    );
+}
+
 /// `launcher eval` of a run whose agents have no checkpoint (here: trained for 0 steps)
 /// refuses before it starts anything, and names the agents and the folders.
 #[test]
