@@ -56,6 +56,35 @@ impl Codebook {
         }
     }
 
+    /// The update settings in which `self` (built from this agent's flags) differs from
+    /// `saved` (a checkpoint's codebook): `(flag, this value, the checkpoint's)`, in
+    /// flag order. A restored codebook keeps its own settings.
+    pub fn setting_differences(&self, saved: &Codebook) -> Vec<(&'static str, String, String)> {
+        let mut v = Vec::new();
+        if self.batch != saved.batch {
+            v.push((
+                "--kmeans-batch",
+                self.batch.to_string(),
+                saved.batch.to_string(),
+            ));
+        }
+        if self.decay != saved.decay {
+            v.push((
+                "--kmeans-decay",
+                self.decay.to_string(),
+                saved.decay.to_string(),
+            ));
+        }
+        if self.reseed != saved.reseed {
+            v.push((
+                "--kmeans-reseed",
+                on_off(self.reseed).into(),
+                on_off(saved.reseed).into(),
+            ));
+        }
+        v
+    }
+
     /// Whether the codebook has centres yet.
     pub fn is_ready(&self) -> bool {
         self.centres.len() == self.k * self.dim
@@ -255,11 +284,41 @@ fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
 }
 
+fn on_off(b: bool) -> &'static str {
+    if b {
+        "on"
+    } else {
+        "off"
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand_pcg::Pcg64Mcg;
+
+    #[test]
+    fn settings_that_differ_from_a_saved_codebook_are_listed_by_flag() {
+        let saved = Codebook::new(8, 2);
+        assert!(Codebook::new(8, 2).setting_differences(&saved).is_empty());
+        let mut mine = Codebook::new(8, 2);
+        mine.batch = 64;
+        mine.decay = 0.9;
+        mine.reseed = true;
+        assert_eq!(
+            mine.setting_differences(&saved),
+            [
+                ("--kmeans-batch", "64".into(), "256".into()),
+                ("--kmeans-decay", "0.9".into(), "1".into()),
+                ("--kmeans-reseed", "on".into(), "off".into()),
+            ]
+        );
+        // Centres and counts are the learned state, not settings.
+        let mut learned = saved.clone();
+        learned.counts[0] = 5.0;
+        assert!(saved.setting_differences(&learned).is_empty());
+    }
 
     fn blobs(
         rng: &mut Pcg64Mcg,

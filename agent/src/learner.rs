@@ -843,6 +843,12 @@ impl Learner {
                     saved.k, saved.dim, cb.k, cb.dim
                 )));
             }
+            // The saved codebook replaces this one, settings and all: flags that differ
+            // would be ignored without a word.
+            let differ = cb.setting_differences(saved);
+            if !differ.is_empty() {
+                return Err(Error::CodebookSettings(differ));
+            }
         }
         self.codebook = state.codebook.or(self.codebook.take());
         self.update = state.update;
@@ -907,6 +913,47 @@ mod tests {
                 .unwrap();
         }
         msg
+    }
+
+    /// A resumed codebook keeps its own update settings: `--kmeans-*` flags that differ
+    /// are refused, each named with both values, instead of being ignored.
+    #[test]
+    fn resuming_with_other_kmeans_flags_is_refused() {
+        let cluster = |batch, decay, reseed| AgentConfig {
+            comm: CommMode::Cluster,
+            kmeans_batch: batch,
+            kmeans_decay: decay,
+            kmeans_reseed: reseed,
+            ..AgentConfig::default()
+        };
+        let saved = learner_with(cluster(256, 1.0, false), 0, 1);
+        let (tensors, state) = saved.snapshot();
+        let mut same = learner_with(cluster(256, 1.0, false), 0, 2);
+        same.restore(&tensors, state.clone())
+            .expect("the same flags resume");
+        let mut other = learner_with(cluster(64, 0.5, true), 0, 2);
+        let err = other.restore(&tensors, state.clone()).unwrap_err();
+        assert!(
+            matches!(err, Error::CodebookSettings(ref d) if d.len() == 3),
+            "{err}"
+        );
+        let msg = err.to_string();
+        for part in [
+            "--kmeans-batch 64, checkpoint 256",
+            "--kmeans-decay 0.5, checkpoint 1",
+            "--kmeans-reseed on, checkpoint off",
+            "give the checkpoint's values (--kmeans-batch 256, --kmeans-decay 1, no --kmeans-reseed)",
+            "no --resume",
+        ] {
+            assert!(msg.contains(part), "{part:?} missing: {msg}");
+        }
+        let mut one = learner_with(cluster(256, 1.0, true), 0, 2);
+        let msg = one.restore(&tensors, state).unwrap_err().to_string();
+        assert!(
+            msg.contains("(--kmeans-reseed on, checkpoint off)"),
+            "{msg}"
+        );
+        assert!(!msg.contains("--kmeans-batch"), "{msg}");
     }
 
     #[test]

@@ -30,6 +30,17 @@ pub enum Error {
     /// A checkpoint is missing, damaged or does not fit this agent.
     #[error("checkpoint: {0}")]
     Checkpoint(String),
+    /// `--kmeans-*` flags that differ from the settings of the codebook being resumed
+    /// (which would keep its own): the flag, the value given, the checkpoint's.
+    #[error(
+        "the checkpoint's codebook was trained with other K-Means settings than given ({}); \
+         a resumed codebook keeps its own settings, so these flags would be ignored: to \
+         resume, give the checkpoint's values ({}); to train with the new ones, start a new \
+         run (another run folder, no --resume)",
+        differences(.0),
+        resume_flags(.0)
+    )]
+    CodebookSettings(Vec<(&'static str, String, String)>),
     /// This agent's communication mode or K differs from its run's.
     #[error("this agent does not fit its run: {0}")]
     RunMismatch(String),
@@ -53,6 +64,26 @@ pub enum Error {
     /// JSON (de)serialisation failed.
     #[error("json: {0}")]
     Json(#[from] serde_json::Error),
+}
+
+/// `--kmeans-batch 64, checkpoint 256; …`
+fn differences(d: &[(&'static str, String, String)]) -> String {
+    d.iter()
+        .map(|(flag, given, saved)| format!("{flag} {given}, checkpoint {saved}"))
+        .collect::<Vec<_>>()
+        .join("; ")
+}
+
+/// The flags that give the checkpoint's values (a switch is given or left out).
+fn resume_flags(d: &[(&'static str, String, String)]) -> String {
+    d.iter()
+        .map(|(flag, _, saved)| match saved.as_str() {
+            "on" => flag.to_string(),
+            "off" => format!("no {flag}"),
+            v => format!("{flag} {v}"),
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// Result alias of the agent library.

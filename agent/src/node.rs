@@ -613,7 +613,9 @@ pub fn run(args: Args, comm_origin: Origin) -> Result<()> {
                         cfg.base.comm.as_str()
                     );
                 }
-                learner.restore(&tensors, state.learner)?;
+                learner
+                    .restore(&tensors, state.learner)
+                    .map_err(|e| anyhow::anyhow!("resuming from {}: {e}", path.display()))?;
                 let dropped = MetricsWriter::drop_rows_after(
                     &run_dir.join("metrics.csv"),
                     "update",
