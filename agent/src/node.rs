@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use agent::checkpoint::{self, CheckpointState};
 use agent::comm::{discrete_input, latent_input, Heard};
-use agent::config::{AgentConfig, CommMode};
+use agent::config::{AgentConfig, CommMode, Origin};
 use agent::learner::{Learner, LearnerSpec, Observed, UpdateStats};
 use agent::metrics::MetricsWriter;
 use anyhow::{bail, Context, Result};
@@ -559,7 +559,8 @@ fn run_loop(
 }
 
 /// Runs one agent until the env server says the run is over or a signal arrives.
-pub fn run(args: Args) -> Result<()> {
+/// `comm_origin`: where `args.cfg.comm` came from (for a mismatch with the run's).
+pub fn run(args: Args, comm_origin: Origin) -> Result<()> {
     bus::build_info::log_start("agent");
     let keys = Keys::new(&args.run)?;
     let me = args.id;
@@ -568,7 +569,7 @@ pub fn run(args: Args) -> Result<()> {
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("agent-{me}")));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    let ckpt_dir = run_dir.join("checkpoints");
+    let ckpt_dir = run_dir.join(protocol::layout::CHECKPOINTS);
 
     let cancel = Arc::new(AtomicBool::new(false));
     let (tx, rx) = std::sync::mpsc::channel::<Event>();
@@ -591,6 +592,15 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     let cfg = args.cfg.resolve(&info.env, info.agents as usize)?;
+    if info.comm.is_none() || info.k.is_none() {
+        tracing::info!(
+            agent = me,
+            "the env server names no communication mode or K for the run (env-server serve \
+             --comm/--k): this agent's are not checked against the others'"
+        );
+    }
+    cfg.check_run(&info.env, comm_origin, info.comm.as_deref(), info.k)
+        .map_err(|e| anyhow::anyhow!("agent {me} of run {}: {e}", args.run))?;
     let spec = LearnerSpec {
         agent: me,
         agents: n,
@@ -603,7 +613,7 @@ pub fn run(args: Args) -> Result<()> {
     };
     let mut learner = Learner::new(cfg.clone(), spec.clone())?;
     if args.resume {
-        match checkpoint::load(&ckpt_dir)? {
+        match checkpoint::load_to_resume(&ckpt_dir, info.train_steps > 0)? {
             Some((path, tensors, state)) => {
                 if state.spec.agents != spec.agents
                     || state.spec.obs_dim != spec.obs_dim
@@ -620,7 +630,9 @@ pub fn run(args: Args) -> Result<()> {
                         cfg.base.comm.as_str()
                     );
                 }
-                learner.restore(&tensors, state.learner)?;
+                learner
+                    .restore(&tensors, state.learner)
+                    .map_err(|e| anyhow::anyhow!("resuming from {}: {e}", path.display()))?;
                 let dropped = MetricsWriter::drop_rows_after(
                     &run_dir.join("metrics.csv"),
                     "update",

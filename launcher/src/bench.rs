@@ -525,16 +525,15 @@ impl Plan {
                 p.acting_seconds
             );
         }
-        let copies = pairs.iter().copied().max().unwrap_or(1) as u64;
-        let rollout = BOTTLENECK_ROLLOUT * copies;
-        if train_steps < rollout {
-            bail!(
-                "--train-steps {train_steps} ends before the first PPO update at {copies} \
-                 copies (a Bottleneck rollout is {BOTTLENECK_ROLLOUT} lock-steps × {copies} \
-                 copies = {rollout} env steps), so no update time could be measured: give at \
-                 least {rollout}, better several rollouts"
-            );
-        }
+        // A training phase shorter than one rollout (the agents' defaults: the training
+        // runs pass no --num-steps) has no update to time.
+        let copies = pairs.iter().copied().max().unwrap_or(1);
+        crate::settings::Rollout::of(ENV, &[], copies)?.check(
+            "--train-steps",
+            train_steps,
+            "no update time could be measured",
+            "",
+        )?;
         Ok(p)
     }
 

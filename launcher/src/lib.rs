@@ -12,5 +12,6 @@ pub mod faults;
 pub mod progress;
 pub mod report;
 pub mod run;
+pub mod settings;
 pub mod stats;
 pub mod summary;

@@ -14,7 +14,9 @@
 
 mod codec;
 pub mod counters;
+pub mod defaults;
 mod keys;
+pub mod layout;
 mod payload;
 
 pub use codec::{

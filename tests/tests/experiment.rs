@@ -230,6 +230,18 @@ fn experiment_rejects_bad_grids_before_running() {
             "telepathy",
         ),
         (vec!["--env", "bottleneck:2", "--kill", "5@1k"], "agent 5"),
+        // One ClosedRooms rollout: 32 lock-steps × 16 copies.
+        (
+            vec![
+                "--env",
+                "closedrooms",
+                "--comm",
+                "random,cluster",
+                "--steps",
+                "500",
+            ],
+            "512 env steps",
+        ),
     ] {
         let mut a = vec!["experiment", "--out", &out, "--quiet"];
         a.extend(args);
@@ -238,6 +250,153 @@ fn experiment_rejects_bad_grids_before_running() {
         assert!(r.stderr.contains(needle), "{a:?}: {}", r.stderr);
     }
     assert!(!scratch.join("exp/runs").exists());
+}
+
+/// A training budget that ends before the first PPO update is refused before anything
+/// starts, with the rollout's numbers; `--comm random`, which learns nothing, has no
+/// minimum.
+#[test]
+fn up_refuses_a_budget_shorter_than_one_rollout() {
+    let scratch = Scratch::new("short-budget");
+    let run = scratch.join("run");
+    let run_s = run.display().to_string();
+    let up = |extra: &[&str], name: &str| {
+        let mut a = vec![
+            "up",
+            "--env",
+            "closedrooms",
+            "--eval-episodes",
+            "20",
+            "--run-dir",
+            &run_s,
+            "--quiet",
+        ];
+        a.extend(extra);
+        launcher(&a, scratch.path(), name, Duration::from_secs(60))
+    };
+    let r = up(&["--steps", "500"], "short");
+    assert!(!r.status.success(), "a 500-step budget was accepted");
+    for part in ["--steps 500", "32 lock-steps", "16 copies", "512 env steps"] {
+        assert!(r.stderr.contains(part), "{part:?} missing:\n{}", r.stderr);
+    }
+    assert!(!run.exists(), "the run folder was created");
+    // The agents' own rollout length counts: 8 × 64 copies = 512 again.
+    let r = up(
+        &[
+            "--steps",
+            "500",
+            "--copies",
+            "64",
+            "--agent-arg=--num-steps=8",
+        ],
+        "short-num-steps",
+    );
+    assert!(!r.status.success(), "a 500-step budget was accepted");
+    assert!(
+        r.stderr
+            .contains("8 lock-steps (--agent-arg=--num-steps) × 64 copies"),
+        "{}",
+        r.stderr
+    );
+    assert!(!run.exists(), "the run folder was created");
+    // Random agents learn nothing: any budget is theirs to take.
+    let r = up(&["--steps", "160", "--comm", "random"], "random");
+    assert!(r.status.success(), "a random run was refused\n{}", r.stderr);
+    assert_eq!(
+        json_u64(&read_json(&run.join("summary.json")), "/env_steps"),
+        160
+    );
+}
+
+/// The launcher tells the env server the agents' communication mode and K, an
+/// --agent-arg=--k included (else the agents, with K = 4, would refuse the run's 8).
+#[test]
+fn up_serves_the_agents_comm_mode_and_k() {
+    let scratch = Scratch::new("run-k");
+    let run = scratch.join("run");
+    let run_s = run.display().to_string();
+    let r = launcher(
+        &[
+            "up",
+            "--env",
+            "closedrooms",
+            "--steps",
+            "512",
+            "--eval-episodes",
+            "20",
+            "--agent-arg=--k=4",
+            "--run-dir",
+            &run_s,
+            "--quiet",
+        ],
+        scratch.path(),
+        "k4",
+        Duration::from_secs(90),
+    );
+    assert!(r.status.success(), "a run with K = 4 failed\n{}", r.stderr);
+    let log = std::fs::read_to_string(run.join("logs/env-server.log")).unwrap();
+    assert!(
+        log.contains("comm=Some(\"cluster\") k=Some(4)"),
+        "the env server was not told the run's mode and K:\n{log}"
+    );
+}
+
+/// `launcher eval` of a run whose agents have no checkpoint (here: trained for 0 steps)
+/// refuses before it starts anything, and names the agents and the folders.
+#[test]
+fn eval_refuses_a_run_without_checkpoints() {
+    let scratch = Scratch::new("eval-untrained");
+    let run = scratch.join("run");
+    let run_s = run.display().to_string();
+    let r = launcher(
+        &[
+            "up",
+            "--env",
+            "closedrooms",
+            "--steps",
+            "0",
+            "--eval-episodes",
+            "20",
+            "--run-dir",
+            &run_s,
+            "--quiet",
+        ],
+        scratch.path(),
+        "untrained",
+        Duration::from_secs(60),
+    );
+    assert!(
+        r.status.success(),
+        "an untrained evaluation failed\n{}",
+        r.stderr
+    );
+    let r = launcher(
+        &["eval", &run_s, "--episodes", "20"],
+        scratch.path(),
+        "eval",
+        CLI_TIMEOUT,
+    );
+    assert!(
+        !r.status.success(),
+        "an untrained run was evaluated\n{}",
+        r.stdout
+    );
+    for part in [
+        "agent 0, agent 1 have no checkpoint",
+        &run.join("agent-1")
+            .join("checkpoints")
+            .display()
+            .to_string(),
+        "launcher up",
+    ] {
+        assert!(r.stderr.contains(part), "{part:?} missing\n{}", r.stderr);
+    }
+    let evals = std::fs::read_dir(&run)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with("eval-"))
+        .count();
+    assert_eq!(evals, 0, "an evaluation folder was created");
 }
 
 /// CentroidComm evaluates by exchanging the centres once and sending indices; the
