@@ -547,12 +547,24 @@ fn a_run_survives_kill_restart_pause_delay_and_drop() {
     // The restarted agent resumed from its checkpoint and trained on.
     let log = std::fs::read_to_string(run.join("logs/agent-1.log")).unwrap();
     assert!(log.contains("resumed"), "agent 1 did not resume:\n{log}");
+    // How many env steps it missed while dead and starting depends on the machine's
+    // load; what matters is that it went on updating after the checkpoint it resumed.
+    let resumed: u64 = log
+        .lines()
+        .find(|l| l.contains("resumed"))
+        .and_then(|l| l.split("update=").nth(1))
+        .and_then(|x| x.split_whitespace().next())
+        .and_then(|x| x.parse().ok())
+        .unwrap_or_else(|| panic!("no update in agent 1's resume line:\n{log}"));
     let metrics = std::fs::read_to_string(run.join("agent-1/metrics.csv")).unwrap();
     let last: u64 = metrics
         .lines()
         .last()
-        .and_then(|l| l.split(',').next())
+        .and_then(|l| l.split(',').nth(1))
         .and_then(|x| x.parse().ok())
         .unwrap();
-    assert!(last > 30_000, "agent 1 stopped learning at {last}");
+    assert!(
+        last >= resumed + 10,
+        "agent 1 resumed at update {resumed} and stopped learning at update {last}"
+    );
 }

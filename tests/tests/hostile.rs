@@ -1,4 +1,4 @@
-//! Hostile and broken input, end to end (DESIGN §3, issue 5 item 5).
+//! Hostile and broken input, end to end (every payload kind, every key).
 //!
 //! While a real run trains (`env-server serve` and two `agent` processes on ClosedRooms),
 //! an outside zenoh session publishes on every key of the run: random garbage, truncated

@@ -1,4 +1,4 @@
-//! Nothing lost (issue 5 item 6): an agent SIGKILLed at random moments of a real run —
+//! Nothing lost: an agent SIGKILLed at random moments of a real run —
 //! while it starts, acts, updates, and in the middle of checkpoint writes — always leaves a
 //! loadable checkpoint and a `metrics.csv` of whole rows, and restarted with `--resume` it
 //! picks up from the checkpoint a reader finds.
