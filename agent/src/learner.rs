@@ -658,10 +658,10 @@ impl Learner {
         }
         // 2. Stack frames (a new episode repeats its first frame).
         let f = self.cfg.base.frames;
-        for c in 0..b {
+        for (c, &done) in dones.iter().enumerate().take(b) {
             let stack = &mut self.frames[c * f * d..(c + 1) * f * d];
             let cur = &o.frame[c * d..(c + 1) * d];
-            if dones[c] || !self.started {
+            if done || !self.started {
                 for k in 0..f {
                     for (x, &y) in stack[k * d..(k + 1) * d].iter_mut().zip(cur) {
                         *x = y as f32;
