@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-/// How an agent communicates (DESIGN §6).
+/// How an agent communicates (the six methods of the paper's tables).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum CommMode {
