@@ -564,16 +564,17 @@ impl Learner {
 
     /// The values of the final observations of the truncated copies: each one's frame
     /// pushed on the copy's stack (as the next observation would have been), with its
-    /// message input, through the acting copy of the network. Per copy; 0 where not cut.
-    fn final_values(&mut self, o: &Observed<'_>, final_msg: &[f32]) -> Vec<f32> {
+    /// message input, through the acting copy of the network. Per copy, 0 where not cut;
+    /// `None` (and no allocation, the common lock-step) when no copy was cut.
+    fn final_values(&mut self, o: &Observed<'_>, final_msg: &[f32]) -> Option<Vec<f32>> {
+        if !o.truncated.contains(&true) || self.mode == CommMode::Random {
+            return None;
+        }
         let b = self.spec.copies;
         let d = self.spec.obs_dim;
         let f = self.cfg.base.frames;
         let cut: Vec<usize> = (0..b).filter(|&c| o.truncated[c]).collect();
         let mut out = vec![0.0; b];
-        if cut.is_empty() || self.mode == CommMode::Random {
-            return out;
-        }
         let m = cut.len();
         let mut stacks = vec![0.0f32; m * f * d];
         let mut msgs = vec![0.0f32; m * self.msg_in];
@@ -599,7 +600,7 @@ impl Learner {
         for (j, &c) in cut.iter().enumerate() {
             out[c] = v[j];
         }
-        out
+        Some(out)
     }
 
     /// Steps 1 and 2 of a lock-step: the rewards and done flags of the previous step, and
@@ -621,7 +622,10 @@ impl Learner {
             let base = self.rollout.rewards.len();
             self.rollout.rewards.extend_from_slice(rewards);
             self.rollout.terminal.extend_from_slice(dones);
-            self.rollout.bootstrap.extend_from_slice(&boot);
+            match &boot {
+                Some(v) => self.rollout.bootstrap.extend_from_slice(v),
+                None => self.rollout.bootstrap.extend(std::iter::repeat_n(0.0, b)),
+            }
             self.rollout.span.extend(std::iter::repeat_n(1, b));
             debug_assert_eq!(base + b, self.rollout.steps * b);
             for &r in rewards {
@@ -644,7 +648,7 @@ impl Learner {
                         self.rollout.rewards[i] += gamma.powi(k as i32) as f32 * rewards[c];
                         self.rollout.span[i] = k + 1;
                         self.rollout.terminal[i] = dones[c];
-                        self.rollout.bootstrap[i] = boot[c];
+                        self.rollout.bootstrap[i] = boot.as_ref().map_or(0.0, |v| v[c]);
                         self.reward_stats.push(rewards[c]);
                     }
                 }
