@@ -15,10 +15,14 @@ use std::time::{Duration, Instant};
 
 use e2e::*;
 
-/// Long enough that the run goes on well past the restore: a peer reconnects with a backoff
-/// of up to several seconds, and a run that ends 2 s after the restore left agent 1 no
-/// time to rejoin (seen once in CI).
+/// 5,000 lock-steps of 16 copies. With agent 1 away, the env server waits for agent 0 alone
+/// and a fast machine ran the rest of the budget within the cut (seen in CI), leaving
+/// agent 1 nothing to rejoin: [`STEP_DELAY_MS`] sets a floor under the run's length.
 const TRAIN_STEPS: u64 = 80_000;
+/// Each agent waits this long before every action (`--fault-delay-ms`), so the run lasts
+/// at least 5,000 × 4 ms = 20 s on any machine, and goes on for 10 s after the restore: a
+/// peer reconnects with a backoff of up to several seconds. Far below the 500 ms deadline.
+const STEP_DELAY_MS: u64 = 4;
 const EVAL_EPISODES: u64 = 100;
 /// Longer than the 5 s lease of deploy/zenoh-multihost.json5: the sessions to h2 expire.
 const CUT_FOR: Duration = Duration::from_secs(9);
@@ -220,6 +224,7 @@ fn agents_on_other_hosts_survive_a_cut_link_and_rejoin() {
         ])
         .args(["--connect", &env_ep])
         .args(["--listen", &format!("tcp/{}:7448", hosts.addr(h))])
+        .args(["--fault-delay-ms", &STEP_DELAY_MS.to_string()])
         .arg("--run-dir")
         .arg(scratch.join(format!("agent-{k}")));
         spawned.push(Instant::now());
