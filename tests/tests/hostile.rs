@@ -38,6 +38,11 @@ const ROLLOUT: u64 = 32 * COPIES as u64;
 /// what gets in (not when) decides the results.
 const STEP_DEADLINE_MS: &str = "10000";
 const MSG_DEADLINE_MS: &str = "5000";
+/// Each agent waits this long before every training action (`--fault-delay-ms`): a floor
+/// under a run's length, so the bursts land while the run is young on a fast machine too
+/// (80 updates once took 4 s, and a slow third burst found the run almost over). Timing
+/// only: what the agents learn does not change.
+const STEP_DELAY_MS: &str = "3";
 /// A step far beyond any run of these tests, but within the protocol's step range.
 const FAR: u64 = 1 << 40;
 
@@ -134,6 +139,7 @@ fn start_run(
         let mut cmd = command(&agent_bin());
         cmd.args(["--run", &run, "--id", &k.to_string(), "--comm", "cluster"])
             .args(["--msg-deadline-ms", MSG_DEADLINE_MS])
+            .args(["--fault-delay-ms", STEP_DELAY_MS])
             .arg("--run-dir")
             .arg(scratch.join(format!("{tag}-agent-{k}")))
             .args(["--connect", hub_ep, "--listen", &listen[k]]);
