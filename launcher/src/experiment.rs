@@ -16,6 +16,7 @@ use anyhow::{bail, Context, Result};
 use env_server::cli::EnvArgs;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
+use crate::paper::{self, SeedPlan};
 use crate::report::{self, RunRecord};
 use crate::run::RunConfig;
 use crate::summary::Summary;
@@ -109,8 +110,10 @@ pub struct ExperimentConfig {
     pub envs: Vec<EnvSpec>,
     /// Communication modes.
     pub comms: Vec<String>,
-    /// Seeds 0..seeds.
-    pub seeds: u64,
+    /// The seeds of each cell.
+    pub seeds: SeedPlan,
+    /// Whether this is the paper's grid (`--preset paper`): then `paper.md` is written too.
+    pub paper: bool,
     /// Output folder.
     pub out: PathBuf,
     /// Runs at a time.
@@ -225,7 +228,7 @@ pub fn cells(cfg: &ExperimentConfig) -> Vec<Cell> {
     let mut out = Vec::new();
     for env in &cfg.envs {
         for comm in &comms {
-            for seed in 0..cfg.seeds {
+            for seed in cfg.seeds.for_cell(&env.label(), comm) {
                 out.push(Cell {
                     env: env.clone(),
                     comm: (*comm).clone(),
@@ -272,7 +275,7 @@ struct Running {
 
 /// Runs the experiment: every unfinished cell, `jobs` at a time; then the reports.
 pub fn run(cfg: &ExperimentConfig, cancel: &AtomicBool) -> Result<ExperimentReport> {
-    if cfg.envs.is_empty() || cfg.comms.is_empty() || cfg.seeds == 0 {
+    if cfg.envs.is_empty() || cfg.comms.is_empty() || cfg.seeds.is_empty() {
         bail!("nothing to run: give at least one --env, one --comm and --seeds ≥ 1");
     }
     for c in &cfg.comms {
@@ -404,11 +407,16 @@ pub fn run(cfg: &ExperimentConfig, cancel: &AtomicBool) -> Result<ExperimentRepo
             records.push(r);
         }
     }
-    let files = if records.is_empty() {
+    let mut files = if records.is_empty() {
         Vec::new()
     } else {
         report::write_all(&cfg.out, &records, cfg.allow_mixed)?
     };
+    if cfg.paper && !records.is_empty() {
+        let path = cfg.out.join("paper.md");
+        report::write_atomic(&path, paper::paper_markdown(&records).as_bytes())?;
+        files.push(path);
+    }
     Ok(ExperimentReport {
         records,
         failed,
@@ -506,7 +514,8 @@ mod tests {
                 EnvSpec::parse("bottleneck:3").unwrap(),
             ],
             comms: vec!["cluster".into(), "none".into(), "cluster".into()],
-            seeds: 2,
+            seeds: SeedPlan::Range(0..2),
+            paper: false,
             out: out.to_path_buf(),
             jobs: 1,
             steps: None,
@@ -557,6 +566,29 @@ mod tests {
         assert_eq!((cs[0].steps, cs[0].copies), (50_000, 16));
         assert_eq!((cs[4].steps, cs[4].copies), (1_500_000, 64));
         assert_eq!(cs[5].dir, dir.path().join("runs/bottleneck-3/none/seed-1"));
+    }
+
+    #[test]
+    fn the_paper_plan_gives_each_cell_its_own_seeds_and_a_range_starts_anywhere() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = cfg(dir.path());
+        c.comms = vec!["random".into(), "cluster".into()];
+        c.seeds = SeedPlan::Paper;
+        let count = |env: &str, comm: &str| {
+            cells(&c)
+                .iter()
+                .filter(|x| x.env.label() == env && x.comm == comm)
+                .count()
+        };
+        assert_eq!(count("closedrooms", "cluster"), 10);
+        assert_eq!(count("bottleneck:3", "cluster"), 5);
+        assert_eq!(count("bottleneck:3", "random"), 10);
+        c.seeds = SeedPlan::Range(100..102);
+        let seeds: Vec<u64> = cells(&c).iter().map(|x| x.seed).collect();
+        assert_eq!(seeds, [100, 101, 100, 101, 100, 101, 100, 101]);
+        assert!(cells(&c)[1]
+            .dir
+            .ends_with("runs/closedrooms/cluster/seed-101"));
     }
 
     #[test]

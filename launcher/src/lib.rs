@@ -9,6 +9,7 @@
 pub mod bench;
 pub mod experiment;
 pub mod faults;
+pub mod paper;
 pub mod progress;
 pub mod report;
 pub mod run;

@@ -10,6 +10,7 @@ use clap::{Parser, Subcommand};
 use env_server::cli::EnvArgs;
 use launcher::experiment::{self, check_comm, default_copies, default_steps, EnvSpec};
 use launcher::faults::{Fault, FaultPlan};
+use launcher::paper::{SeedPlan, PAPER_ENVS};
 use launcher::progress::Progress;
 use launcher::run::{self, Outcome, RunConfig};
 use launcher::settings::check_training_budget;
@@ -168,15 +169,30 @@ impl FaultArgs {
 struct ExperimentArgs {
     /// Environments, comma-separated, with the team size after ':' where it varies:
     /// e.g. closedrooms,bottleneck:3.
-    #[arg(long, value_delimiter = ',', required = true)]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        required_unless_present = "preset",
+        conflicts_with = "preset"
+    )]
     env: Vec<String>,
+    /// The paper's whole grid: its six configurations × its six methods, 10 seeds for
+    /// ClosedRooms, 2-agent Bottleneck and Random, 5 elsewhere, with the frozen defaults;
+    /// also writes paper.md (ours beside the paper's Tables 1 and 2).
+    #[arg(long, value_enum)]
+    preset: Option<Preset>,
+    /// With --preset: only these of its environments, comma-separated (e.g. closedrooms,lbf).
+    #[arg(long, value_delimiter = ',', requires = "preset")]
+    only: Vec<String>,
     /// Communication modes, comma-separated (none, latent, cluster, cluster-spherical,
-    /// centroid, random); rows follow the paper's order.
-    #[arg(long, value_delimiter = ',', default_value = "none,latent,cluster")]
+    /// centroid, random); rows follow the paper's order [default: none,latent,cluster; all
+    /// six with --preset paper].
+    #[arg(long, value_delimiter = ',')]
     comm: Vec<String>,
-    /// Seeds per cell (0..N).
-    #[arg(long, default_value_t = 3)]
-    seeds: u64,
+    /// Seeds of every cell: N for 0..N, or A..B for A up to B excluded (e.g. tuning seeds
+    /// 100..102) [default: 3; the paper's counts with --preset paper].
+    #[arg(long)]
+    seeds: Option<SeedPlan>,
     /// Output folder (runs/, results.md, results.csv, results.json, curves-*.png/svg).
     #[arg(long)]
     out: PathBuf,
@@ -383,15 +399,57 @@ fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     Ok(())
 }
 
+/// A named experiment grid.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum Preset {
+    /// The paper's Tables 1 and 2.
+    Paper,
+}
+
 fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
-    let envs = a
-        .env
+    let paper = matches!(a.preset, Some(Preset::Paper));
+    if !paper && !a.only.is_empty() {
+        bail!("--only picks environments of a --preset; without one, name them with --env");
+    }
+    let env_names: Vec<String> = if paper {
+        let mut only = Vec::new();
+        for o in &a.only {
+            let label = EnvSpec::parse(o)
+                .with_context(|| format!("--only {o:?}"))?
+                .label();
+            if !PAPER_ENVS.contains(&label.as_str()) {
+                bail!(
+                    "--only {o:?}: not one of the paper's configurations ({})",
+                    PAPER_ENVS.join(", ")
+                );
+            }
+            only.push(label);
+        }
+        PAPER_ENVS
+            .iter()
+            .filter(|e| only.is_empty() || only.iter().any(|o| o == *e))
+            .map(|e| e.to_string())
+            .collect()
+    } else {
+        a.env.clone()
+    };
+    let envs = env_names
         .iter()
         .map(|e| EnvSpec::parse(e))
         .collect::<Result<Vec<_>>>()?;
-    for c in &a.comm {
+    let comms: Vec<String> = match (a.comm.is_empty(), paper) {
+        (false, _) => a.comm.clone(),
+        (true, true) => experiment::COMM_MODES.map(String::from).to_vec(),
+        (true, false) => ["none", "latent", "cluster"].map(String::from).to_vec(),
+    };
+    for c in &comms {
         check_comm(c)?;
     }
+    let seeds = match (&a.seeds, paper) {
+        (Some(s), _) => s.clone(),
+        (None, true) => SeedPlan::Paper,
+        (None, false) => SeedPlan::Range(0..3),
+    };
     // Fault flags are checked against every env's team size before anything runs.
     for e in &envs {
         a.faults.plan(e.agents)?;
@@ -407,8 +465,9 @@ fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     up_args.extend(a.faults.to_args());
     let cfg = experiment::ExperimentConfig {
         envs,
-        comms: a.comm.clone(),
-        seeds: a.seeds,
+        comms,
+        seeds,
+        paper,
         out: a.out.clone(),
         jobs: a.jobs.unwrap_or((cores / 2).max(1)),
         steps: a.steps,
@@ -423,7 +482,11 @@ fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     };
     if !cfg.report_only {
         // Every cell's budget against its rollout, before any cell runs.
-        for cell in experiment::cells(&cfg).iter().filter(|c| c.seed == 0) {
+        let mut seen = std::collections::BTreeSet::new();
+        for cell in experiment::cells(&cfg)
+            .iter()
+            .filter(|c| seen.insert((c.env.label(), c.comm.clone())))
+        {
             check_training_budget(
                 &cell.env.name,
                 &cell.comm,

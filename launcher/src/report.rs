@@ -23,6 +23,8 @@ use std::sync::OnceLock;
 use anyhow::{anyhow, bail, Context, Result};
 use bus::BuildInfo;
 use env_server::server::EpisodeSummary;
+
+use crate::stats::{self, Estimate};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use serde::ser::SerializeMap;
@@ -71,6 +73,72 @@ impl RunRecord {
     pub fn unexpected_losses(&self) -> bool {
         !self.faults && self.missed_actions + self.absent_steps + self.silences_received > 0
     }
+}
+
+/// The generator seed of every bootstrap in the reports.
+const BOOTSTRAP_SEED: u64 = 0x5eed;
+
+/// `0.98 [0.95, 1.00]`: a point estimate and its interval, two decimals.
+fn estimate_cell(e: Option<Estimate>) -> String {
+    match e {
+        Some(e) => format!(
+            "{} [{}, {}]",
+            fixed(e.point, 2),
+            fixed(e.lo, 2),
+            fixed(e.hi, 2)
+        ),
+        None => "–".to_owned(),
+    }
+}
+
+/// The comparisons of each environment's probability-of-improvement figure: ClusterComm
+/// against NoComm and against LatentComm (X, Y: P(X > Y)).
+pub const IMPROVEMENT_PAIRS: [(&str, &str); 2] = [("cluster", "none"), ("cluster", "latent")];
+
+/// P(X > Y) on the evaluation success rate for one environment and pair of methods.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Improvement {
+    /// Environment label.
+    pub env: String,
+    /// Mode X.
+    pub x: String,
+    /// Mode Y.
+    pub y: String,
+    /// P(X > Y) with its 95 % bootstrap interval.
+    pub estimate: Estimate,
+    /// Evaluated runs of X and of Y.
+    pub runs: (usize, usize),
+}
+
+/// Every [`IMPROVEMENT_PAIRS`] comparison that `runs` hold both sides of, per
+/// environment in table order, on the evaluation success rate.
+pub fn improvements(runs: &[RunRecord]) -> Vec<Improvement> {
+    let mut out = Vec::new();
+    for t in tables(runs) {
+        for (x, y) in IMPROVEMENT_PAIRS {
+            let find = |m: &str| t.cells.iter().find(|c| c.comm == m);
+            let (Some(cx), Some(cy)) = (find(x), find(y)) else {
+                continue;
+            };
+            let (sx, sy) = (cx.scores(|e| e.success_rate), cy.scores(|e| e.success_rate));
+            if sx.is_empty() || sy.is_empty() {
+                continue;
+            }
+            out.push(Improvement {
+                env: t.env.to_owned(),
+                x: x.to_owned(),
+                y: y.to_owned(),
+                estimate: stats::prob_improvement_ci(
+                    &sx,
+                    &sy,
+                    stats::BOOTSTRAP_SAMPLES,
+                    BOOTSTRAP_SEED,
+                ),
+                runs: (sx.len(), sy.len()),
+            });
+        }
+    }
+    out
 }
 
 /// The paper's row order of the communication modes.
@@ -361,7 +429,7 @@ fn natural_key(s: &str) -> (String, u64) {
 // Tables
 
 /// Mean and sample standard deviation (`None` below two values).
-fn mean_std(xs: &[f64]) -> (Option<f64>, Option<f64>) {
+pub(crate) fn mean_std(xs: &[f64]) -> (Option<f64>, Option<f64>) {
     if xs.is_empty() {
         return (None, None);
     }
@@ -393,6 +461,17 @@ impl Cell<'_> {
         let xs: Vec<f64> = self.evaluated().iter().map(|r| f(&r.eval)).collect();
         let (mean, std) = mean_std(&xs);
         Stat { mean, std }
+    }
+    /// The scores `f` of the evaluated runs, in seed order.
+    fn scores(&self, f: impl Fn(&EpisodeSummary) -> f64) -> Vec<f64> {
+        self.evaluated().iter().map(|r| f(&r.eval)).collect()
+    }
+    /// The interquartile mean of `f` over the evaluated runs with its 95 % bootstrap
+    /// interval ([`stats::BOOTSTRAP_SAMPLES`] resamples, a fixed generator seed so a
+    /// report written twice is the same); `None` without an evaluated run.
+    fn iqm(&self, f: impl Fn(&EpisodeSummary) -> f64) -> Option<Estimate> {
+        let xs = self.scores(f);
+        (!xs.is_empty()).then(|| stats::iqm_ci(&xs, stats::BOOTSTRAP_SAMPLES, BOOTSTRAP_SEED))
     }
     fn mean_env_steps(&self) -> f64 {
         self.runs.iter().map(|r| r.env_steps as f64).sum::<f64>() / self.runs.len().max(1) as f64
@@ -597,7 +676,7 @@ struct Stat {
 }
 
 /// `format!("{x:.prec$}")` without a minus sign on a value that rounds to zero.
-fn fixed(x: f64, prec: usize) -> String {
+pub(crate) fn fixed(x: f64, prec: usize) -> String {
     let s = format!("{x:.prec$}");
     match s.strip_prefix('-') {
         Some(rest) if rest.bytes().all(|b| b == b'0' || b == b'.') => rest.to_owned(),
@@ -629,12 +708,20 @@ pub fn results_markdown(runs: &[RunRecord]) -> String {
          episodes, then mean ± sample standard deviation over seeds. Commit: the git commit \
          the runs were built from (dirty: with uncommitted changes; unknown: not recorded).\n",
     );
+    out.push_str(&format!(
+        "\nSucc. IQM: the interquartile mean of the success rate over seeds with its 95 % \
+         stratified-bootstrap confidence interval ({} resamples), after rliable (Agarwal \
+         et al., 2021). P(X > Y): the probability that a run of X has a higher success \
+         rate than a run of Y (ties count one half), with its 95 % bootstrap interval.\n",
+        stats::BOOTSTRAP_SAMPLES
+    ));
+    let improvements = improvements(runs);
     for t in tables(runs) {
         out.push_str(&format!("\n## {}\n\n", env_heading(t.env)));
         out.push_str(
-            "| Algorithm | Rew. | Succ. | Steps | Seeds | Env steps | Wall s | Commit |\n",
+            "| Algorithm | Rew. | Succ. | Steps | Succ. IQM [95 % CI] | Seeds | Env steps | Wall s | Commit |\n",
         );
-        out.push_str("|:---|---:|---:|---:|---:|---:|---:|:---|\n");
+        out.push_str("|:---|---:|---:|---:|---:|---:|---:|---:|:---|\n");
         for c in &t.cells {
             let evaluated = c.evaluated().len();
             let seeds = if evaluated == c.runs.len() {
@@ -643,16 +730,32 @@ pub fn results_markdown(runs: &[RunRecord]) -> String {
                 format!("{evaluated} of {}", c.runs.len())
             };
             out.push_str(&format!(
-                "| {} | {} | {} | {} | {} | {:.0} | {:.1} | {} |\n",
+                "| {} | {} | {} | {} | {} | {} | {:.0} | {:.1} | {} |\n",
                 method_name(c.comm),
                 c.stat(|e| e.mean_reward).cell(),
                 c.stat(|e| e.success_rate).cell(),
                 c.stat(|e| e.mean_steps).cell(),
+                estimate_cell(c.iqm(|e| e.success_rate)),
                 seeds,
                 c.mean_env_steps(),
                 c.mean_wall(),
                 c.commit_cell(),
             ));
+        }
+        let here: Vec<String> = improvements
+            .iter()
+            .filter(|i| i.env == t.env)
+            .map(|i| {
+                format!(
+                    "P({} > {}) = {}",
+                    method_name(&i.x),
+                    method_name(&i.y),
+                    estimate_cell(Some(i.estimate))
+                )
+            })
+            .collect();
+        if !here.is_empty() {
+            out.push_str(&format!("\n{}.\n", here.join("; ")));
         }
         out.push_str(&losses_note(&t));
     }
@@ -772,17 +875,21 @@ struct MethodJson<'a> {
     mean_reward: Stat,
     success_rate: Stat,
     mean_steps: Stat,
+    success_iqm: Option<Estimate>,
+    reward_iqm: Option<Estimate>,
     env_steps: f64,
     wall_seconds: f64,
     commits: Vec<&'a str>,
 }
 
-/// The runs and the tables as pretty JSON: `{"commits": [...], "runs": [...], "tables":
-/// {env: {comm: {"method", "seeds", "runs", "mean_reward": {"mean", "std"},
-/// "success_rate", "mean_steps", "env_steps", "wall_seconds", "commits"}}}}`. `commits`
-/// are the distinct commits the runs were built from (in table order; per method in
-/// seed order); `seeds` counts the evaluated runs; `std` is null below two seeds, `mean`
-/// null without any evaluated run. Keys keep the table order.
+/// The runs and the tables as pretty JSON: `{"commits": [...], "bootstrap_samples", "runs":
+/// [...], "tables": {env: {comm: {"method", "seeds", "runs", "mean_reward": {"mean",
+/// "std"}, "success_rate", "mean_steps", "success_iqm": {"point", "lo", "hi"},
+/// "reward_iqm", "env_steps", "wall_seconds", "commits"}}}, "improvements": [...]}`.
+/// `commits` are the distinct commits the runs were built from (in table order; per
+/// method in seed order); `seeds` counts the evaluated runs; `std` is null below two
+/// seeds, `mean` and the IQMs null without any evaluated run; `improvements` are the
+/// [`improvements`]. Keys keep the table order.
 pub fn results_json(runs: &[RunRecord]) -> Result<String> {
     let tabs = tables(runs);
     let mut envs: Vec<(String, Vec<(String, MethodJson)>)> = Vec::new();
@@ -800,6 +907,8 @@ pub fn results_json(runs: &[RunRecord]) -> Result<String> {
                         mean_reward: c.stat(|e| e.mean_reward),
                         success_rate: c.stat(|e| e.success_rate),
                         mean_steps: c.stat(|e| e.mean_steps),
+                        success_iqm: c.iqm(|e| e.success_rate),
+                        reward_iqm: c.iqm(|e| e.mean_reward),
                         env_steps: c.mean_env_steps(),
                         wall_seconds: c.mean_wall(),
                         commits: c.commits(),
@@ -816,14 +925,18 @@ pub fn results_json(runs: &[RunRecord]) -> Result<String> {
     #[derive(Serialize)]
     struct Doc<'a> {
         commits: Vec<&'a str>,
+        bootstrap_samples: usize,
         runs: Vec<&'a RunRecord>,
         tables: OrderedMap<'a, OrderedMap<'a, MethodJson<'a>>>,
+        improvements: Vec<Improvement>,
     }
     let ordered = ordered(runs);
     let doc = Doc {
         commits: distinct(ordered.iter().map(|r| r.build.commit.as_str())),
+        bootstrap_samples: stats::BOOTSTRAP_SAMPLES,
         runs: ordered,
         tables: OrderedMap(&tables),
+        improvements: improvements(runs),
     };
     let mut s = serde_json::to_string_pretty(&doc).context("serialising results.json")?;
     s.push('\n');
@@ -1402,7 +1515,7 @@ fn draw_figure<DB: DrawingBackend>(
 }
 
 /// Writes `bytes` to `path` atomically (temp file, fsync, rename).
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = tmp_path(path);
     let res = (|| -> std::io::Result<()> {
         let mut f = std::fs::File::create(&tmp)?;
@@ -1429,6 +1542,24 @@ fn tmp_path(path: &Path) -> PathBuf {
     path.with_file_name(name)
 }
 
+/// Something drawn into a PNG and an SVG by [`render_figure`].
+trait Figure {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<()>;
+}
+
+/// Panels side by side under a title ([`draw_figure`]).
+struct Panels<'a> {
+    title: &'a str,
+    panels: &'a [Panel],
+    cols: usize,
+}
+
+impl Figure for Panels<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<()> {
+        draw_figure(root, self.title, self.panels, self.cols)
+    }
+}
+
 fn render(
     title: &str,
     panels: &[Panel],
@@ -1437,6 +1568,20 @@ fn render(
     png: &Path,
     svg: &Path,
 ) -> Result<()> {
+    render_figure(
+        &Panels {
+            title,
+            panels,
+            cols,
+        },
+        size,
+        png,
+        svg,
+    )
+}
+
+/// Draws `fig` into `png` and `svg` (each written atomically; the folders are created).
+fn render_figure(fig: &impl Figure, size: (u32, u32), png: &Path, svg: &Path) -> Result<()> {
     ensure_font()?;
     for p in [png, svg] {
         if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -1444,28 +1589,115 @@ fn render(
         }
     }
     let tmp = tmp_path(png);
-    let drawn = draw_figure(
-        BitMapBackend::new(&tmp, size).into_drawing_area(),
-        title,
-        panels,
-        cols,
-    )
-    .and_then(|()| {
-        std::fs::rename(&tmp, png).with_context(|| format!("writing {}", png.display()))
-    });
+    let drawn = fig
+        .draw(BitMapBackend::new(&tmp, size).into_drawing_area())
+        .and_then(|()| {
+            std::fs::rename(&tmp, png).with_context(|| format!("writing {}", png.display()))
+        });
     if let Err(e) = drawn {
         let _ = std::fs::remove_file(&tmp);
         return Err(e.context(format!("drawing {}", png.display())));
     }
     let mut text = String::new();
-    draw_figure(
-        SVGBackend::with_string(&mut text, size).into_drawing_area(),
-        title,
-        panels,
-        cols,
-    )
-    .with_context(|| format!("drawing {}", svg.display()))?;
+    fig.draw(SVGBackend::with_string(&mut text, size).into_drawing_area())
+        .with_context(|| format!("drawing {}", svg.display()))?;
     write_atomic(svg, text.as_bytes())
+}
+
+/// The probability-of-improvement figure: one row per [`Improvement`], its point estimate
+/// and 95 % interval on a 0–1 axis, with the no-difference line at 0.5.
+struct ImprovementFigure<'a>(&'a [Improvement]);
+
+impl ImprovementFigure<'_> {
+    fn label(i: &Improvement) -> String {
+        format!(
+            "{}: P({} > {})",
+            env_heading(&i.env),
+            method_name(&i.x),
+            method_name(&i.y)
+        )
+    }
+}
+
+impl Figure for ImprovementFigure<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<()> {
+        let items = self.0;
+        root.fill(&WHITE).map_err(draw_err)?;
+        let n = items.len().max(1) as f64;
+        let mut chart = ChartBuilder::on(&root)
+            .margin(24)
+            .caption(
+                format!(
+                    "Probability of improvement on success rate (95 % bootstrap CI, {} resamples)",
+                    stats::BOOTSTRAP_SAMPLES
+                ),
+                (FONT, 26),
+            )
+            .x_label_area_size(50)
+            .y_label_area_size(520)
+            .build_cartesian_2d(0.0f64..1.0f64, -0.5f64..(n - 0.5))
+            .map_err(draw_err)?;
+        chart
+            .configure_mesh()
+            .disable_y_mesh()
+            .x_desc("P(X > Y)")
+            .y_labels(items.len().max(1))
+            .y_label_formatter(&|y: &f64| {
+                let k = y.round();
+                if (y - k).abs() > 1e-6 || k < 0.0 {
+                    return String::new();
+                }
+                // Rows from the top: the first item is drawn highest.
+                let idx = items.len().checked_sub(1 + k as usize);
+                idx.and_then(|i| items.get(i))
+                    .map(Self::label)
+                    .unwrap_or_default()
+            })
+            .label_style((FONT, 18))
+            .axis_desc_style((FONT, 20))
+            .draw()
+            .map_err(draw_err)?;
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(0.5, -0.5), (0.5, n - 0.5)],
+                BLACK.mix(0.5).stroke_width(2),
+            )))
+            .map_err(draw_err)?;
+        let row = |i: usize| (items.len() - 1 - i) as f64;
+        let color = |i: &Improvement| method_color(&i.y, 0);
+        chart
+            .draw_series(items.iter().enumerate().map(|(k, i)| {
+                let y = row(k);
+                Rectangle::new(
+                    [
+                        (i.estimate.lo, y - 0.25),
+                        (i.estimate.hi.max(i.estimate.lo + 0.004), y + 0.25),
+                    ],
+                    color(i).mix(0.35).filled(),
+                )
+            }))
+            .map_err(draw_err)?;
+        chart
+            .draw_series(
+                items
+                    .iter()
+                    .enumerate()
+                    .map(|(k, i)| Circle::new((i.estimate.point, row(k)), 7, color(i).filled())),
+            )
+            .map_err(draw_err)?;
+        root.present().map_err(draw_err)?;
+        Ok(())
+    }
+}
+
+/// Draws [`improvements`] as one figure (rows top to bottom in the given order), PNG and
+/// SVG; fails when there is nothing to compare.
+pub fn plot_improvement(items: &[Improvement], png: &Path, svg: &Path) -> Result<()> {
+    if items.is_empty() {
+        bail!("no environment has both sides of a comparison to plot");
+    }
+    let height = 160 + 60 * items.len() as u32;
+    render_figure(&ImprovementFigure(items), (1500, height), png, svg)
 }
 
 /// Draws the training curves of one environment: success rate (left, with the legend)
@@ -1639,6 +1871,13 @@ pub fn write_all(out: &Path, runs: &[RunRecord], allow_mixed: bool) -> Result<Ve
     write_atomic(&json, results_json(runs)?.as_bytes())?;
     written.push(json);
 
+    let pairs = improvements(runs);
+    if !pairs.is_empty() {
+        let png = out.join("improvement.png");
+        let svg = out.join("improvement.svg");
+        plot_improvement(&pairs, &png, &svg)?;
+        written.extend([png, svg]);
+    }
     for t in tables(runs) {
         let dir = env_dir(t.env);
         let heading = env_heading(t.env);
@@ -1892,20 +2131,24 @@ mod tests {
 \n\
 Evaluation of the trained policies: for each run the mean over its evaluation episodes, then mean ± sample standard deviation over seeds. Commit: the git commit the runs were built from (dirty: with uncommitted changes; unknown: not recorded).\n\
 \n\
+Succ. IQM: the interquartile mean of the success rate over seeds with its 95 % stratified-bootstrap confidence interval (2000 resamples), after rliable (Agarwal et al., 2021). P(X > Y): the probability that a run of X has a higher success rate than a run of Y (ties count one half), with its 95 % bootstrap interval.\n\
+\n\
 ## ClosedRooms\n\
 \n\
-| Algorithm | Rew. | Succ. | Steps | Seeds | Env steps | Wall s | Commit |\n\
-|:---|---:|---:|---:|---:|---:|---:|:---|\n\
-| NoComm | 0.40 | 0.49 | 2.60 | 1 | 50000 | 7.5 | unknown |\n\
-| ClusterComm | 0.81 ± 0.01 | 0.98 ± 0.01 | 3.10 ± 0.07 | 2 | 50000 | 9.0 | unknown |\n\
-| fancy | 0.50 | 0.50 | 5.00 | 1 | 50000 | 1.0 | unknown |\n\
+| Algorithm | Rew. | Succ. | Steps | Succ. IQM [95 % CI] | Seeds | Env steps | Wall s | Commit |\n\
+|:---|---:|---:|---:|---:|---:|---:|---:|:---|\n\
+| NoComm | 0.40 | 0.49 | 2.60 | 0.49 [0.49, 0.49] | 1 | 50000 | 7.5 | unknown |\n\
+| ClusterComm | 0.81 ± 0.01 | 0.98 ± 0.01 | 3.10 ± 0.07 | 0.98 [0.97, 0.99] | 2 | 50000 | 9.0 | unknown |\n\
+| fancy | 0.50 | 0.50 | 5.00 | 0.50 [0.50, 0.50] | 1 | 50000 | 1.0 | unknown |\n\
+\n\
+P(ClusterComm > NoComm) = 1.00 [1.00, 1.00].\n\
 \n\
 ## Bottleneck, 3 agents\n\
 \n\
-| Algorithm | Rew. | Succ. | Steps | Seeds | Env steps | Wall s | Commit |\n\
-|:---|---:|---:|---:|---:|---:|---:|:---|\n\
-| LatentComm | 0.60 | 0.98 | 12.07 | 1 | 1500000 | 200.0 | unknown |\n\
-| Random | -0.76 | 0.00 | 26.83 | 1 of 2 | 1500000 | 200.0 | unknown |\n";
+| Algorithm | Rew. | Succ. | Steps | Succ. IQM [95 % CI] | Seeds | Env steps | Wall s | Commit |\n\
+|:---|---:|---:|---:|---:|---:|---:|---:|:---|\n\
+| LatentComm | 0.60 | 0.98 | 12.07 | 0.98 [0.98, 0.98] | 1 | 1500000 | 200.0 | unknown |\n\
+| Random | -0.76 | 0.00 | 26.83 | 0.00 [0.00, 0.00] | 1 of 2 | 1500000 | 200.0 | unknown |\n";
         assert_eq!(results_markdown(&runs), expected);
         // Deterministic whatever the input order within a cell.
         let mut shuffled = runs.clone();
@@ -1931,6 +2174,7 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
   "commits": [
     "unknown"
   ],
+  "bootstrap_samples": 2000,
   "runs": [
     {
       "env": "closedrooms",
@@ -2043,6 +2287,16 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
           "mean": 3.0,
           "std": 1.0
         },
+        "success_iqm": {
+          "point": 0.75,
+          "lo": 0.5,
+          "hi": 1.0
+        },
+        "reward_iqm": {
+          "point": 0.5,
+          "lo": 0.25,
+          "hi": 0.75
+        },
         "env_steps": 50000.0,
         "wall_seconds": 10.0,
         "commits": [
@@ -2067,6 +2321,8 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
           "mean": null,
           "std": null
         },
+        "success_iqm": null,
+        "reward_iqm": null,
         "env_steps": 1500000.0,
         "wall_seconds": 100.0,
         "commits": [
@@ -2074,7 +2330,8 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
         ]
       }
     }
-  }
+  },
+  "improvements": []
 }
 "#;
         let got = results_json(&small_set()).unwrap();
@@ -2430,6 +2687,8 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
                 "results.md",
                 "results.csv",
                 "results.json",
+                "improvement.png",
+                "improvement.svg",
                 "curves-closedrooms.png",
                 "curves-closedrooms.svg",
                 "metrics-closedrooms.png",
@@ -2442,12 +2701,12 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
         let md = std::fs::read_to_string(out.path().join("results.md")).unwrap();
         assert!(md.contains("## Bottleneck, 3 agents\n"), "{md}");
         assert!(
-            md.contains("| LatentComm | 0.50 | 0.90 | 3.00 | 1 | 4000 | 2.0 |"),
+            md.contains("| LatentComm | 0.50 | 0.90 | 3.00 | 0.90 [0.90, 0.90] | 1 | 4000 | 2.0 |"),
             "{md}"
         );
         assert!(
             md.contains(
-                "| ClusterComm | 0.55 ± 0.07 | 0.90 ± 0.00 | 3.00 ± 0.00 | 2 | 4000 | 2.5 |"
+                "| ClusterComm | 0.55 ± 0.07 | 0.90 ± 0.00 | 3.00 ± 0.00 | 0.90 [0.90, 0.90] | 2 | 4000 | 2.5 |"
             ),
             "{md}"
         );
@@ -2567,7 +2826,7 @@ Evaluation of the trained policies: for each run the mean over its evaluation ep
         write_all(out.path(), &runs, false).unwrap();
         let md = std::fs::read_to_string(out.path().join("results.md")).unwrap();
         assert!(
-            md.contains("| NoComm | 0.55 ± 0.07 | 0.90 ± 0.00 | 3.00 ± 0.00 | 2 | 4000 | 2.5 | bbbbbbbbbbbb |\n"),
+            md.contains("| NoComm | 0.55 ± 0.07 | 0.90 ± 0.00 | 3.00 ± 0.00 | 0.90 [0.90, 0.90] | 2 | 4000 | 2.5 | bbbbbbbbbbbb |\n"),
             "{md}"
         );
         assert!(
