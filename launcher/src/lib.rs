@@ -11,6 +11,7 @@ pub mod experiment;
 pub mod faults;
 pub mod paper;
 pub mod progress;
+pub mod records;
 pub mod report;
 pub mod run;
 pub mod settings;

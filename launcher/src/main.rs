@@ -37,6 +37,10 @@ enum Command {
     /// Run a grid of environments × communication modes × seeds (each cell a real
     /// multi-process run), resumably, and write results.md/.csv/.json and the curves.
     Experiment(Box<ExperimentArgs>),
+    /// Write the compact records of an experiment's finished runs (config, summary, the
+    /// binned training curve, reduced agent metrics: a few KB a run) to another folder, from
+    /// which `experiment --report-only --out DEST` rebuilds the tables and curves.
+    Compact(CompactArgs),
     // --- launcher bench (launcher/src/bench.rs) ---
     /// Measure this machine: raw zenoh round trip, lock-step latency and acting throughput,
     /// training throughput, PPO update time, peak memory, against the targets.
@@ -229,6 +233,28 @@ struct ExperimentArgs {
 }
 
 #[derive(clap::Args)]
+struct CompactArgs {
+    /// An experiment's output folder (its runs/ are read).
+    from: PathBuf,
+    /// Where the records go (runs/<env>/<comm>/seed-<s>/ as in FROM; replaced if present).
+    to: PathBuf,
+}
+
+fn compact(a: &CompactArgs) -> Result<()> {
+    let c = launcher::records::compact(&a.from, &a.to)?;
+    for (dir, why) in &c.skipped {
+        eprintln!("left out {}: {why}", dir.display());
+    }
+    println!(
+        "{} run records ({:.1} KB) in {}",
+        c.runs,
+        c.bytes as f64 / 1024.0,
+        a.to.join("runs").display()
+    );
+    Ok(())
+}
+
+#[derive(clap::Args)]
 struct EvalArgs {
     /// A run folder written by `launcher up`.
     run_dir: PathBuf,
@@ -264,6 +290,7 @@ fn main() -> Result<()> {
         Command::Up(a) => up(*a, &cancel),
         Command::Eval(a) => eval(a, &cancel),
         Command::Experiment(a) => experiment(*a, &cancel),
+        Command::Compact(a) => compact(&a),
         // --- launcher bench ---
         Command::Bench(a) => launcher::bench::run(&a, &cancel),
         Command::ZenohEcho(a) => launcher::bench::echo(&a, &cancel),

@@ -993,12 +993,19 @@ fn num(field: &str) -> Option<f64> {
 /// The `step` column of `episodes.csv` is the 0-based lock-step at which the episode
 /// ended, so the episode ended after `(step + 1) × copies` env steps (`copies` from
 /// `config.json`).
+///
+/// A compact record ([`crate::records`]) has no `episodes.csv` but the curve already
+/// binned in `curve.csv`: then that is returned as it is (its bins, whatever `bins` is).
 pub fn training_curve(run_dir: &Path, bins: usize) -> Result<Vec<CurvePoint>> {
     if bins == 0 {
         bail!("a training curve needs at least one bin");
     }
-    let cfg = read_config(run_dir)?;
     let path = run_dir.join("episodes.csv");
+    let binned = run_dir.join(crate::records::CURVE_FILE);
+    if !path.exists() && binned.is_file() {
+        return crate::records::read_curve(&binned);
+    }
+    let cfg = read_config(run_dir)?;
     let text = read_whole_rows(
         &path,
         "the env server writes it during training; rerun the cell if it is missing",
@@ -1887,7 +1894,9 @@ pub fn write_all(out: &Path, runs: &[RunRecord], allow_mixed: bool) -> Result<Ve
             let mut seeds = Vec::new();
             let mut agents = Vec::new();
             for r in &c.runs {
-                if !r.run_dir.join("episodes.csv").is_file() {
+                if !r.run_dir.join("episodes.csv").is_file()
+                    && !r.run_dir.join(crate::records::CURVE_FILE).is_file()
+                {
                     tracing::warn!(run = %r.run_dir.display(), "no episodes.csv; left out of the curves");
                 } else {
                     match training_curve(&r.run_dir, CURVE_BINS) {
