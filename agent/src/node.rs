@@ -68,6 +68,12 @@ pub struct Args {
     /// Seconds to wait for the env server to answer the run-info query.
     #[arg(long, default_value_t = 120)]
     pub join_timeout_s: u64,
+    /// Seconds the env server may stay out of sight (its liveliness token gone: it
+    /// exited, or the link to it is down) before this agent gives up on the run, saves its
+    /// checkpoint and leaves; 0 waits for it forever. A run that ended while this agent
+    /// was cut off would otherwise keep it waiting for a Shutdown that was already sent.
+    #[arg(long, default_value_t = 600)]
+    pub env_gone_timeout_s: u64,
     /// Write a checkpoint every N updates.
     #[arg(long, default_value_t = 10)]
     pub checkpoint_every: u64,
@@ -502,6 +508,11 @@ fn run_loop(
                 &"a Shutdown while the env server is still running (forged?): ignored",
             );
         }
+        if let Some(reason) = c.node.env_gone_too_long() {
+            tracing::warn!(agent = c.node.me, reason, "leaving");
+            c.stopped = true;
+            return Ok(());
+        }
         // This event and everything queued behind it.
         while let Some(ev) = next.take() {
             match ev {
@@ -818,6 +829,10 @@ struct Node {
     trained: bool,
     /// Whether the env server's liveliness token is present.
     env_alive: bool,
+    /// Since when the env server's token has been gone (after it was there).
+    env_gone_since: Option<Instant>,
+    /// How long it may stay gone before the agent leaves (`None`: forever).
+    env_gone_timeout: Option<Duration>,
     /// The update of the last checkpoint this process wrote.
     saved_update: Option<u64>,
     /// A Shutdown heard while the env server was still there, and when: it is obeyed
@@ -894,6 +909,9 @@ impl Node {
             in_eval: false,
             trained: false,
             env_alive: false,
+            env_gone_since: None,
+            env_gone_timeout: (args.env_gone_timeout_s > 0)
+                .then(|| Duration::from_secs(args.env_gone_timeout_s)),
             saved_update: None,
             pending_shutdown: None,
             last_step: 0,
@@ -948,6 +966,7 @@ impl Node {
             }
             Event::EnvAlive(alive) => {
                 self.env_alive = alive;
+                self.env_gone_since = (!alive).then(Instant::now);
                 if !alive {
                     if let Some((_, reason)) = self.pending_shutdown.take() {
                         return Some(reason);
@@ -958,6 +977,18 @@ impl Node {
             Event::Obs(_) | Event::Wake | Event::Failed(_) => {}
         }
         None
+    }
+
+    /// `Some(reason)` once the env server has been gone for longer than
+    /// `--env-gone-timeout-s`.
+    fn env_gone_too_long(&self) -> Option<String> {
+        let (since, limit) = (self.env_gone_since?, self.env_gone_timeout?);
+        (since.elapsed() > limit).then(|| {
+            format!(
+                "the env server has been out of sight for {} s (--env-gone-timeout-s): the run ended or its host is gone",
+                limit.as_secs()
+            )
+        })
     }
 
     /// Whether `obs` is an ordinary acting step that may run on the receive thread: no

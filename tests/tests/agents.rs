@@ -692,3 +692,56 @@ fn every_full_rollout_of_the_budget_is_learned_from() {
         }
     }
 }
+
+/// An env server that vanishes for good (killed, or its host lost) does not keep its agents
+/// waiting forever: after `--env-gone-timeout-s` they save a checkpoint and leave with 0.
+#[test]
+fn agents_leave_with_a_checkpoint_when_the_env_server_stays_gone() {
+    let _serial = heavy_lock();
+    let scratch = Scratch::new("env-gone");
+    let run = run_id("env-gone");
+    let mut env = serve(&scratch, "env-server", &run, 50_000_000, 0);
+    let mut procs = agents(
+        &scratch,
+        &env,
+        &run,
+        "cluster",
+        &["--env-gone-timeout-s", "2", "--checkpoint-every", "1000"],
+        "",
+    );
+    let learned = wait_until(RUN_TIMEOUT, || {
+        (0..2).all(|k| {
+            MetricsCsv::read(&agent_dir(&scratch, k).join("metrics.csv"))
+                .is_ok_and(|m| !m.rows.is_empty())
+        })
+    });
+    assert!(
+        learned,
+        "the agents did not update\n{}",
+        env.child.log_tail(20)
+    );
+    env.child.kill();
+    let killed = std::time::Instant::now();
+    for (k, p) in procs.iter_mut().enumerate() {
+        p.expect_success(START_TIMEOUT);
+        let err = p.stderr();
+        assert!(
+            err.contains("out of sight for 2 s"),
+            "agent {k} did not say why it left\n{err}"
+        );
+        // The final checkpoint: written on leaving (--checkpoint-every is far away).
+        let dir = agent_dir(&scratch, k);
+        let update = json_u64(&latest_checkpoint(&dir), "/learner/update");
+        let rows = MetricsCsv::read(&dir.join("metrics.csv")).map_or(0, |m| m.rows.len());
+        assert!(
+            update >= 1 && update as usize == rows,
+            "agent {k}: checkpoint at update {update}, {rows} metrics rows"
+        );
+    }
+    // Within the timeout plus the lease and some slack, not the default 600 s.
+    assert!(
+        killed.elapsed() < std::time::Duration::from_secs(60),
+        "the agents took {:?} to leave",
+        killed.elapsed()
+    );
+}
