@@ -1,4 +1,4 @@
-//! The policy network of DESIGN §6: observation encoder φ_o (frames → 32 → 32, tanh),
+//! The policy network (the paper's architecture): observation encoder φ_o (frames → 32 → 32, tanh),
 //! message encoder φ_m (received messages → 32 → 32, tanh), an actor (linear 64 → |A|)
 //! and a value head beside it on the concatenation. Orthogonal init as in CleanRL
 //! (√2 for hidden layers, 0.01 for the actor, 1 for the value head). Parameters are named

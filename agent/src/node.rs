@@ -1,4 +1,4 @@
-//! The agent's bus loop (DESIGN §4): wait for the own observation and the others'
+//! The agent's bus loop: wait for the own observation and the others'
 //! previous messages (silence after the message deadline, counted), step the learner,
 //! publish the message — on the discrete topic only the step and the cluster indices —
 //! and the action; announce updates; write metrics and checkpoints; leave cleanly.

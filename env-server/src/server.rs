@@ -1,4 +1,4 @@
-//! The lock-step server of DESIGN §4, independent of the transport.
+//! The lock-step server, independent of the transport.
 //!
 //! A [`Server`] steps a [`VecEnv`] for the agents that talk to it through a [`ServerBus`]
 //! (outgoing payloads) and [`Server::handle`] (incoming actions, statuses and presence
@@ -210,7 +210,7 @@ enum Stage {
     Done,
 }
 
-/// The lock-step server of DESIGN §4. The receive path hands it each event with
+/// The lock-step server. The receive path hands it each event with
 /// [`Server::handle`]; [`Server::run`] (the step loop, on the caller's thread) waits for the
 /// agents, handles deadlines, phase changes and the end. An ordinary round is closed by
 /// the event that completes it: the last action steps the copies and publishes the next

@@ -1,4 +1,4 @@
-//! The payloads of the bus (DESIGN §3) and their validation.
+//! The payloads of the bus and their validation.
 
 use serde::{Deserialize, Serialize};
 

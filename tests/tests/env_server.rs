@@ -1,5 +1,5 @@
 //! The real `env-server serve` binary, driven from the test through a real zenoh session
-//! by scripted agents that answer every observation with random actions (DESIGN §3, §4),
+//! by scripted agents that answer every observation with random actions,
 //! and the binary's command line.
 
 use std::sync::atomic::{AtomicBool, Ordering};

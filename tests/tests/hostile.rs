@@ -1181,7 +1181,7 @@ impl Failures {
 }
 
 /// **FINDING (fixed).** Well-formed payloads whose step is far beyond the run (2^40) are
-/// "wrong step" forgeries (DESIGN §3: "step in range"). Agents once decoded them with no
+/// "wrong step" forgeries (a payload's step must lie within the run). Agents once decoded them with no
 /// step bound and stepped a forged observation; the env server honoured a forged `Leaving`
 /// whatever its step. Every decoder now refuses steps at or beyond `protocol::MAX_STEP`
 /// (2^32) unless the receiver sets a tighter bound, so each forgery here is counted as
