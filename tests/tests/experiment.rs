@@ -175,6 +175,15 @@ fn an_experiment_of_two_tiny_runs_writes_every_file_and_resumes() {
         }
         assert_eq!(summary["build"], config["build"], "{summary}");
         assert_eq!(run["build"], config["build"], "{run}");
+        // Each process recorded its own build: all the same one here.
+        let b = &summary["binaries"];
+        assert_eq!(b["env_server"], config["build"], "{summary}");
+        assert_eq!(b["launcher"], config["build"], "{summary}");
+        let agents = b["agents"].as_array().expect("agents' builds");
+        assert!(
+            !agents.is_empty() && agents.iter().all(|a| *a == config["build"]),
+            "{summary}"
+        );
     }
     let md = std::fs::read_to_string(out.join("results.md")).unwrap();
     assert!(md.contains(&format!("| {short}")), "{md}");
@@ -436,6 +445,9 @@ fn centroid_evaluation_with_indices_behaves_exactly_as_with_vectors() {
                 "300",
                 "--json",
                 &format!("--agent-arg=--centroid-eval={mode}"),
+                // A message late on a loaded machine would be heard as silence and change
+                // an action: only what is sent may decide here, not when it arrives.
+                "--agent-arg=--msg-deadline-ms=5000",
             ],
             scratch.path(),
             &format!("eval-{mode}"),
