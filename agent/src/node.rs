@@ -1277,6 +1277,7 @@ impl Node {
                 "drop_window": self.faults.drop_window.to_string(),
             },
             "peak_rss_mb": peak_rss_mb(),
+            "build": bus::build_info::current(),
         });
         // An evaluation of a trained run (no training steps) keeps the training counters.
         let name = if pubs.counters[0].steps == 0 && pubs.counters[1].steps > 0 {

@@ -260,6 +260,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         run_dir: a.run_dir.clone(),
         counters_every: Duration::from_millis(250),
         eval_time_limit,
+        build: bus::build_info::current(),
     };
     let cancel = Arc::new(AtomicBool::new(false));
     {

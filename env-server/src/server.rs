@@ -23,6 +23,8 @@ use protocol::{
 };
 use serde::Serialize;
 
+use protocol::build::BuildInfo;
+
 use crate::envs::EnvConfig;
 use crate::latency::LatencyHist;
 use crate::vec_env::VecEnv;
@@ -55,6 +57,8 @@ pub struct ServeConfig {
     /// lock-step) even when episodes remain: `launcher bench` runs acting-only phases of a
     /// fixed length this way. `None`: only the episode count ends it.
     pub eval_time_limit: Option<Duration>,
+    /// The build of this env server, for `env-stats.json`.
+    pub build: BuildInfo,
 }
 
 /// What the receive path hands to the step loop.
@@ -188,6 +192,10 @@ pub struct ServeReport {
     /// Peak resident memory of the env-server process (`VmHWM`), KiB; 0 where unknown.
     #[serde(default)]
     pub peak_rss_kb: u64,
+    /// The build of the env server that ran ([`ServeConfig::build`]); unknown in reports
+    /// written before builds were recorded here.
+    #[serde(default)]
+    pub build: BuildInfo,
 }
 
 /// Per-agent bookkeeping of the step loop.
@@ -460,6 +468,7 @@ impl Core {
                 env: spec.name.as_str().to_owned(),
                 agents: n,
                 copies: b,
+                build: cfg.build.clone(),
                 ..Default::default()
             },
             train_lock_steps,
@@ -1057,6 +1066,7 @@ mod tests {
             run_dir: None,
             counters_every: Duration::from_millis(250),
             eval_time_limit: None,
+            build: BuildInfo::default(),
         };
         let (tx, rx) = std::sync::mpsc::channel();
         let server = Arc::new(

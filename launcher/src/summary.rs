@@ -48,10 +48,58 @@ pub struct Summary {
     /// Injected faults and what they cost (only when faults were given).
     #[serde(default)]
     pub faults: Option<FaultsSummary>,
-    /// The build that ran it (from `config.json`); `unknown` in run folders written
+    /// The build that ran it: the one commit of the env server and agents that learned
+    /// and acted ([`Binaries::common`]), [`MIXED`] where they differ, the launcher's
+    /// (`config.json`) where they did not record theirs; `unknown` in run folders written
     /// before builds were recorded.
     #[serde(default)]
     pub build: bus::BuildInfo,
+    /// The build of each process, from `env-stats.json` and each agent's `counters.json`.
+    #[serde(default)]
+    pub binaries: Option<Binaries>,
+}
+
+/// The commit recorded for a run whose processes were built from different commits.
+pub const MIXED: &str = "mixed";
+
+/// The builds of a run's processes.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct Binaries {
+    /// The launcher (the same as `config.json`'s `build`).
+    pub launcher: bus::BuildInfo,
+    /// The env server (`unknown` where it did not record it).
+    pub env_server: bus::BuildInfo,
+    /// Each agent, in id order (`unknown` where it did not record it).
+    pub agents: Vec<bus::BuildInfo>,
+}
+
+impl Binaries {
+    /// The build of the env server and the agents when all of them recorded the same one;
+    /// a build with the commit [`MIXED`] when their commits differ; `None` when none of
+    /// them recorded one.
+    pub fn common(&self) -> Option<bus::BuildInfo> {
+        let known: Vec<&bus::BuildInfo> = std::iter::once(&self.env_server)
+            .chain(&self.agents)
+            .filter(|b| b.commit != bus::build_info::UNKNOWN)
+            .collect();
+        let first = known.first()?;
+        if known.iter().all(|b| b.commit == first.commit) {
+            let dirty = if known.iter().any(|b| b.dirty == Some(true)) {
+                Some(true)
+            } else {
+                first.dirty
+            };
+            Some(bus::BuildInfo {
+                commit: first.commit.clone(),
+                dirty,
+            })
+        } else {
+            Some(bus::BuildInfo {
+                commit: MIXED.to_owned(),
+                dirty: None,
+            })
+        }
+    }
 }
 
 /// Bytes and payloads per agent per lock-step and per env step, by topic (payload bytes,
@@ -137,6 +185,8 @@ struct AgentCounters {
     eval: PhaseCounters,
     #[serde(default)]
     peak_rss_mb: Option<f64>,
+    #[serde(default)]
+    build: bus::BuildInfo,
 }
 
 fn read_counters(dir: &Path, eval_only: bool) -> Option<AgentCounters> {
@@ -147,6 +197,22 @@ fn read_counters(dir: &Path, eval_only: bool) -> Option<AgentCounters> {
     };
     let text = std::fs::read_to_string(dir.join(name)).ok()?;
     serde_json::from_str(&text).ok()
+}
+
+/// The builds the env server and each agent recorded (unknown where one did not).
+fn binaries(cfg: &RunConfig, r: &ServeReport) -> Binaries {
+    let eval_only = cfg.steps == 0;
+    Binaries {
+        launcher: cfg.build.clone(),
+        env_server: r.build.clone(),
+        agents: (0..cfg.agents)
+            .map(|k| {
+                read_counters(&cfg.run_dir.join(format!("agent-{k}")), eval_only)
+                    .map(|c| c.build)
+                    .unwrap_or_default()
+            })
+            .collect(),
+    }
 }
 
 /// Bandwidth of a run from its agents' counters (`None` if an agent wrote none).
@@ -252,8 +318,26 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
         bandwidth: None,
         faults: None,
         build: cfg.build.clone(),
+        binaries: None,
     };
     let mut s = s;
+    let binaries = binaries(cfg, &r);
+    if let Some(b) = binaries.common() {
+        if b.commit == MIXED {
+            tracing::warn!(
+                ?binaries,
+                "the env server and the agents were built from different commits"
+            );
+        } else if b.commit != cfg.build.commit {
+            tracing::info!(
+                launcher = %cfg.build.commit,
+                binaries = %b.commit,
+                "the env server and agents were built from another commit than the launcher"
+            );
+        }
+        s.build = b;
+    }
+    s.binaries = Some(binaries);
     s.bandwidth = bandwidth(cfg);
     s.faults = faults_summary(cfg, &r, s.bandwidth.as_ref());
     write_json(&cfg.run_dir.join("summary.json"), &s)?;
@@ -313,6 +397,7 @@ mod tests {
             bandwidth: None,
             faults: None,
             build: Default::default(),
+            binaries: None,
         };
         assert_eq!(
             table(&s),
@@ -320,5 +405,31 @@ mod tests {
              |---|---|---|---|---|---|---|\n\
              | closedrooms | 2 | cluster | 1000 | 0.823 | 0.990 | 3.05 |\n"
         );
+    }
+
+    #[test]
+    fn the_run_is_credited_to_its_processes_one_commit_or_mixed() {
+        let b = |c: &str, dirty: Option<bool>| bus::BuildInfo {
+            commit: c.repeat(40),
+            dirty,
+        };
+        let mut x = Binaries {
+            launcher: b("l", Some(false)),
+            env_server: b("a", Some(false)),
+            agents: vec![b("a", Some(false)), b("a", Some(true))],
+        };
+        // One commit: that one, dirty if any process was; the launcher's does not count.
+        assert_eq!(x.common(), Some(b("a", Some(true))));
+        x.agents[1] = b("c", Some(false));
+        assert_eq!(x.common().map(|c| c.commit), Some(MIXED.to_owned()));
+        // An agent that recorded nothing is left out; nothing recorded at all is None.
+        x.agents[1] = bus::BuildInfo::default();
+        assert_eq!(x.common(), Some(b("a", Some(false))));
+        let none = Binaries {
+            launcher: b("l", None),
+            agents: vec![Default::default()],
+            ..Default::default()
+        };
+        assert_eq!(none.common(), None);
     }
 }

@@ -12,6 +12,7 @@
 //!
 //! This crate depends on neither tokio, zenoh nor tch.
 
+pub mod build;
 mod codec;
 pub mod counters;
 pub mod defaults;
