@@ -8,7 +8,6 @@
 //! points at something unreadable. The two newest checkpoints are kept.
 
 use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use protocol::layout::{checkpoints, CHECKPOINT_PREFIX, LATEST, STATE, TENSORS};
@@ -32,18 +31,7 @@ pub struct CheckpointState {
     pub spec: LearnerSpec,
 }
 
-fn fsync_dir(dir: &Path) {
-    if let Ok(f) = fs::File::open(dir) {
-        let _ = f.sync_all();
-    }
-}
-
-fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut f = fs::File::create(path)?;
-    f.write_all(bytes)?;
-    f.sync_all()?;
-    Ok(())
-}
+use runfiles::{fsync_dir, write_synced as write_file};
 
 /// Writes a checkpoint into `dir` atomically and returns its folder.
 pub fn save(
@@ -69,10 +57,7 @@ pub fn save(
     }
     fs::rename(&tmp, &dst)?;
     fsync_dir(dir);
-    let latest_tmp = dir.join(format!(".{LATEST}.tmp-{}", std::process::id()));
-    write_file(&latest_tmp, name.as_bytes())?;
-    fs::rename(&latest_tmp, dir.join(LATEST))?;
-    fsync_dir(dir);
+    runfiles::write_atomic(&dir.join(LATEST), name.as_bytes())?;
     prune(dir, 2);
     Ok(dst)
 }

@@ -69,9 +69,7 @@ impl MetricsWriter {
             }
         }
         if dropped > 0 {
-            let tmp = path.with_extension("csv.tmp");
-            std::fs::write(&tmp, out)?;
-            std::fs::rename(&tmp, path)?;
+            runfiles::write_atomic(path, out.as_bytes())?;
         }
         Ok(dropped)
     }

@@ -790,10 +790,7 @@ struct FaultPlan {
 
 /// Peak resident memory of this process (VmHWM), MiB; `None` where /proc is missing.
 fn peak_rss_mb() -> Option<f64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb / 1024.0)
+    runfiles::peak_rss_kb().map(|kb| kb as f64 / 1024.0)
 }
 
 struct Node {
@@ -1285,10 +1282,7 @@ impl Node {
         } else {
             "counters.json"
         };
-        let path = self.run_dir.join(name);
-        let tmp = self.run_dir.join(format!("{name}.tmp"));
-        std::fs::write(&tmp, serde_json::to_vec_pretty(&v)?)?;
-        std::fs::rename(&tmp, &path)?;
+        runfiles::write_json_atomic(&self.run_dir.join(name), &v)?;
         Ok(())
     }
 

@@ -911,30 +911,16 @@ fn start_eval(copies: usize, episodes: u64) -> (Vec<bool>, u64) {
     (active, started)
 }
 
-/// Peak resident memory of this process (`VmHWM` in `/proc/self/status`), KiB; 0 where
-/// the kernel does not say (not Linux).
+/// Peak resident memory of this process (`VmHWM`), KiB; 0 where the kernel does not say
+/// (not Linux).
 fn peak_rss_kb() -> u64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find_map(|l| l.strip_prefix("VmHWM:"))
-                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
-        })
-        .unwrap_or(0)
+    runfiles::peak_rss_kb().unwrap_or(0)
 }
 
-/// Writes `value` as pretty JSON to `path` atomically (temp file, fsync, rename).
-pub fn write_json_atomic<T: Serialize>(path: &std::path::Path, value: &T) -> Result<()> {
-    use std::io::Write;
-    let tmp = path.with_extension("json.tmp");
-    let mut f = std::fs::File::create(&tmp)?;
-    let text = serde_json::to_string_pretty(value)
-        .map_err(|e| Error::InvalidConfig(format!("cannot serialise report: {e}")))?;
-    f.write_all(text.as_bytes())?;
-    f.write_all(b"\n")?;
-    f.sync_all()?;
-    std::fs::rename(&tmp, path)?;
+/// Writes `value` as pretty JSON to `path` atomically and durably
+/// ([`runfiles::write_json_atomic`]).
+fn write_json_atomic<T: Serialize>(path: &std::path::Path, value: &T) -> Result<()> {
+    runfiles::write_json_atomic(path, value)?;
     Ok(())
 }
 

@@ -16,7 +16,6 @@
 //!   [`write_all`] refuses to aggregate unless told to;
 //! - [`write_all`]: every file above into `OUT`.
 
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -1523,17 +1522,7 @@ fn draw_figure<DB: DrawingBackend>(
 
 /// Writes `bytes` to `path` atomically (temp file, fsync, rename).
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = tmp_path(path);
-    let res = (|| -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if res.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    res.with_context(|| format!("writing {}", path.display()))
+    runfiles::write_atomic(path, bytes).with_context(|| format!("writing {}", path.display()))
 }
 
 /// `a/b.png` → `a/b.tmp.png` (the bitmap backend picks the format from the extension).

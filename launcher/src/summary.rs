@@ -346,8 +346,7 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
 
 /// Writes pretty JSON atomically.
 pub fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
-    env_server::server::write_json_atomic(path, v)
-        .with_context(|| format!("writing {}", path.display()))
+    runfiles::write_json_atomic(path, v).with_context(|| format!("writing {}", path.display()))
 }
 
 /// The evaluation as a small Markdown table (the paper's columns).

@@ -158,23 +158,7 @@ fn classify(cmdline: &[u8], own: &[u8]) -> Option<ChildKind> {
     Some(id.map_or(ChildKind::Other, ChildKind::Agent))
 }
 
-/// `VmHWM` of /proc/<pid>/status in KiB (`pid` may be `self`); `None` when the process is
-/// gone, a zombie, or the kernel does not say.
-pub(super) fn vm_hwm_kb(pid: &str) -> Option<u64> {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    status_kb(&s, "VmHWM:")
-}
-
-fn status_kb(status: &str, field: &str) -> Option<u64> {
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix(field))?
-        .trim()
-        .trim_end_matches("kB")
-        .trim()
-        .parse()
-        .ok()
-}
+pub(super) use runfiles::vm_hwm_kb;
 
 pub(super) fn kb_to_mb(kb: u64) -> f64 {
     kb as f64 * 1024.0 / 1e6
@@ -191,9 +175,6 @@ mod tests {
         let stat = "42 (my prog) S 1 42 42 0 -1 4194560 100 0 0 0 250 30 0 0 20 0 9";
         assert_eq!(cpu_ticks(stat), Some(280));
         assert_eq!(cpu_ticks("42 (x) S 1"), None);
-        let status = "Name:\tagent\nVmPeak:\t 1000 kB\nVmHWM:\t  151932 kB\n";
-        assert_eq!(status_kb(status, "VmHWM:"), Some(151_932));
-        assert_eq!(status_kb(status, "VmRSS:"), None);
         assert!(vm_hwm_kb("self").is_some_and(|kb| kb > 0));
         // Spinning shows up in this process's CPU time (to the microsecond, not in ticks).
         let before = self_cpu_us();
