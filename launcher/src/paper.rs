@@ -167,16 +167,9 @@ impl fmt::Display for SeedPlan {
     }
 }
 
-/// `mean ± std` (or the mean alone) of one field over the evaluated runs, and the mean.
-fn ours(runs: &[&RunRecord], f: impl Fn(&RunRecord) -> f64) -> Option<(f64, String)> {
-    let xs: Vec<f64> = runs.iter().map(|r| f(r)).collect();
-    let (mean, std) = report::mean_std(&xs);
-    let m = mean?;
-    let text = match std {
-        Some(s) => format!("{} ± {}", report::fixed(m, 2), report::fixed(s, 2)),
-        None => report::fixed(m, 2),
-    };
-    Some((m, text))
+/// [`report::Stat`] of one field over the evaluated runs.
+fn ours(runs: &[&RunRecord], f: impl Fn(&RunRecord) -> f64) -> report::Stat {
+    report::Stat::of(&runs.iter().map(|r| f(r)).collect::<Vec<_>>())
 }
 
 /// Whether a mean success rate reproduces the paper's ([`SUCCESS_TOLERANCE`]).
@@ -214,14 +207,13 @@ pub fn paper_markdown(runs: &[RunRecord]) -> String {
             let rew = ours(&cell, |r| r.eval.mean_reward);
             let succ = ours(&cell, |r| r.eval.success_rate);
             let steps = ours(&cell, |r| r.eval.mean_steps);
-            let show = |o: &Option<(f64, String)>, paper: f64, prec: usize| match o {
-                Some((_, t)) => format!("{t} / {}", report::fixed(paper, prec)),
-                None => format!("– / {}", report::fixed(paper, prec)),
+            let show = |o: &report::Stat, paper: f64, prec: usize| {
+                format!("{} / {}", o.cell(), report::fixed(paper, prec))
             };
-            let mark = match &succ {
-                Some((m, _)) => {
+            let mark = match succ.mean() {
+                Some(m) => {
                     total += 1;
-                    if within(*m, p.success) {
+                    if within(m, p.success) {
                         hit += 1;
                         "✓"
                     } else {

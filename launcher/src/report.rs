@@ -369,15 +369,12 @@ pub fn scan_runs(out: &Path) -> Result<Vec<RunRecord>> {
             }
         }
     }
-    const ENV_ORDER: [&str; 6] = [
-        "bottleneck:2",
-        "bottleneck:3",
-        "bottleneck:4",
-        "closedrooms",
-        "lbf",
-        "redbluedoors",
-    ];
-    let env_rank = |e: &str| ENV_ORDER.iter().position(|&x| x == e).unwrap_or(usize::MAX);
+    let env_rank = |e: &str| {
+        crate::paper::PAPER_ENVS
+            .iter()
+            .position(|&x| x == e)
+            .unwrap_or(usize::MAX)
+    };
     runs.sort_by(|a, b| {
         (env_rank(&a.env), &a.env, method_key(&a.comm), a.seed).cmp(&(
             env_rank(&b.env),
@@ -428,7 +425,7 @@ fn natural_key(s: &str) -> (String, u64) {
 // Tables
 
 /// Mean and sample standard deviation (`None` below two values).
-pub(crate) fn mean_std(xs: &[f64]) -> (Option<f64>, Option<f64>) {
+fn mean_std(xs: &[f64]) -> (Option<f64>, Option<f64>) {
     if xs.is_empty() {
         return (None, None);
     }
@@ -457,9 +454,7 @@ impl Cell<'_> {
             .collect()
     }
     fn stat(&self, f: impl Fn(&EpisodeSummary) -> f64) -> Stat {
-        let xs: Vec<f64> = self.evaluated().iter().map(|r| f(&r.eval)).collect();
-        let (mean, std) = mean_std(&xs);
-        Stat { mean, std }
+        Stat::of(&self.scores(f))
     }
     /// The scores `f` of the evaluated runs, in seed order.
     fn scores(&self, f: impl Fn(&EpisodeSummary) -> f64) -> Vec<f64> {
@@ -669,7 +664,7 @@ fn tables(runs: &[RunRecord]) -> Vec<EnvTable<'_>> {
 
 /// Mean and spread of one column over seeds.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
-struct Stat {
+pub(crate) struct Stat {
     mean: Option<f64>,
     std: Option<f64>,
 }
@@ -684,7 +679,17 @@ pub(crate) fn fixed(x: f64, prec: usize) -> String {
 }
 
 impl Stat {
-    fn cell(&self) -> String {
+    /// Mean and sample std over `xs` (the std needs two values).
+    pub(crate) fn of(xs: &[f64]) -> Self {
+        let (mean, std) = mean_std(xs);
+        Self { mean, std }
+    }
+    /// The mean, where there is one.
+    pub(crate) fn mean(&self) -> Option<f64> {
+        self.mean
+    }
+    /// `0.81 ± 0.01`, the mean alone with one value, `–` with none.
+    pub(crate) fn cell(&self) -> String {
         match (self.mean, self.std) {
             (Some(m), Some(s)) => format!("{} ± {}", fixed(m, 2), fixed(s, 2)),
             (Some(m), None) => fixed(m, 2),
