@@ -183,10 +183,24 @@ impl Mailbox {
             })
     }
 
-    /// Whether observation `obs` may be stepped: its previous step's messages are in, or
-    /// nobody talks.
+    /// Whether every other agent's liveliness token is in sight.
+    fn all_in_sight(&self) -> bool {
+        (0..self.alive.len()).all(|j| j == self.me || self.alive[j])
+    }
+
+    /// Whether observation `obs` may be stepped: nobody talks; or it is the first step of
+    /// a phase and every peer is in sight (a peer declares its subscriptions before its
+    /// token, so a message sent before its token is seen may reach nobody: at the start
+    /// of a run the links between agents come up after the env server has seen them all);
+    /// or its previous step's messages are in.
     fn ready(&self, obs: &Obs) -> bool {
-        !self.mode.communicates() || obs.step == 0 || self.have_messages(obs.step - 1)
+        if !self.mode.communicates() {
+            return true;
+        }
+        match obs.step.checked_sub(1) {
+            None => self.all_in_sight(),
+            Some(prev) => self.have_messages(prev),
+        }
     }
 }
 
@@ -359,8 +373,9 @@ fn subscribe(
                 let mut m = lock(&s5.mailbox);
                 let was = std::mem::replace(&mut m.alive[agent], alive);
                 // A peer gone while the step loop waits for messages: it need not wait
-                // for that peer's any more.
-                (alive && !was, !alive && was && m.waiting)
+                // for that peer's any more; a peer come into sight: the first step may
+                // be waiting for it.
+                (alive && !was, alive != was && m.waiting)
             };
             if joined {
                 s5.send(Event::PeerJoined(agent));
@@ -1347,5 +1362,49 @@ impl Node {
             self.checkpoint()?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn obs(step: u64) -> Obs {
+        Obs {
+            step,
+            phase: Phase::Train,
+            obs: vec![0; 2],
+            rewards: vec![0.0],
+            dones: vec![false],
+            truncated: vec![false],
+            final_obs: Vec::new(),
+            successes: vec![false],
+            missed: false,
+        }
+    }
+
+    #[test]
+    fn the_first_step_waits_until_every_peer_is_in_sight() {
+        let mut m = Mailbox::new(0, 3, CommMode::Cluster);
+        assert!(!m.ready(&obs(0)), "nobody in sight yet");
+        m.alive[1] = true;
+        assert!(!m.ready(&obs(0)), "agent 2 not in sight");
+        m.alive[2] = true;
+        assert!(m.ready(&obs(0)));
+        // Without a channel nothing is waited for.
+        assert!(Mailbox::new(0, 3, CommMode::None).ready(&obs(0)));
+    }
+
+    #[test]
+    fn a_later_step_waits_for_the_messages_of_the_peers_in_sight_only() {
+        let mut m = Mailbox::new(0, 3, CommMode::Cluster);
+        m.alive[1] = true;
+        assert!(!m.ready(&obs(5)), "agent 1's message of step 4 is missing");
+        m.inbox[1].put(4, vec![3]);
+        assert!(m.ready(&obs(5)), "agent 2 is out of sight: not waited for");
+        m.alive[2] = true;
+        assert!(!m.ready(&obs(5)));
+        m.inbox[2].put(4, vec![1]);
+        assert!(m.ready(&obs(5)));
     }
 }
