@@ -121,7 +121,7 @@ pub struct AgentConfig {
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub clip_vloss: bool,
     /// Entropy bonus coefficient [default: 0.03 for closedrooms, 0.01 for bottleneck with 2
-    /// agents, 0.05 for bottleneck with 3-4 agents, 0.02 for redbluedoors and lbf].
+    /// agents, 0.05 for bottleneck with 3, 0.01 with 4, 0.02 for redbluedoors and lbf].
     #[arg(long)]
     pub ent_coef: Option<f64>,
     /// Value loss coefficient.
@@ -270,18 +270,26 @@ impl AgentConfig {
                 1e-3
             }),
             num_steps,
-            ent_coef: self.ent_coef.unwrap_or(if crowded {
-                0.05
-            } else if env == "closedrooms" {
-                // Measured: with 0.01 one seed in five lets the listener's entropy collapse
-                // onto "go to a random corner" before the speaker's codebook separates the
-                // four goals (0.47 success); 0.03 solved seeds 0–6.
-                0.03
-            } else if small {
-                0.01
-            } else {
-                0.02
-            }),
+            ent_coef: self
+                .ent_coef
+                .unwrap_or(if env == "bottleneck" && agents == 4 {
+                    // Tuning seeds 100–103: with 0.05 the policy's entropy stays near 1.35 of
+                    // 1.61 and the four agents rarely line up through the gap (NoComm
+                    // 0.80 ± 0.02 success); 0.01 solved every seed (NoComm 0.97 ± 0.05,
+                    // ClusterComm ≥ 0.995).
+                    0.01
+                } else if crowded {
+                    0.05
+                } else if env == "closedrooms" {
+                    // Measured: with 0.01 one seed in five lets the listener's entropy collapse
+                    // onto "go to a random corner" before the speaker's codebook separates the
+                    // four goals (0.47 success); 0.03 solved seeds 0–6.
+                    0.03
+                } else if small {
+                    0.01
+                } else {
+                    0.02
+                }),
         })
     }
 }
@@ -396,6 +404,21 @@ mod tests {
             .to_string();
         assert!(msg.contains("K is 4 (its --k), the run's is 8"), "{msg}");
         assert!(msg.contains("start this one with --k 8"), "{msg}");
+    }
+
+    #[test]
+    fn the_entropy_bonus_depends_on_the_environment_and_the_team() {
+        let ent = |env: &str, n: usize| AgentConfig::default().resolve(env, n).unwrap().ent_coef;
+        assert_eq!(ent("bottleneck", 2), 0.01);
+        assert_eq!(ent("bottleneck", 3), 0.05);
+        assert_eq!(ent("bottleneck", 4), 0.01);
+        assert_eq!(ent("closedrooms", 2), 0.03);
+        assert_eq!(ent("lbf", 2), 0.02);
+        let given = AgentConfig {
+            ent_coef: Some(0.2),
+            ..AgentConfig::default()
+        };
+        assert_eq!(given.resolve("bottleneck", 4).unwrap().ent_coef, 0.2);
     }
 
     #[derive(clap::Parser)]
