@@ -1,0 +1,195 @@
+//! The launcher's command line: its flags and one function per subcommand; the binary
+//! parses and calls [`run`].
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crate::experiment::{self, check_comm, default_copies, default_steps, EnvSpec};
+use crate::faults::{Fault, FaultPlan};
+use crate::paper::{SeedPlan, PAPER_ENVS};
+use crate::progress::Progress;
+use crate::run::{self, Outcome, RunConfig};
+use crate::settings::check_training_budget;
+use crate::summary;
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use env_server::cli::EnvArgs;
+use protocol::Keys;
+
+mod eval;
+mod grid;
+mod up;
+
+use eval::EvalArgs;
+use grid::{CompactArgs, ExperimentArgs};
+use up::{endpoint, run_id, ExtraArgs, FaultArgs, UpArgs};
+
+#[derive(Parser)]
+#[command(
+    name = "launcher",
+    version = bus::build_info::version(env!("CARGO_PKG_VERSION")),
+    about = "Train and evaluate ClusterComm teams: one env-server process and one process per agent on a zenoh bus"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train a team, evaluate it, and write the run folder.
+    Up(Box<UpArgs>),
+    /// Evaluate the trained agents of a run folder (each in its own process, no learning).
+    Eval(EvalArgs),
+    /// Run a grid of environments × communication modes × seeds (each cell a real
+    /// multi-process run), resumably, and write results.md/.csv/.json and the curves.
+    Experiment(Box<ExperimentArgs>),
+    /// Write the compact records of an experiment's finished runs (config, summary, the
+    /// binned training curve, reduced agent metrics: a few KB a run) to another folder, from
+    /// which `experiment --report-only --out DEST` rebuilds the tables and curves.
+    Compact(CompactArgs),
+    // --- launcher bench (launcher/src/bench.rs) ---
+    /// Measure this machine: raw zenoh round trip, lock-step latency and acting throughput,
+    /// training throughput, PPO update time, peak memory, against the targets.
+    Bench(crate::bench::BenchArgs),
+    /// The far end of the bench's raw zenoh round trip (started by `launcher bench`).
+    #[command(hide = true)]
+    ZenohEcho(crate::bench::EchoArgs),
+    // --- end launcher bench ---
+}
+
+/// Runs the command line `cli`: installs the zenoh thread layout, logging and signal
+/// handlers, then the subcommand.
+pub fn run(cli: Cli) -> Result<()> {
+    // Everything the launcher starts runs on this machine: the one-thread receive path
+    // (bus::LOCKSTEP_RUNTIME) for it and, by inheritance, for its children.
+    let runtime = bus::init_zenoh_runtime();
+    bus::init_tracing("warn,zenoh=error");
+    tracing::debug!(zenoh_runtime = %runtime, "zenoh thread layout");
+    let cancel = Arc::new(AtomicBool::new(false));
+    let c = cancel.clone();
+    bus::on_signals(move || c.store(true, Ordering::Relaxed))
+        .context("installing signal handlers")?;
+    match cli.command {
+        Command::Up(a) => up::up(*a, &cancel),
+        Command::Eval(a) => eval::eval(a, &cancel),
+        Command::Experiment(a) => grid::experiment(*a, &cancel),
+        Command::Compact(a) => grid::compact(&a),
+        // --- launcher bench ---
+        Command::Bench(a) => crate::bench::run(&a, &cancel),
+        Command::ZenohEcho(a) => crate::bench::echo(&a, &cancel),
+        // --- end launcher bench ---
+    }
+}
+
+pub(super) fn run_with_progress(
+    cfg: &RunConfig,
+    cancel: &Arc<AtomicBool>,
+    quiet: bool,
+) -> Result<Outcome> {
+    let keys = Keys::new(&cfg.run_id)?;
+    // The launcher watches the run from its own zenoh peer, connected to the env server.
+    let session = bus::open(&bus::ZenohArgs {
+        connect: vec![cfg.listen.clone()],
+        ..Default::default()
+    })
+    .ok();
+    let mut progress = Progress::new(session.as_ref(), &keys, cfg.steps, cfg.eval_episodes, quiet);
+    let outcome = run::launch(cfg, cancel, &mut progress);
+    drop(progress);
+    if let Some(s) = session {
+        bus::close(s, Duration::from_secs(1));
+    }
+    outcome
+}
+
+/// `YYYYmmdd-HHMMSS` in UTC, without a date crate.
+pub(super) fn chrono_like_now() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    let (days, rem) = (secs / 86_400, secs % 86_400);
+    let (h, m, s) = (rem / 3600, rem % 3600 / 60, rem % 60);
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = days as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let y = yoe + era * 400;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let mo = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = if mo <= 2 { y + 1 } else { y };
+    format!("{y:04}{mo:02}{d:02}-{h:02}{m:02}{s:02}")
+}
+
+/// `--device`: `cpu`, `cuda` or `cuda:N` (the agents check that libtorch sees that GPU).
+pub(super) fn parse_device(s: &str) -> Result<String, String> {
+    let gpu = s.strip_prefix("cuda:").map(|n| n.parse::<usize>().is_ok());
+    if s == "cpu" || s == "cuda" || gpu == Some(true) {
+        Ok(s.to_owned())
+    } else {
+        Err(format!(
+            "expected cpu, cuda or cuda:N (N a GPU index), got {s:?}"
+        ))
+    }
+}
+
+/// The agents' `--device` flag, if not the default.
+pub(super) fn device_arg(device: &str) -> Option<String> {
+    (device != "cpu").then(|| format!("--device={device}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::eval::check_checkpoints;
+    use super::{device_arg, parse_device, RunConfig};
+
+    #[test]
+    fn an_agent_without_a_checkpoint_is_named_before_an_evaluation() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg: RunConfig = serde_json::from_value(serde_json::json!({
+            "run_id": "x", "env": env_server::cli::EnvArgs::named("closedrooms", Some(2)),
+            "agents": 2, "comm": "cluster", "steps": 512, "copies": 16, "seed": 0,
+            "eval_episodes": 10, "listen": "tcp/127.0.0.1:1", "agent_listen": [],
+            "run_dir": dir.path(), "agent_args": [], "env_args": [], "resume": false,
+            "bin_dir": "/"
+        }))
+        .unwrap();
+        let ckpt = |k: usize| {
+            let d = dir
+                .path()
+                .join(format!("agent-{k}/checkpoints/ckpt-00000001"));
+            std::fs::create_dir_all(&d).unwrap();
+            for f in [protocol::layout::TENSORS, protocol::layout::STATE] {
+                std::fs::write(d.join(f), b"x").unwrap();
+            }
+        };
+        let msg = check_checkpoints(&cfg).unwrap_err().to_string();
+        assert!(msg.contains("agent 0, agent 1 have no checkpoint"), "{msg}");
+        ckpt(0);
+        let msg = check_checkpoints(&cfg).unwrap_err().to_string();
+        assert!(msg.contains("agent 1 has no checkpoint"), "{msg}");
+        assert!(!msg.contains("agent 0"), "{msg}");
+        assert!(msg.contains("agent-1/checkpoints"), "{msg}");
+        assert!(msg.contains("launcher up"), "{msg}");
+        ckpt(1);
+        check_checkpoints(&cfg).expect("both agents have a checkpoint");
+    }
+
+    #[test]
+    fn device_values_are_checked_and_the_default_is_not_passed_on() {
+        for ok in ["cpu", "cuda", "cuda:0", "cuda:3"] {
+            assert_eq!(parse_device(ok).as_deref(), Ok(ok));
+        }
+        for bad in ["gpu", "cuda:", "cuda:-1", "CPU", ""] {
+            assert!(parse_device(bad).is_err(), "{bad:?}");
+        }
+        assert_eq!(device_arg("cpu"), None);
+        assert_eq!(device_arg("cuda:1").as_deref(), Some("--device=cuda:1"));
+    }
+}

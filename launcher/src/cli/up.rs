@@ -1,0 +1,249 @@
+//! `launcher up`: train a team, evaluate it, write the run folder.
+
+use super::*;
+
+#[derive(clap::Args)]
+pub(super) struct UpArgs {
+    #[command(flatten)]
+    env: EnvArgs,
+    /// Communication mode: none, latent, cluster, cluster-spherical, centroid, random.
+    #[arg(long, default_value = "cluster")]
+    comm: String,
+    /// Training budget in env steps = lock-steps × copies [default: per env: closedrooms
+    /// 50k, bottleneck 2/3/4 agents 400k/1.5M/1.5M, redbluedoors 3M, lbf 3M]; k and M
+    /// suffixes, e.g. 3M.
+    #[arg(long, value_parser = bus::parse_steps)]
+    steps: Option<u64>,
+    /// Parallel env copies B (stepped together, one payload per agent per step)
+    /// [default: 16 for closedrooms and bottleneck with 2 agents, 64 otherwise].
+    #[arg(long)]
+    copies: Option<usize>,
+    /// Seed of the environments and of the agents.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Run folder [default: runs/<env>-<agents>a-<comm>-s<seed>-<time>].
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Evaluation episodes after training.
+    #[arg(long, default_value_t = 1000)]
+    eval_episodes: u64,
+    /// Where the env server listens [default: tcp/127.0.0.1:<free port>]; recorded in
+    /// config.json so outside zenoh tools can attach to the run.
+    #[arg(long)]
+    listen: Option<String>,
+    /// Folder of the env-server and agent binaries [default: the launcher's own folder].
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
+    /// Where the agents run their PPO updates: cpu, or cuda / cuda:N (a CUDA libtorch,
+    /// `CLUSTERCOMM_TORCH=cuda ./run.sh …`, on a machine with a GPU). Acting stays on the
+    /// CPU.
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
+    device: String,
+    #[command(flatten)]
+    extra: ExtraArgs,
+    #[command(flatten)]
+    faults: FaultArgs,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// Flags passed on to the children of a run.
+#[derive(clap::Args, Clone, Default)]
+pub(super) struct ExtraArgs {
+    /// Extra argument for every agent, e.g. --agent-arg=--learning-rate=1e-3 (repeatable).
+    #[arg(long = "agent-arg", allow_hyphen_values = true)]
+    pub(super) agent_args: Vec<String>,
+    /// Extra argument for the env server, e.g. --env-arg=--step-deadline-ms=1000 (repeatable).
+    #[arg(long = "env-arg", allow_hyphen_values = true)]
+    pub(super) env_args: Vec<String>,
+}
+
+/// Fault injection flags (times in training env steps, `k`/`M` suffixes).
+#[derive(clap::Args, Clone, Default)]
+pub(super) struct FaultArgs {
+    /// SIGKILL agent AGENT at env step T, e.g. --kill 1@20k (it stays away; repeatable).
+    #[arg(long, value_name = "AGENT@T")]
+    kill: Vec<String>,
+    /// At env step T, kill agent AGENT if it runs and start it again from its newest
+    /// checkpoint, e.g. --restart 1@30k (repeatable).
+    #[arg(long, value_name = "AGENT@T")]
+    restart: Vec<String>,
+    /// Freeze agent AGENT (SIGSTOP) from env step FROM to TO, then let it go on (SIGCONT),
+    /// e.g. --pause 0@20k..25k (repeatable).
+    #[arg(long, value_name = "AGENT@FROM..TO")]
+    pause: Vec<String>,
+    /// Hold agent AGENT's outgoing messages and actions back by MS milliseconds, for the
+    /// whole run or from FROM to TO, e.g. --delay 1=50@10k..20k.
+    #[arg(long, value_name = "AGENT=MS[@FROM..TO]")]
+    delay: Vec<String>,
+    /// Lose a share P of agent AGENT's messages, e.g. --drop 0=0.5@10k..20k.
+    #[arg(long, value_name = "AGENT=P[@FROM..TO]")]
+    drop: Vec<String>,
+}
+
+impl FaultArgs {
+    pub(super) fn plan(&self, agents: usize) -> Result<FaultPlan> {
+        let mut v = Vec::new();
+        for (flag, list) in [
+            ("kill", &self.kill),
+            ("restart", &self.restart),
+            ("pause", &self.pause),
+        ] {
+            for x in list {
+                v.push(Fault::parse_at(flag, x)?);
+            }
+        }
+        for (flag, list) in [("delay", &self.delay), ("drop", &self.drop)] {
+            for x in list {
+                v.push(Fault::parse_rate(flag, x)?);
+            }
+        }
+        FaultPlan::new(v, agents)
+    }
+
+    /// The same flags for a child `launcher up`.
+    pub(super) fn to_args(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        for (flag, list) in [
+            ("kill", &self.kill),
+            ("restart", &self.restart),
+            ("pause", &self.pause),
+            ("delay", &self.delay),
+            ("drop", &self.drop),
+        ] {
+            for x in list {
+                out.push(format!("--{flag}={x}"));
+            }
+        }
+        out
+    }
+}
+
+pub(super) fn endpoint() -> Result<String> {
+    Ok(format!(
+        "tcp/127.0.0.1:{}",
+        bus::free_port().context("finding a free port")?
+    ))
+}
+
+pub(super) fn run_id(dir: &std::path::Path) -> String {
+    let base: String = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '-'
+            }
+        })
+        .take(40)
+        .collect();
+    // A leading '-' would make the children read the id as a flag.
+    let base = match base.trim_start_matches('-') {
+        "" => "run",
+        b => b,
+    };
+    format!("{base}-{:08x}", rand::random::<u32>())
+}
+
+pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
+    let env_cfg = a.env.to_config()?;
+    let spec = env_cfg.spec();
+    check_comm(&a.comm)?;
+    let faults = a.faults.plan(spec.agents)?;
+    let copies = a
+        .copies
+        .unwrap_or_else(|| default_copies(spec.name.as_str(), spec.agents));
+    if copies == 0 || copies > protocol::MAX_COPIES {
+        bail!(
+            "--copies must be between 1 and {}, got {copies}",
+            protocol::MAX_COPIES
+        );
+    }
+    let steps = a
+        .steps
+        .unwrap_or_else(|| default_steps(spec.name.as_str(), spec.agents));
+    if steps == 0 && a.eval_episodes == 0 {
+        bail!("nothing to do: --steps and --eval-episodes are both 0");
+    }
+    let agent_args: Vec<String> = device_arg(&a.device)
+        .into_iter()
+        .chain(a.extra.agent_args.iter().cloned())
+        .collect();
+    check_training_budget(spec.name.as_str(), &a.comm, steps, copies, &agent_args)?;
+    let run_dir = a.run_dir.clone().unwrap_or_else(|| {
+        let t = chrono_like_now();
+        PathBuf::from("runs").join(format!(
+            "{}-{}a-{}-s{}-{t}",
+            spec.name.as_str(),
+            spec.agents,
+            a.comm,
+            a.seed
+        ))
+    });
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let mut env = a.env.clone();
+    env.agents = Some(spec.agents);
+    let cfg = RunConfig {
+        run_id: run_id(&run_dir),
+        env,
+        agents: spec.agents,
+        comm: a.comm.clone(),
+        steps,
+        copies,
+        seed: a.seed,
+        eval_episodes: a.eval_episodes,
+        listen: match &a.listen {
+            Some(l) => l.clone(),
+            None => endpoint()?,
+        },
+        agent_listen: (0..spec.agents)
+            .map(|_| endpoint())
+            .collect::<Result<_>>()?,
+        run_dir: run_dir.clone(),
+        agent_args,
+        env_args: a.extra.env_args.clone(),
+        resume: false,
+        bin_dir: match &a.bin_dir {
+            Some(d) => d.clone(),
+            None => run::default_bin_dir()?,
+        },
+        env_out: None,
+        faults,
+        build: bus::build_info::current(),
+    };
+    summary::write_json(&run_dir.join("config.json"), &cfg)?;
+    eprintln!(
+        "training {} agents on {} with comm {} for {} env steps ({} copies); run folder {}",
+        cfg.agents,
+        spec.name.as_str(),
+        cfg.comm,
+        steps,
+        cfg.copies,
+        run_dir.display()
+    );
+    let start = Instant::now();
+    let outcome = run_with_progress(&cfg, cancel, a.quiet)?;
+    let wall = start.elapsed().as_secs_f64();
+    if outcome == Outcome::Interrupted {
+        eprintln!(
+            "interrupted; checkpoints and metrics so far are in {}",
+            run_dir.display()
+        );
+        std::process::exit(130);
+    }
+    let s = summary::write(&cfg, wall)?;
+    println!("{}", summary::table(&s));
+    println!(
+        "{} env steps in {:.1} s ({:.0} env steps/s while training); summary: {}",
+        s.env_steps,
+        wall,
+        s.env_steps_per_sec,
+        run_dir.join("summary.json").display()
+    );
+    Ok(())
+}
