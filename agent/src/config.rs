@@ -4,56 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-/// How an agent communicates (the six methods of the paper's tables).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum CommMode {
-    /// NoComm: no channel, no message encoder.
-    None,
-    /// LatentComm: the observation encoder's output itself (32 floats, latent topic).
-    Latent,
-    /// ClusterComm: the index of the nearest Mini-Batch K-Means centroid (discrete topic).
-    Cluster,
-    /// ClusterComm (spherical): the same after ScaleNorm r·x/‖x‖ with learned r.
-    ClusterSpherical,
-    /// CentroidComm: the nearest centroid vector (latent topic).
-    Centroid,
-    /// Random: uniform random actions, no learning.
-    Random,
-}
-
-impl CommMode {
-    /// The name used on the command line and in reports.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            CommMode::None => "none",
-            CommMode::Latent => "latent",
-            CommMode::Cluster => "cluster",
-            CommMode::ClusterSpherical => "cluster-spherical",
-            CommMode::Centroid => "centroid",
-            CommMode::Random => "random",
-        }
-    }
-    /// Whether agents receive messages (and so have a message encoder).
-    pub fn communicates(self) -> bool {
-        !matches!(self, CommMode::None | CommMode::Random)
-    }
-    /// Whether messages are cluster indices on the discrete topic.
-    pub fn discrete(self) -> bool {
-        matches!(self, CommMode::Cluster | CommMode::ClusterSpherical)
-    }
-    /// Whether the agent keeps a K-Means codebook.
-    pub fn uses_codebook(self) -> bool {
-        matches!(
-            self,
-            CommMode::Cluster | CommMode::ClusterSpherical | CommMode::Centroid
-        )
-    }
-    /// Whether the agent learns at all.
-    pub fn learns(self) -> bool {
-        self != CommMode::Random
-    }
-}
+pub use protocol::CommMode;
 
 /// How rewards are rescaled for learning (the returns that are reported stay raw).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
@@ -303,10 +254,10 @@ impl Resolved {
         &self,
         env: &str,
         comm_origin: Origin,
-        run_comm: Option<&str>,
+        run_comm: Option<CommMode>,
         run_k: Option<u16>,
     ) -> crate::Result<()> {
-        let mine = self.base.comm.as_str();
+        let mine = self.base.comm;
         let mut differ = Vec::new();
         if let Some(theirs) = run_comm.filter(|&c| c != mine) {
             let from = match comm_origin {
@@ -359,12 +310,22 @@ mod tests {
     fn an_agent_that_differs_from_its_run_says_what_and_where_from() {
         let cfg = AgentConfig::default().resolve("closedrooms", 2).unwrap();
         // Matching values, or none served: nothing to say.
-        cfg.check_run("closedrooms", Origin::Default, Some("cluster"), Some(8))
-            .unwrap();
+        cfg.check_run(
+            "closedrooms",
+            Origin::Default,
+            Some(CommMode::Cluster),
+            Some(8),
+        )
+        .unwrap();
         cfg.check_run("closedrooms", Origin::Default, None, None)
             .unwrap();
         let msg = cfg
-            .check_run("closedrooms", Origin::Default, Some("latent"), Some(4))
+            .check_run(
+                "closedrooms",
+                Origin::Default,
+                Some(CommMode::Latent),
+                Some(4),
+            )
             .unwrap_err()
             .to_string();
         for part in [
@@ -382,14 +343,19 @@ mod tests {
         .resolve("closedrooms", 2)
         .unwrap();
         let msg = given
-            .check_run("closedrooms", Origin::Flag, Some("cluster"), Some(4))
+            .check_run(
+                "closedrooms",
+                Origin::Flag,
+                Some(CommMode::Cluster),
+                Some(4),
+            )
             .unwrap_err()
             .to_string();
         assert!(msg.contains("is latent (its --comm)"), "{msg}");
         assert!(!msg.contains("codebook"), "{msg}");
         // K matters only to an agent with a codebook.
         given
-            .check_run("closedrooms", Origin::Flag, Some("latent"), Some(8))
+            .check_run("closedrooms", Origin::Flag, Some(CommMode::Latent), Some(8))
             .unwrap();
         let centroid = AgentConfig {
             comm: CommMode::Centroid,
@@ -399,7 +365,12 @@ mod tests {
         .resolve("closedrooms", 2)
         .unwrap();
         let msg = centroid
-            .check_run("closedrooms", Origin::Flag, Some("centroid"), Some(8))
+            .check_run(
+                "closedrooms",
+                Origin::Flag,
+                Some(CommMode::Centroid),
+                Some(8),
+            )
             .unwrap_err()
             .to_string();
         assert!(msg.contains("K is 4 (its --k), the run's is 8"), "{msg}");

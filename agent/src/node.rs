@@ -625,7 +625,7 @@ pub fn run(args: Args, comm_origin: Origin) -> Result<()> {
              --comm/--k): this agent's are not checked against the others'"
         );
     }
-    cfg.check_run(&info.env, comm_origin, info.comm.as_deref(), info.k)
+    cfg.check_run(&info.env, comm_origin, info.comm, info.k)
         .map_err(|e| anyhow::anyhow!("agent {me} of run {}: {e}", args.run))?;
     let spec = LearnerSpec {
         agent: me,

@@ -114,8 +114,8 @@ struct ServeArgs {
     /// The run's communication mode (the agents' --comm), served in the run information:
     /// an agent with another one refuses to join. Unchecked when absent (`launcher up`
     /// always sets it).
-    #[arg(long, value_name = "MODE")]
-    comm: Option<String>,
+    #[arg(long, value_enum, value_name = "MODE")]
+    comm: Option<protocol::CommMode>,
     /// The run's codebook size K (the agents' --k), served in the run information: an
     /// agent with a codebook of another size refuses to join. Unchecked when absent.
     #[arg(long)]
@@ -225,14 +225,6 @@ fn render(env: &EnvArgs, seed: u64, steps: usize) -> Result<()> {
 fn serve(a: ServeArgs) -> Result<()> {
     bus::build_info::log_start("env-server");
     check_copies(a.copies)?;
-    if let Some(c) = &a.comm {
-        if c.is_empty() || c.len() > protocol::MAX_COMM_NAME {
-            bail!(
-                "--comm must name a communication mode of at most {} characters, got {c:?}",
-                protocol::MAX_COMM_NAME
-            );
-        }
-    }
     if let Some(k) = a.k {
         if !(2..=protocol::MAX_K).contains(&(k as usize)) {
             bail!("--k must be between 2 and {}, got {k}", protocol::MAX_K);
@@ -284,7 +276,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         noop_action: spec.noop_action,
         max_steps: spec.max_steps,
         train_steps: a.train_steps,
-        comm: a.comm.clone(),
+        comm: a.comm,
         k: a.k,
     };
     let zbus = Arc::new(ZenohServerBus::new(&session, &keys, spec.agents)?);
@@ -293,7 +285,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         let s = server.clone();
         zbus.listen(&session, &keys, &info, expect, move |ev| s.handle(ev))?
     };
-    tracing::info!(run = %a.run, env = spec.name.as_str(), agents = spec.agents, copies = a.copies, comm = ?a.comm, k = ?a.k, "serving");
+    tracing::info!(run = %a.run, env = spec.name.as_str(), agents = spec.agents, copies = a.copies, comm = ?a.comm.map(protocol::CommMode::as_str), k = ?a.k, "serving");
     let report = server.run()?;
     tracing::info!(
         steps = report.steps,

@@ -76,8 +76,8 @@ pub struct BenchArgs {
     pub quick: bool,
     /// Communication mode of the agents in every run (the targets are for `cluster`, the
     /// project's own; `none` shows what the agent-to-agent messages cost).
-    #[arg(long, default_value = "cluster")]
-    pub comm: String,
+    #[arg(long, value_enum, default_value = "cluster")]
+    pub comm: protocol::CommMode,
     /// Seconds of each acting-only measurement [default: 4; --quick: 1.5].
     #[arg(long, value_name = "SECONDS")]
     pub acting_seconds: Option<f64>,
@@ -474,7 +474,6 @@ struct Plan {
 
 impl Plan {
     fn new(a: &BenchArgs) -> Result<Self> {
-        crate::experiment::check_comm(&a.comm)?;
         let (acting, pairs): (Vec<_>, &[usize]) = if a.quick {
             (vec![(2, 16), (2, 64)], &[64])
         } else {
@@ -547,7 +546,7 @@ struct Ctx<'a> {
     dir: PathBuf,
     bin_dir: PathBuf,
     zenoh_config: Option<PathBuf>,
-    comm: String,
+    comm: protocol::CommMode,
     cancel: &'a Arc<AtomicBool>,
     /// Which run of several this is (` run 2/3`), empty for a single run.
     label: String,
@@ -603,7 +602,7 @@ pub fn run(a: &BenchArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         dir: dir.clone(),
         bin_dir,
         zenoh_config: a.zenoh_config.clone(),
-        comm: a.comm.clone(),
+        comm: a.comm,
         cancel,
         label: String::new(),
         stage: 0,
@@ -696,7 +695,7 @@ fn measure_all(
     BenchReport::of_runs(
         machine,
         quick,
-        &ctx.comm,
+        ctx.comm.as_str(),
         runs,
         baseline.map(|b| (b, baseline_runs)),
         start.elapsed().as_secs_f64(),
@@ -1047,7 +1046,7 @@ mod tests {
             dir: None,
             bin_dir: None,
             zenoh_config: None,
-            comm: "cluster".into(),
+            comm: protocol::CommMode::Cluster,
             repeat: 1,
             baseline: None,
         };
@@ -1091,14 +1090,8 @@ mod tests {
         assert_eq!(full.training[2].steps, 3 * 64 * 64);
         assert!(Plan::new(&BenchArgs {
             acting_seconds: Some(0.0),
-            ..a.clone()
-        })
-        .is_err());
-        let err = Plan::new(&BenchArgs {
-            comm: "clusters".into(),
             ..a
         })
-        .expect_err("an unknown mode is refused before anything starts");
-        assert!(err.to_string().contains("clusters"), "{err}");
+        .is_err());
     }
 }

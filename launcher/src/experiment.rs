@@ -16,13 +16,12 @@ use anyhow::{bail, Context, Result};
 use env_server::cli::EnvArgs;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
+use protocol::CommMode;
+
 use crate::paper::{self, SeedPlan};
 use crate::report::{self, RunRecord};
 use crate::run::RunConfig;
 use crate::summary::Summary;
-
-/// The communication modes, in the paper's row order.
-pub const COMM_MODES: [&str; 6] = crate::report::METHOD_ORDER;
 
 /// Default training budget in env steps for an environment and team size.
 pub fn default_steps(env: &str, agents: usize) -> u64 {
@@ -39,18 +38,6 @@ pub fn default_copies(env: &str, agents: usize) -> usize {
     match (env, agents) {
         ("closedrooms", _) | ("bottleneck", 2) => 16,
         _ => 64,
-    }
-}
-
-/// Checks a communication mode name.
-pub fn check_comm(comm: &str) -> Result<()> {
-    if COMM_MODES.contains(&comm) {
-        Ok(())
-    } else {
-        bail!(
-            "unknown communication mode {comm:?}: expected one of {}",
-            COMM_MODES.join(", ")
-        )
     }
 }
 
@@ -109,7 +96,7 @@ pub struct ExperimentConfig {
     /// Environments.
     pub envs: Vec<EnvSpec>,
     /// Communication modes.
-    pub comms: Vec<String>,
+    pub comms: Vec<CommMode>,
     /// The seeds of each cell.
     pub seeds: SeedPlan,
     /// Whether this is the paper's grid (`--preset paper`): then `paper.md` is written too.
@@ -144,7 +131,7 @@ pub struct Cell {
     /// Environment.
     pub env: EnvSpec,
     /// Communication mode.
-    pub comm: String,
+    pub comm: CommMode,
     /// Seed.
     pub seed: u64,
     /// Training budget (env steps).
@@ -191,7 +178,7 @@ impl Cell {
             bail!("{}: summary.json has no evaluation", self.dir.display());
         }
         let mut r = RunRecord::load(&self.env.label(), &self.dir)?;
-        r.comm = self.comm.clone();
+        r.comm = self.comm.to_string();
         r.seed = self.seed;
         Ok(r)
     }
@@ -222,16 +209,16 @@ fn last_global_step(metrics: &Path) -> Option<u64> {
 
 /// Every cell of the grid, environments first, then methods in the paper's order, then seeds.
 pub fn cells(cfg: &ExperimentConfig) -> Vec<Cell> {
-    let mut comms: Vec<&String> = cfg.comms.iter().collect();
-    comms.sort_by_key(|c| COMM_MODES.iter().position(|m| m == c).unwrap_or(usize::MAX));
+    let mut comms = cfg.comms.clone();
+    comms.sort();
     comms.dedup();
     let mut out = Vec::new();
     for env in &cfg.envs {
         for comm in &comms {
-            for seed in cfg.seeds.for_cell(&env.label(), comm) {
+            for seed in cfg.seeds.for_cell(&env.label(), comm.as_str()) {
                 out.push(Cell {
                     env: env.clone(),
-                    comm: (*comm).clone(),
+                    comm: *comm,
                     seed,
                     steps: cfg
                         .steps
@@ -277,9 +264,6 @@ struct Running {
 pub fn run(cfg: &ExperimentConfig, cancel: &AtomicBool) -> Result<ExperimentReport> {
     if cfg.envs.is_empty() || cfg.comms.is_empty() || cfg.seeds.is_empty() {
         bail!("nothing to run: give at least one --env, one --comm and --seeds ≥ 1");
-    }
-    for c in &cfg.comms {
-        check_comm(c)?;
     }
     std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
     let all = cells(cfg);
@@ -481,7 +465,7 @@ fn start(cfg: &ExperimentConfig, cell: &Cell) -> Result<Child> {
         .with_context(|| format!("creating {}", cell.dir.display()))?;
     let mut args: Vec<String> = vec!["up".into(), "--env".into(), cell.env.name.clone()];
     args.extend(["--agents".into(), cell.env.agents.to_string()]);
-    args.extend(["--comm".into(), cell.comm.clone()]);
+    args.extend(["--comm".into(), cell.comm.to_string()]);
     args.extend(["--seed".into(), cell.seed.to_string()]);
     args.extend(["--steps".into(), cell.steps.to_string()]);
     args.extend(["--copies".into(), cell.copies.to_string()]);
@@ -513,7 +497,7 @@ mod tests {
                 EnvSpec::parse("closedrooms").unwrap(),
                 EnvSpec::parse("bottleneck:3").unwrap(),
             ],
-            comms: vec!["cluster".into(), "none".into(), "cluster".into()],
+            comms: vec![CommMode::Cluster, CommMode::None, CommMode::Cluster],
             seeds: SeedPlan::Range(0..2),
             paper: false,
             out: out.to_path_buf(),
@@ -572,12 +556,12 @@ mod tests {
     fn the_paper_plan_gives_each_cell_its_own_seeds_and_a_range_starts_anywhere() {
         let dir = tempfile::tempdir().unwrap();
         let mut c = cfg(dir.path());
-        c.comms = vec!["random".into(), "cluster".into()];
+        c.comms = vec![CommMode::Random, CommMode::Cluster];
         c.seeds = SeedPlan::Paper;
         let count = |env: &str, comm: &str| {
             cells(&c)
                 .iter()
-                .filter(|x| x.env.label() == env && x.comm == comm)
+                .filter(|x| x.env.label() == env && x.comm.as_str() == comm)
                 .count()
         };
         assert_eq!(count("closedrooms", "cluster"), 10);
@@ -589,19 +573,6 @@ mod tests {
         assert!(cells(&c)[1]
             .dir
             .ends_with("runs/closedrooms/cluster/seed-101"));
-    }
-
-    #[test]
-    fn unknown_comm_is_refused_before_anything_runs() {
-        let dir = tempfile::tempdir().unwrap();
-        let mut c = cfg(dir.path());
-        c.comms = vec!["telepathy".into()];
-        let err = run(&c, &AtomicBool::new(false)).unwrap_err().to_string();
-        assert!(
-            err.contains("telepathy") && err.contains("cluster-spherical"),
-            "{err}"
-        );
-        assert!(!dir.path().join("runs").exists());
     }
 
     #[test]
@@ -641,7 +612,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut c = cfg(dir.path());
         c.envs.truncate(1);
-        c.comms = vec!["none".into()];
+        c.comms = vec![CommMode::None];
         let all = cells(&c);
         let done = &all[0];
         std::fs::create_dir_all(&done.dir).unwrap();

@@ -25,7 +25,7 @@ pub struct RunConfig {
     /// Agents N.
     pub agents: usize,
     /// Communication mode (passed to every agent).
-    pub comm: String,
+    pub comm: protocol::CommMode,
     /// Training budget in env steps (lock-steps × copies).
     pub steps: u64,
     /// Parallel env copies B.
@@ -261,7 +261,7 @@ pub fn launch(
     let k = crate::settings::codebook_size(env_name.as_str(), &cfg.agent_args)?;
     env_args.extend([
         "--comm".to_owned(),
-        cfg.comm.clone(),
+        cfg.comm.to_string(),
         "--k".to_owned(),
         k.value.to_string(),
     ]);
@@ -289,7 +289,7 @@ pub fn launch(
             "--run-dir".into(),
             cfg.run_dir.join(format!("agent-{k}")).display().to_string(),
             "--comm".into(),
-            cfg.comm.clone(),
+            cfg.comm.to_string(),
             "--seed".into(),
             cfg.seed.to_string(),
             "--connect".into(),

@@ -111,13 +111,13 @@ impl Rollout {
 /// and `--comm random` (which learns nothing) have no minimum.
 pub fn check_training_budget(
     env: &str,
-    comm: &str,
+    comm: protocol::CommMode,
     steps: u64,
     copies: usize,
     agent_args: &[String],
 ) -> Result<()> {
     let rollout = Rollout::of(env, agent_args, copies)?;
-    if steps == 0 || comm == "random" {
+    if steps == 0 || !comm.learns() {
         return Ok(());
     }
     rollout.check(
@@ -150,6 +150,7 @@ pub fn codebook_size(env: &str, agent_args: &[String]) -> Result<Setting> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use protocol::CommMode;
 
     fn args(v: &[&str]) -> Vec<String> {
         v.iter().map(|s| s.to_string()).collect()
@@ -173,7 +174,8 @@ mod tests {
     #[test]
     fn a_budget_below_one_rollout_is_refused_with_the_numbers() {
         // ClosedRooms: 32 lock-steps × 16 copies = 512 env steps.
-        let err = check_training_budget("closedrooms", "cluster", 500, 16, &[]).unwrap_err();
+        let err =
+            check_training_budget("closedrooms", CommMode::Cluster, 500, 16, &[]).unwrap_err();
         let msg = err.to_string();
         for part in [
             "--steps 500",
@@ -185,27 +187,30 @@ mod tests {
         ] {
             assert!(msg.contains(part), "{part:?} missing: {msg}");
         }
-        assert!(check_training_budget("closedrooms", "cluster", 512, 16, &[]).is_ok());
+        assert!(check_training_budget("closedrooms", CommMode::Cluster, 512, 16, &[]).is_ok());
         // The agents' own --num-steps counts.
         let a = args(&["--num-steps=8"]);
-        assert!(check_training_budget("closedrooms", "cluster", 128, 16, &a).is_ok());
-        let err = check_training_budget("closedrooms", "none", 127, 16, &a).unwrap_err();
+        assert!(check_training_budget("closedrooms", CommMode::Cluster, 128, 16, &a).is_ok());
+        let err = check_training_budget("closedrooms", CommMode::None, 127, 16, &a).unwrap_err();
         assert!(
             err.to_string()
                 .contains("8 lock-steps (--agent-arg=--num-steps)"),
             "{err}"
         );
         // Bottleneck at 64 copies: 64 × 64.
-        assert!(check_training_budget("bottleneck", "latent", 4095, 64, &[]).is_err());
-        assert!(check_training_budget("bottleneck", "latent", 4096, 64, &[]).is_ok());
+        assert!(check_training_budget("bottleneck", CommMode::Latent, 4095, 64, &[]).is_err());
+        assert!(check_training_budget("bottleneck", CommMode::Latent, 4096, 64, &[]).is_ok());
     }
 
     #[test]
     fn zero_steps_and_random_agents_have_no_minimum() {
-        assert!(check_training_budget("closedrooms", "cluster", 0, 16, &[]).is_ok());
-        assert!(check_training_budget("lbf", "random", 1, 64, &[]).is_ok());
+        assert!(check_training_budget("closedrooms", CommMode::Cluster, 0, 16, &[]).is_ok());
+        assert!(check_training_budget("lbf", CommMode::Random, 1, 64, &[]).is_ok());
         // A broken --num-steps is still refused.
-        assert!(check_training_budget("lbf", "random", 1, 64, &args(&["--num-steps=0"])).is_err());
+        assert!(
+            check_training_budget("lbf", CommMode::Random, 1, 64, &args(&["--num-steps=0"]))
+                .is_err()
+        );
     }
 
     #[test]

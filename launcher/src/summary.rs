@@ -17,7 +17,7 @@ pub struct Summary {
     /// Agents N.
     pub agents: usize,
     /// Communication mode.
-    pub comm: String,
+    pub comm: protocol::CommMode,
     /// Seed.
     pub seed: u64,
     /// Training env steps done (lock-steps × copies).
@@ -299,7 +299,7 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
     let s = Summary {
         env: cfg.env.env.clone(),
         agents: cfg.agents,
-        comm: cfg.comm.clone(),
+        comm: cfg.comm,
         seed: cfg.seed,
         env_steps: r.train_env_steps,
         wall_seconds,
@@ -376,7 +376,7 @@ mod tests {
         let s = Summary {
             env: "closedrooms".into(),
             agents: 2,
-            comm: "cluster".into(),
+            comm: protocol::CommMode::Cluster,
             seed: 0,
             env_steps: 100,
             wall_seconds: 1.0,

@@ -14,6 +14,7 @@
 
 pub mod build;
 mod codec;
+pub mod comm;
 pub mod counters;
 pub mod defaults;
 mod keys;
@@ -24,6 +25,7 @@ pub use codec::{
     decode, decode_header, encode, encode_into, DecodeError, Expect, Header, Kind, Payload,
     HEADER_LEN,
 };
+pub use comm::{CommMode, UnknownComm};
 pub use keys::{KeyError, Keys, Role};
 pub use payload::*;
 

@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::codec::{DecodeError, Expect, Kind, Payload};
-use crate::{MAX_AGENTS, MAX_COPIES, MAX_K, SILENCE};
+use crate::{CommMode, MAX_AGENTS, MAX_COPIES, MAX_K, SILENCE};
 
 /// Whether the env server is training or evaluating; agents learn only in `Train`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -502,14 +502,11 @@ pub struct RunInfo {
     /// the env server was told (`--comm`; the launcher always tells it); `None` where it
     /// was not told, and then the agents check nothing. An agent with another mode
     /// refuses to join.
-    pub comm: Option<String>,
+    pub comm: Option<CommMode>,
     /// The run's codebook size K (the agents' `--k`), as the env server was told; `None`
     /// where it was not told. An agent with a codebook and another K refuses to join.
     pub k: Option<u16>,
 }
-
-/// Longest communication mode name accepted in [`RunInfo`].
-pub const MAX_COMM_NAME: usize = 32;
 
 impl Payload for RunInfo {
     const KIND: Kind = Kind::RunInfo;
@@ -536,9 +533,6 @@ impl Payload for RunInfo {
                 action: self.noop_action,
                 actions: self.actions as usize,
             });
-        }
-        if let Some(comm) = &self.comm {
-            check_bounded("comm", comm.len(), MAX_COMM_NAME)?;
         }
         if let Some(k) = self.k {
             check_bounded("k", k as usize, crate::MAX_K)?;

@@ -91,7 +91,7 @@ fn every_type_roundtrips() {
         noop_action: 0,
         max_steps: 16,
         train_steps: 1000,
-        comm: Some("cluster".into()),
+        comm: Some(CommMode::Cluster),
         k: Some(8),
     });
     roundtrip(&RunInfo {
@@ -503,13 +503,17 @@ fn each_invalid_field_is_rejected() {
         noop_action: 0,
         ..info.clone()
     };
-    assert!(matches!(
-        bad(encode(&RunInfo {
-            comm: Some("x".repeat(MAX_COMM_NAME + 1)),
-            ..ok.clone()
-        })),
-        DecodeError::TooMany { field: "comm", .. }
-    ));
+    // A mode that is not one: the name on the wire is checked when it is read.
+    let mut unknown = encode(&RunInfo {
+        comm: Some(CommMode::Cluster),
+        ..ok.clone()
+    });
+    let at = unknown
+        .windows(7)
+        .position(|w| w == b"cluster")
+        .expect("the mode's name is on the wire");
+    unknown[at + 6] = b'X';
+    assert!(matches!(bad(unknown), DecodeError::Malformed(m) if m.contains("clusteX")));
     assert!(matches!(
         bad(encode(&RunInfo {
             k: Some(MAX_K as u16 + 1),
@@ -828,7 +832,7 @@ fn any_run_info() -> impl Strategy<Value = RunInfo> {
         0u8..10,
         any::<u32>(),
         any::<u64>(),
-        proptest::option::of("[a-z-]{0,40}"),
+        proptest::option::of(proptest::sample::select(CommMode::ALL.to_vec())),
         proptest::option::of(prop_oneof![3 => 0u16..300, 1 => any::<u16>()]),
     )
         .prop_map(

@@ -423,8 +423,8 @@ fn an_agent_with_another_comm_mode_or_k_refuses_to_join() {
     );
     let info = query_run_info(&env.bus, &keys);
     assert_eq!(
-        (info.comm.as_deref(), info.k),
-        (Some("cluster"), Some(8)),
+        (info.comm, info.k),
+        (Some(protocol::CommMode::Cluster), Some(8)),
         "{info:?}"
     );
     let refused = |flags: &[&str], name: &str| -> String {

@@ -140,7 +140,7 @@ fn payloads() -> BTreeMap<&'static str, String> {
             noop_action: 0,
             max_steps: 32,
             train_steps: 50_000,
-            comm: Some("cluster-spherical".into()),
+            comm: Some(protocol::CommMode::ClusterSpherical),
             k: Some(8),
         })),
     );

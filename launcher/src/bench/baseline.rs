@@ -199,7 +199,11 @@ impl Baseline {
         if a.quick {
             pass("--quick", None, true)?;
         }
-        pass("--comm", Some(a.comm.clone()), a.comm != "cluster")?;
+        pass(
+            "--comm",
+            Some(a.comm.to_string()),
+            a.comm != protocol::CommMode::Cluster,
+        )?;
         pass(
             "--acting-seconds",
             Some(plan.acting_seconds.to_string()),

@@ -32,7 +32,7 @@ fn run_config(ctx: &Ctx, name: &str, agents: usize, copies: usize) -> Result<Run
         run_id: format!("bench-{name}-{:08x}", rand::random::<u32>()),
         env: EnvArgs::named(ENV, Some(agents)),
         agents,
-        comm: ctx.comm.clone(),
+        comm: ctx.comm,
         steps: 0,
         copies,
         seed: 0,

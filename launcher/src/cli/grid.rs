@@ -24,8 +24,8 @@ pub(super) struct ExperimentArgs {
     /// Communication modes, comma-separated (none, latent, cluster, cluster-spherical,
     /// centroid, random); rows follow the paper's order [default: none,latent,cluster; all
     /// six with --preset paper].
-    #[arg(long, value_delimiter = ',')]
-    comm: Vec<String>,
+    #[arg(long, value_enum, value_delimiter = ',')]
+    comm: Vec<CommMode>,
     /// Seeds of every cell: N for 0..N, or A..B for A up to B excluded (e.g. tuning seeds
     /// 100..102) [default: 3; the paper's counts with --preset paper].
     #[arg(long)]
@@ -125,14 +125,11 @@ pub(super) fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<
         .iter()
         .map(|e| EnvSpec::parse(e))
         .collect::<Result<Vec<_>>>()?;
-    let comms: Vec<String> = match (a.comm.is_empty(), paper) {
+    let comms: Vec<CommMode> = match (a.comm.is_empty(), paper) {
         (false, _) => a.comm.clone(),
-        (true, true) => experiment::COMM_MODES.map(String::from).to_vec(),
-        (true, false) => ["none", "latent", "cluster"].map(String::from).to_vec(),
+        (true, true) => CommMode::ALL.to_vec(),
+        (true, false) => vec![CommMode::None, CommMode::Latent, CommMode::Cluster],
     };
-    for c in &comms {
-        check_comm(c)?;
-    }
     let seeds = match (&a.seeds, paper) {
         (Some(s), _) => s.clone(),
         (None, true) => SeedPlan::Paper,
@@ -173,11 +170,11 @@ pub(super) fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<
         let mut seen = std::collections::BTreeSet::new();
         for cell in experiment::cells(&cfg)
             .iter()
-            .filter(|c| seen.insert((c.env.label(), c.comm.clone())))
+            .filter(|c| seen.insert((c.env.label(), c.comm)))
         {
             check_training_budget(
                 &cell.env.name,
-                &cell.comm,
+                cell.comm,
                 cell.steps,
                 cell.copies,
                 &a.extra.agent_args,

@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crate::experiment::{self, check_comm, default_copies, default_steps, EnvSpec};
+use crate::experiment::{self, default_copies, default_steps, EnvSpec};
 use crate::faults::{Fault, FaultPlan};
 use crate::paper::{SeedPlan, PAPER_ENVS};
 use crate::progress::Progress;
@@ -16,6 +16,7 @@ use crate::summary;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use env_server::cli::EnvArgs;
+use protocol::CommMode;
 use protocol::Keys;
 
 mod eval;
@@ -179,6 +180,40 @@ mod tests {
         assert!(msg.contains("launcher up"), "{msg}");
         ckpt(1);
         check_checkpoints(&cfg).expect("both agents have a checkpoint");
+    }
+
+    #[test]
+    fn an_unknown_mode_is_refused_with_the_known_ones() {
+        use clap::Parser;
+        for args in [
+            &[
+                "launcher",
+                "up",
+                "--env",
+                "closedrooms",
+                "--comm",
+                "telepathy",
+            ][..],
+            &[
+                "launcher",
+                "experiment",
+                "--comm",
+                "cluster,telepathy",
+                "--out",
+                "x",
+            ],
+            &["launcher", "bench", "--comm", "clusters"],
+        ] {
+            let err = super::Cli::try_parse_from(args)
+                .err()
+                .expect("refused")
+                .to_string();
+            assert!(
+                err.contains("telepathy") || err.contains("clusters"),
+                "{args:?}: {err}"
+            );
+            assert!(err.contains("cluster-spherical"), "{args:?}: {err}");
+        }
     }
 
     #[test]

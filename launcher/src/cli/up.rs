@@ -6,9 +6,9 @@ use super::*;
 pub(super) struct UpArgs {
     #[command(flatten)]
     env: EnvArgs,
-    /// Communication mode: none, latent, cluster, cluster-spherical, centroid, random.
-    #[arg(long, default_value = "cluster")]
-    comm: String,
+    /// Communication mode.
+    #[arg(long, value_enum, default_value = "cluster")]
+    comm: CommMode,
     /// Training budget in env steps = lock-steps × copies [default: per env: closedrooms
     /// 50k, bottleneck 2/3/4 agents 400k/1.5M/1.5M, redbluedoors 3M, lbf 3M]; k and M
     /// suffixes, e.g. 3M.
@@ -153,7 +153,6 @@ pub(super) fn run_id(dir: &std::path::Path) -> String {
 pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     let env_cfg = a.env.to_config()?;
     let spec = env_cfg.spec();
-    check_comm(&a.comm)?;
     let faults = a.faults.plan(spec.agents)?;
     let copies = a
         .copies
@@ -174,7 +173,7 @@ pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         .into_iter()
         .chain(a.extra.agent_args.iter().cloned())
         .collect();
-    check_training_budget(spec.name.as_str(), &a.comm, steps, copies, &agent_args)?;
+    check_training_budget(spec.name.as_str(), a.comm, steps, copies, &agent_args)?;
     let run_dir = a.run_dir.clone().unwrap_or_else(|| {
         let t = chrono_like_now();
         PathBuf::from("runs").join(format!(
@@ -192,7 +191,7 @@ pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         run_id: run_id(&run_dir),
         env,
         agents: spec.agents,
-        comm: a.comm.clone(),
+        comm: a.comm,
         steps,
         copies,
         seed: a.seed,

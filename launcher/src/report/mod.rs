@@ -22,6 +22,7 @@ use std::sync::OnceLock;
 use anyhow::{anyhow, bail, Context, Result};
 use bus::BuildInfo;
 use env_server::server::EpisodeSummary;
+use protocol::CommMode;
 
 use crate::stats::{self, Estimate};
 use plotters::coord::Shift;
@@ -84,12 +85,12 @@ impl RunRecord {
 
 /// The paper's row order of the communication modes.
 pub const METHOD_ORDER: [&str; 6] = [
-    "none",
-    "latent",
-    "cluster",
-    "cluster-spherical",
-    "centroid",
-    "random",
+    CommMode::ALL[0].as_str(),
+    CommMode::ALL[1].as_str(),
+    CommMode::ALL[2].as_str(),
+    CommMode::ALL[3].as_str(),
+    CommMode::ALL[4].as_str(),
+    CommMode::ALL[5].as_str(),
 ];
 
 /// Bins of a training curve in [`write_all`] (equal widths in env steps).
@@ -101,14 +102,9 @@ pub const GRID_POINTS: usize = 200;
 /// The paper's name of a communication mode (`cluster` → `ClusterComm`); any other
 /// string is returned as it is.
 pub fn method_name(comm: &str) -> &str {
-    match comm {
-        "none" => "NoComm",
-        "latent" => "LatentComm",
-        "cluster" => "ClusterComm",
-        "cluster-spherical" => "ClusterComm (Spher.)",
-        "centroid" => "CentroidComm",
-        "random" => "Random",
-        other => other,
+    match comm.parse::<CommMode>() {
+        Ok(m) => m.paper_name(),
+        Err(_) => comm,
     }
 }
 
