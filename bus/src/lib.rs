@@ -422,14 +422,66 @@ where
 
 /// A free TCP port on loopback (bound and released; racy by nature, fine for tests and
 /// for a launcher that starts its children right away).
+///
+/// Drawn below the kernel's ephemeral range where there is room: a port the kernel hands
+/// out for `bind(0)` is one that any outgoing connection (a zenoh peer linking to
+/// another) may also take before our child binds it, which happened between parallel
+/// runs. Falls back to `bind(0)`.
 pub fn free_port() -> std::io::Result<u16> {
+    let first_ephemeral = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<u16>().ok())
+        .unwrap_or(32768);
+    const LOWEST: u16 = 20_000;
+    if first_ephemeral > LOWEST + 1000 {
+        let span = u64::from(first_ephemeral - LOWEST);
+        let mut x = port_seed();
+        for _ in 0..64 {
+            // xorshift64: a different sequence per process and call.
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let port = LOWEST + (x % span) as u16;
+            if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
+                return Ok(port);
+            }
+        }
+    }
     let l = std::net::TcpListener::bind("127.0.0.1:0")?;
     Ok(l.local_addr()?.port())
+}
+
+/// A seed that differs between processes and between calls of one process.
+fn port_seed() -> u64 {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static CALLS: AtomicU64 = AtomicU64::new(0);
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    let calls = CALLS.fetch_add(1, Ordering::Relaxed);
+    (nanos ^ (u64::from(std::process::id()) << 32) ^ calls.wrapping_mul(0x9e37_79b9_7f4a_7c15)) | 1
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn free_ports_are_bindable_and_below_the_ephemeral_range() {
+        let first_ephemeral = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+            .ok()
+            .and_then(|s| s.split_whitespace().next()?.parse::<u16>().ok());
+        let mut seen = std::collections::BTreeSet::new();
+        for _ in 0..20 {
+            let p = free_port().expect("a free port");
+            std::net::TcpListener::bind(("127.0.0.1", p)).expect("still free");
+            if let Some(e) = first_ephemeral.filter(|&e| e > 21_000) {
+                assert!((20_000..e).contains(&p), "{p} not in 20000..{e}");
+            }
+            seen.insert(p);
+        }
+        assert!(seen.len() >= 15, "ports repeat: {seen:?}");
+    }
 
     #[test]
     fn flags_become_config_and_args() {
