@@ -190,15 +190,11 @@ impl Cell {
 }
 
 fn read_summary(dir: &Path) -> Option<Summary> {
-    let text = std::fs::read_to_string(dir.join("summary.json")).ok()?;
-    serde_json::from_str(&text).ok()
+    Summary::read(dir).ok()
 }
 
 fn read_config(dir: &Path) -> Result<RunConfig> {
-    let path = dir.join("config.json");
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+    RunConfig::read(dir)
 }
 
 fn last_global_step(metrics: &Path) -> Option<u64> {

@@ -190,10 +190,7 @@ mod tests {
 
     /// A finished run folder with `episodes` training episodes and `updates` rows.
     fn fake_run(dir: &Path, updates: usize) {
-        let cfg = serde_json::json!({
-            "run_id": "x", "env": {"name": "closedrooms"}, "agents": 2, "comm": "cluster",
-            "steps": 4000, "copies": 16, "seed": 3, "eval_episodes": 10,
-        });
+        let cfg = crate::run::test_config_json(16, 4000, 3);
         write(&dir.join("config.json"), &cfg.to_string());
         let summary = serde_json::json!({
             "env": "closedrooms", "agents": 2, "comm": "cluster", "seed": 3,

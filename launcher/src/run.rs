@@ -62,6 +62,38 @@ pub struct RunConfig {
     pub build: bus::BuildInfo,
 }
 
+/// A whole `config.json` of a ClosedRooms run with 2 agents, for tests of its readers.
+#[cfg(test)]
+pub(crate) fn test_config_json(copies: usize, steps: u64, seed: u64) -> serde_json::Value {
+    serde_json::json!({
+        "run_id": "x", "env": EnvArgs::named("closedrooms", Some(2)), "agents": 2,
+        "comm": "cluster", "steps": steps, "copies": copies, "seed": seed,
+        "eval_episodes": 10, "listen": "tcp/127.0.0.1:1", "agent_listen": [],
+        "run_dir": "/r", "agent_args": [], "env_args": [], "resume": false, "bin_dir": "/"
+    })
+}
+
+impl RunConfig {
+    /// Reads `run_dir/config.json`, the one reader of that file (fields added since a
+    /// run folder was written take their defaults).
+    pub fn read(run_dir: &Path) -> Result<RunConfig> {
+        let path = run_dir.join("config.json");
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "reading {} (every `launcher up` run folder has one; is {} a run folder?)",
+                path.display(),
+                run_dir.display()
+            )
+        })?;
+        serde_json::from_str(&text).with_context(|| {
+            format!(
+                "parsing {} (expected the launcher's run configuration)",
+                path.display()
+            )
+        })
+    }
+}
+
 /// What the launcher did to the agents while the run went on (`summary.json` "faults").
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct FaultLog {

@@ -27,20 +27,26 @@ pub struct Summary {
     /// Training env steps per second over the training phase, updates included.
     pub env_steps_per_sec: f64,
     /// Evaluation results.
+    #[serde(default)]
     pub eval: Option<EpisodeSummary>,
     /// The last 10% of training episodes.
+    #[serde(default)]
     pub train_last: EpisodeSummary,
     /// Missed actions per agent.
+    #[serde(default)]
     pub missed_actions: Vec<u64>,
     /// Lock-steps each agent was absent for (no liveliness token), per agent; empty in
     /// run folders written before it was recorded.
     #[serde(default)]
     pub absent_steps: Vec<u64>,
     /// Bad payloads dropped by the env server.
+    #[serde(default)]
     pub malformed: u64,
     /// Lock-step latency (obs published → all actions in) while everyone acted, µs.
+    #[serde(default)]
     pub lockstep_us_p50: f64,
     /// 99th percentile of the same.
+    #[serde(default)]
     pub lockstep_us_p99: f64,
     /// What was sent on each topic, per agent (from each agent's `counters.json`).
     #[serde(default)]
@@ -57,6 +63,27 @@ pub struct Summary {
     /// The build of each process, from `env-stats.json` and each agent's `counters.json`.
     #[serde(default)]
     pub binaries: Option<Binaries>,
+}
+
+impl Summary {
+    /// Reads `run_dir/summary.json`, the one reader of that file: fields added since a
+    /// run folder was written take their defaults, so older folders and the compact
+    /// records read too.
+    pub fn read(run_dir: &Path) -> Result<Summary> {
+        let path = run_dir.join("summary.json");
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "reading {} (the launcher writes it when a run ends; rerun this cell)",
+                path.display()
+            )
+        })?;
+        serde_json::from_str(&text).with_context(|| {
+            format!(
+                "parsing {} (not a launcher summary; delete the cell folder to rerun it)",
+                path.display()
+            )
+        })
+    }
 }
 
 /// The commit recorded for a run whose processes were built from different commits.
@@ -105,6 +132,7 @@ impl Binaries {
 /// Bytes and payloads per agent per lock-step and per env step, by topic (payload bytes,
 /// our 4-byte header included; zenoh's own framing is not in these numbers).
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
 pub struct Bandwidth {
     /// Phase the numbers are from (`train` or `eval`).
     pub phase: String,
@@ -116,6 +144,7 @@ pub struct Bandwidth {
 
 /// One agent's traffic in one phase.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
 pub struct AgentBandwidth {
     /// Agent id.
     pub agent: usize,
@@ -151,6 +180,7 @@ pub struct AgentBandwidth {
 
 /// `summary.json` "faults".
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
 pub struct FaultsSummary {
     /// The faults asked for.
     pub plan: Vec<crate::faults::Fault>,

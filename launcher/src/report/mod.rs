@@ -21,6 +21,9 @@ use std::sync::OnceLock;
 
 use anyhow::{anyhow, bail, Context, Result};
 use bus::BuildInfo;
+
+use crate::run::RunConfig;
+use crate::summary::Summary;
 use env_server::server::EpisodeSummary;
 use protocol::CommMode;
 
@@ -171,97 +174,21 @@ pub fn env_heading(label: &str) -> String {
     }
 }
 
-/// The parts of `config.json` (`launcher::run::RunConfig`) a report needs; unknown
-/// fields are ignored so that older and newer run folders both read.
-#[derive(Deserialize)]
-struct RunConfigLite {
-    copies: usize,
-    steps: u64,
-}
-
-/// The parts of `summary.json` (`launcher::summary::Summary`) a record holds.
-#[derive(Deserialize)]
-struct SummaryLite {
-    comm: String,
-    seed: u64,
-    env_steps: u64,
-    wall_seconds: f64,
-    env_steps_per_sec: f64,
-    #[serde(default)]
-    eval: Option<EpisodeSummary>,
-    #[serde(default)]
-    build: BuildInfo,
-    #[serde(default)]
-    missed_actions: Vec<u64>,
-    /// Recorded for every run since builds were; older runs have it in `faults` only.
-    #[serde(default)]
-    absent_steps: Option<Vec<u64>>,
-    #[serde(default)]
-    bandwidth: Option<BandwidthLite>,
-    #[serde(default)]
-    faults: Option<FaultsLite>,
-}
-
-/// The parts of `summary.json` "bandwidth" a record holds.
-#[derive(Deserialize)]
-struct BandwidthLite {
-    #[serde(default)]
-    agents: Vec<AgentBandwidthLite>,
-}
-
-#[derive(Deserialize)]
-struct AgentBandwidthLite {
-    #[serde(default)]
-    silences_received: u64,
-}
-
-/// The parts of `summary.json` "faults" a record holds.
-#[derive(Deserialize)]
-struct FaultsLite {
-    #[serde(default)]
-    absent_steps: Vec<u64>,
-    #[serde(default)]
-    silences_received: Vec<u64>,
-}
-
-fn read_config(run_dir: &Path) -> Result<RunConfigLite> {
-    let path = run_dir.join("config.json");
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "reading {} (every `launcher up` run folder has one; is {} a run folder?)",
-            path.display(),
-            run_dir.display()
-        )
-    })?;
-    serde_json::from_str(&text).with_context(|| {
-        format!(
-            "parsing {} (expected the launcher's run configuration with `copies` and `steps`)",
-            path.display()
-        )
-    })
+/// The run's `config.json` (see [`RunConfig::read`]).
+pub(super) fn read_config(run_dir: &Path) -> Result<RunConfig> {
+    RunConfig::read(run_dir)
 }
 
 impl RunRecord {
     /// Reads a finished run folder's `summary.json`; `env` is the record's label (see
     /// [`env_label`]). A run without evaluation gets `eval.episodes == 0`.
     pub fn load(env: &str, run_dir: &Path) -> Result<RunRecord> {
-        let path = run_dir.join("summary.json");
-        let text = std::fs::read_to_string(&path).with_context(|| {
-            format!(
-                "reading {} (the launcher writes it when a run ends; rerun this cell)",
-                path.display()
-            )
-        })?;
-        let s: SummaryLite = serde_json::from_str(&text).with_context(|| {
-            format!(
-                "parsing {} (not a launcher summary; delete the cell folder to rerun it)",
-                path.display()
-            )
-        })?;
-        let absent = s
-            .absent_steps
-            .as_deref()
-            .or(s.faults.as_ref().map(|f| f.absent_steps.as_slice()));
+        let s = Summary::read(run_dir)?;
+        // Recorded at the top level since builds were; older runs have it in `faults` only.
+        let absent = match (&s.absent_steps[..], &s.faults) {
+            ([], Some(f)) => &f.absent_steps[..],
+            (a, _) => a,
+        };
         let silences: u64 = match (&s.bandwidth, &s.faults) {
             (Some(b), _) => b.agents.iter().map(|a| a.silences_received).sum(),
             (None, Some(f)) => f.silences_received.iter().sum(),
@@ -269,7 +196,7 @@ impl RunRecord {
         };
         Ok(RunRecord {
             env: env.to_owned(),
-            comm: s.comm,
+            comm: s.comm.to_string(),
             seed: s.seed,
             run_dir: run_dir.to_path_buf(),
             env_steps: s.env_steps,
@@ -278,7 +205,7 @@ impl RunRecord {
             eval: s.eval.unwrap_or_default(),
             build: s.build,
             missed_actions: s.missed_actions.iter().sum(),
-            absent_steps: absent.map_or(0, |a| a.iter().sum()),
+            absent_steps: absent.iter().sum(),
             silences_received: silences,
             faults: s.faults.is_some(),
         })

@@ -413,8 +413,7 @@ fn write(path: &Path, text: &str) {
 }
 
 fn config_json(copies: usize, steps: u64) -> String {
-    // Extra fields of the real config.json are ignored.
-    format!(r#"{{"run_id":"x","copies":{copies},"steps":{steps},"seed":0,"comm":"cluster"}}"#)
+    crate::run::test_config_json(copies, steps, 0).to_string()
 }
 
 #[test]
