@@ -77,21 +77,27 @@ impl RunConfig {
     /// Reads `run_dir/config.json`, the one reader of that file (fields added since a
     /// run folder was written take their defaults).
     pub fn read(run_dir: &Path) -> Result<RunConfig> {
-        let path = run_dir.join("config.json");
-        let text = std::fs::read_to_string(&path).with_context(|| {
-            format!(
-                "reading {} (every `launcher up` run folder has one; is {} a run folder?)",
-                path.display(),
+        read_json(
+            &run_dir.join("config.json"),
+            &format!(
+                "every `launcher up` run folder has one; is {} a run folder?",
                 run_dir.display()
-            )
-        })?;
-        serde_json::from_str(&text).with_context(|| {
-            format!(
-                "parsing {} (expected the launcher's run configuration)",
-                path.display()
-            )
-        })
+            ),
+            "expected the launcher's run configuration",
+        )
     }
+}
+
+/// Reads and parses the JSON file `path`; `missing` and `bad` say, in the error, what the
+/// file should be when it cannot be read or parsed.
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    missing: &str,
+    bad: &str,
+) -> Result<T> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading {} ({missing})", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {} ({bad})", path.display()))
 }
 
 /// What the launcher did to the agents while the run went on (`summary.json` "faults").

@@ -70,19 +70,11 @@ impl Summary {
     /// run folder was written take their defaults, so older folders and the compact
     /// records read too.
     pub fn read(run_dir: &Path) -> Result<Summary> {
-        let path = run_dir.join("summary.json");
-        let text = std::fs::read_to_string(&path).with_context(|| {
-            format!(
-                "reading {} (the launcher writes it when a run ends; rerun this cell)",
-                path.display()
-            )
-        })?;
-        serde_json::from_str(&text).with_context(|| {
-            format!(
-                "parsing {} (not a launcher summary; delete the cell folder to rerun it)",
-                path.display()
-            )
-        })
+        crate::run::read_json(
+            &run_dir.join("summary.json"),
+            "the launcher writes it when a run ends; rerun this cell",
+            "not a launcher summary; delete the cell folder to rerun it",
+        )
     }
 }
 
