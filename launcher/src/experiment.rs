@@ -149,13 +149,13 @@ impl Cell {
 
     /// Whether the cell has a finished run that matches this experiment.
     fn finished(&self) -> Result<bool> {
-        let Some(s) = read_summary(&self.dir) else {
+        let Ok(s) = Summary::read(&self.dir) else {
             return Ok(false);
         };
         if s.eval.is_none() {
             return Ok(false);
         }
-        let cfg = read_config(&self.dir)?;
+        let cfg = RunConfig::read(&self.dir)?;
         if cfg.steps != self.steps || cfg.copies != self.copies || cfg.comm != self.comm {
             bail!(
                 "{} holds a finished run with {} env steps, {} copies and comm {}, but this experiment asks for {} env steps, {} copies and comm {}: use another --out, or delete that folder to run it again",
@@ -172,12 +172,12 @@ impl Cell {
     }
 
     fn record(&self) -> Result<RunRecord> {
-        let s = read_summary(&self.dir)
+        let s = Summary::read(&self.dir)
             .with_context(|| format!("{}: no summary.json", self.dir.display()))?;
         if s.eval.is_none() {
             bail!("{}: summary.json has no evaluation", self.dir.display());
         }
-        let mut r = RunRecord::load(&self.env.label(), &self.dir)?;
+        let mut r = RunRecord::of(&self.env.label(), &self.dir, &s);
         r.comm = self.comm.to_string();
         r.seed = self.seed;
         Ok(r)
@@ -187,14 +187,6 @@ impl Cell {
     fn progress(&self) -> u64 {
         last_global_step(&self.dir.join("agent-0").join("metrics.csv")).unwrap_or(0)
     }
-}
-
-fn read_summary(dir: &Path) -> Option<Summary> {
-    Summary::read(dir).ok()
-}
-
-fn read_config(dir: &Path) -> Result<RunConfig> {
-    RunConfig::read(dir)
 }
 
 fn last_global_step(metrics: &Path) -> Option<u64> {

@@ -62,7 +62,7 @@ pub fn training_curve(run_dir: &Path, bins: usize) -> Result<Vec<CurvePoint>> {
     if !path.exists() && binned.is_file() {
         return crate::records::read_curve(&binned);
     }
-    let cfg = read_config(run_dir)?;
+    let cfg = RunConfig::read(run_dir)?;
     let text = read_whole_rows(
         &path,
         "the env server writes it during training; rerun the cell if it is missing",

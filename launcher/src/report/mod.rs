@@ -174,16 +174,15 @@ pub fn env_heading(label: &str) -> String {
     }
 }
 
-/// The run's `config.json` (see [`RunConfig::read`]).
-pub(super) fn read_config(run_dir: &Path) -> Result<RunConfig> {
-    RunConfig::read(run_dir)
-}
-
 impl RunRecord {
     /// Reads a finished run folder's `summary.json`; `env` is the record's label (see
     /// [`env_label`]). A run without evaluation gets `eval.episodes == 0`.
     pub fn load(env: &str, run_dir: &Path) -> Result<RunRecord> {
-        let s = Summary::read(run_dir)?;
+        Ok(RunRecord::of(env, run_dir, &Summary::read(run_dir)?))
+    }
+
+    /// The record of the run in `run_dir` whose `summary.json` is `s`.
+    pub fn of(env: &str, run_dir: &Path, s: &Summary) -> RunRecord {
         // Recorded at the top level since builds were; older runs have it in `faults` only.
         let absent = match (&s.absent_steps[..], &s.faults) {
             ([], Some(f)) => &f.absent_steps[..],
@@ -194,7 +193,7 @@ impl RunRecord {
             (None, Some(f)) => f.silences_received.iter().sum(),
             (None, None) => 0,
         };
-        Ok(RunRecord {
+        RunRecord {
             env: env.to_owned(),
             comm: s.comm.to_string(),
             seed: s.seed,
@@ -202,13 +201,13 @@ impl RunRecord {
             env_steps: s.env_steps,
             wall_seconds: s.wall_seconds,
             env_steps_per_sec: s.env_steps_per_sec,
-            eval: s.eval.unwrap_or_default(),
-            build: s.build,
+            eval: s.eval.clone().unwrap_or_default(),
+            build: s.build.clone(),
             missed_actions: s.missed_actions.iter().sum(),
             absent_steps: absent.iter().sum(),
             silences_received: silences,
             faults: s.faults.is_some(),
-        })
+        }
     }
 }
 
