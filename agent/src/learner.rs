@@ -304,6 +304,26 @@ fn matrix(data: &[f32], rows: usize, cols: usize, device: Device) -> Tensor {
         .to_device(device)
 }
 
+/// The rollout's bookkeeping between two observations: what the next observation's
+/// rewards and done flags finish. [`Learner::step`] and [`Learner::skip`] observe (any
+/// state → `Idle`), then a training action stores a transition (→ `Awaiting`) and a skip
+/// after a stored transition chains onto it (→ `Folding`); the switch to evaluation
+/// drops the waiting transition (→ `Idle`) and a restore starts over (→ `Fresh`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Chain {
+    /// No observation yet: the first one fills every frame stack.
+    Fresh,
+    /// No stored action waits for rewards (evaluation, the modes that store no rollout,
+    /// or the step after a dropped rollout).
+    Idle,
+    /// The last training action is stored; the next observation's rewards and done flags
+    /// finish its transition.
+    Awaiting,
+    /// The last observation was skipped after a stored transition: the next one's rewards
+    /// (of the no-op the env applied) fold into that transition, one env step longer.
+    Folding,
+}
+
 /// One agent's learner.
 pub struct Learner {
     cfg: Resolved,
@@ -321,12 +341,9 @@ pub struct Learner {
     codebook: Option<Codebook>,
     rng: Pcg64Mcg,
     frames: Vec<f32>,
-    started: bool,
+    /// Where the rollout's bookkeeping stands between observations.
+    chain: Chain,
     rollout: Rollout,
-    pending: bool,
-    /// The last observation was skipped after a stored transition: the next one's rewards
-    /// (of the no-op the env applied) fold into that transition.
-    skipped: bool,
     reward_stats: RewardStats,
     ep_return: Vec<f32>,
     ep_len: Vec<u32>,
@@ -391,14 +408,12 @@ impl Learner {
         Ok(Self {
             rng: Pcg64Mcg::seed_from_u64(spec.seed),
             frames: vec![0.0; b * obs_in],
-            started: false,
+            chain: Chain::Fresh,
             rollout: Rollout {
                 action_counts: vec![0; spec.actions],
                 obs: SparseRows::new(obs_in)?,
                 ..Rollout::default()
             },
-            pending: false,
-            skipped: false,
             reward_stats: RewardStats::default(),
             ep_return: vec![0.0; b],
             ep_len: vec![0; b],
@@ -479,8 +494,9 @@ impl Learner {
     /// Drops a partly collected rollout (at the switch to evaluation).
     pub fn discard_rollout(&mut self) {
         self.rollout.clear();
-        self.pending = false;
-        self.skipped = false;
+        if self.chain != Chain::Fresh {
+            self.chain = Chain::Idle;
+        }
     }
 
     /// One lock-step: `o` is what the observation reports (see [`Observed`]); `msg` is
@@ -527,9 +543,11 @@ impl Learner {
         self.check_sizes(o, None, final_msg.len())?;
         // Only where a stored transition is (or was) waiting: never in evaluation nor in
         // the modes that store no rollout.
-        let chain = train && (self.pending || self.skipped);
+        let chain = train && matches!(self.chain, Chain::Awaiting | Chain::Folding);
         self.observe(o, final_msg, train);
-        self.skipped = chain;
+        if chain {
+            self.chain = Chain::Folding;
+        }
         Ok(())
     }
 
@@ -610,7 +628,8 @@ impl Learner {
         let d = self.spec.obs_dim;
         let (rewards, dones) = (o.rewards, o.dones);
         // 1. Finish the previous transition.
-        if self.pending {
+        let first = self.chain == Chain::Fresh;
+        if self.chain == Chain::Awaiting {
             let boot = self.final_values(o, final_msg);
             let n = self.rollout.actions.len();
             if o.missed {
@@ -631,12 +650,10 @@ impl Learner {
             for &r in rewards {
                 self.reward_stats.push(r);
             }
-            self.pending = false;
             self.tally(rewards, dones, true);
-        } else if self.skipped && train {
+        } else if self.chain == Chain::Folding && train {
             // The observation after a skipped one: these are the rewards and done flags of
             // the no-op the env applied, one more env step of the last transition.
-            self.skipped = false;
             let boot = self.final_values(o, final_msg);
             let gamma = self.cfg.base.gamma;
             let n = self.rollout.rewards.len();
@@ -657,7 +674,6 @@ impl Learner {
         } else {
             // No stored action waits for these rewards: the first observation, evaluation,
             // or a mode that stores no rollout.
-            self.skipped = false;
             self.tally(rewards, dones, false);
         }
         // 2. Stack frames (a new episode repeats its first frame).
@@ -665,7 +681,7 @@ impl Learner {
         for (c, &done) in dones.iter().enumerate().take(b) {
             let stack = &mut self.frames[c * f * d..(c + 1) * f * d];
             let cur = &o.frame[c * d..(c + 1) * d];
-            if done || !self.started {
+            if done || first {
                 for k in 0..f {
                     for (x, &y) in stack[k * d..(k + 1) * d].iter_mut().zip(cur) {
                         *x = y as f32;
@@ -678,7 +694,7 @@ impl Learner {
                 }
             }
         }
-        self.started = true;
+        self.chain = Chain::Idle;
     }
 
     /// Episode returns and lengths: adds the step's rewards when `count`, and at a done
@@ -783,7 +799,7 @@ impl Learner {
             self.rollout.msg.extend_from_slice(msg);
             self.rollout.indices.extend_from_slice(&self.indices);
             self.rollout.steps += 1;
-            self.pending = true;
+            self.chain = Chain::Awaiting;
             self.global_step += b as u64;
         }
     }
@@ -1088,9 +1104,7 @@ impl Learner {
         self.rng = state.rng;
         self.reward_stats = state.reward_stats;
         self.rollout.clear();
-        self.pending = false;
-        self.skipped = false;
-        self.started = false;
+        self.chain = Chain::Fresh;
         self.refresh_fast()
     }
 
