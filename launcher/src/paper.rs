@@ -251,7 +251,7 @@ pub fn paper_markdown(runs: &[RunRecord]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use env_server::server::EpisodeSummary;
+    use runfiles::report::EpisodeSummary;
 
     fn run(env: &str, comm: &str, seed: u64, success: f64) -> RunRecord {
         RunRecord {

@@ -3,8 +3,8 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use env_server::server::{EpisodeSummary, ServeReport};
 use protocol::counters::PhaseCounters;
+use runfiles::report::{EpisodeSummary, ServeReport};
 use serde::{Deserialize, Serialize};
 
 use crate::run::RunConfig;

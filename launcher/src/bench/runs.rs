@@ -4,8 +4,8 @@ use std::time::{Duration, Instant, SystemTime};
 
 use anyhow::{bail, Context, Result};
 use env_server::cli::EnvArgs;
-use env_server::server::ServeReport;
 use protocol::Keys;
+use runfiles::report::ServeReport;
 
 use super::procfs::{kb_to_mb, ChildKind, Sampler};
 use super::stats::percentiles;

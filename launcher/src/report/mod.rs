@@ -24,8 +24,8 @@ use bus::BuildInfo;
 
 use crate::run::RunConfig;
 use crate::summary::Summary;
-use env_server::server::EpisodeSummary;
 use protocol::CommMode;
+use runfiles::report::EpisodeSummary;
 
 use crate::stats::{self, Estimate};
 use plotters::coord::Shift;

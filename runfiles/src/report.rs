@@ -1,0 +1,75 @@
+//! `env-stats.json`: what an env server's run did, as the env server writes it and the
+//! launcher reads it for `summary.json` and the benchmarks.
+
+use protocol::build::BuildInfo;
+use protocol::EnvCounters;
+use serde::{Deserialize, Serialize};
+
+/// Mean reward, success rate and steps over a set of episodes.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSummary {
+    /// Episodes counted.
+    pub episodes: u64,
+    /// Mean over episodes of the mean over agents of the return.
+    pub mean_reward: f64,
+    /// Share of successful episodes.
+    pub success_rate: f64,
+    /// Mean episode length.
+    pub mean_steps: f64,
+}
+
+/// Lock-step latency figures (obs published → all actions in), in microseconds.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Latency {
+    /// Steps measured (acting steps only: steps during which nobody updated).
+    pub samples: u64,
+    /// Median.
+    pub p50_us: f64,
+    /// 99th percentile.
+    pub p99_us: f64,
+}
+
+/// What a serve run did; written to `env-stats.json`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ServeReport {
+    /// Environment name.
+    pub env: String,
+    /// Agents N.
+    pub agents: usize,
+    /// Copies B.
+    pub copies: usize,
+    /// Lock-steps done.
+    pub steps: u64,
+    /// Env steps done in training (steps × copies).
+    pub train_env_steps: u64,
+    /// Wall time of the training phase.
+    pub train_seconds: f64,
+    /// All training episodes.
+    pub train: EpisodeSummary,
+    /// The training episodes that ended in the last tenth of the training lock-steps (at
+    /// least the last episode).
+    pub train_last: EpisodeSummary,
+    /// Evaluation episodes (None when skipped or interrupted before).
+    pub eval: Option<EpisodeSummary>,
+    /// Final counters.
+    pub counters: EnvCounters,
+    /// Lock-step latency while every agent was acting.
+    pub lockstep: Latency,
+    /// Whether the run was interrupted before its end.
+    pub interrupted: bool,
+    /// Wall time of the evaluation phase from the end of its first lock-step (which carries
+    /// the agents' switch to evaluation) to its end, seconds.
+    #[serde(default)]
+    pub eval_seconds: f64,
+    /// Lock-steps done within `eval_seconds`: acting-only env steps per second are
+    /// `eval_lock_steps × copies / eval_seconds`.
+    #[serde(default)]
+    pub eval_lock_steps: u64,
+    /// Peak resident memory of the env-server process (`VmHWM`), KiB; 0 where unknown.
+    #[serde(default)]
+    pub peak_rss_kb: u64,
+    /// The build of the env server that ran (the env server's `ServeConfig::build`); unknown in reports
+    /// written before builds were recorded here.
+    #[serde(default)]
+    pub build: BuildInfo,
+}
