@@ -1,11 +1,14 @@
-//! A ClusterComm agent, usable in-process without zenoh.
+//! A ClusterComm agent: its learner, usable in-process without a bus, and its node on
+//! one.
 //!
 //! Main types: [`learner::Learner`] (network, Adam, codebook, rollout and the PPO update),
 //! [`config::AgentConfig`] (every hyperparameter, CleanRL style) and
 //! [`config::CommMode`]; [`kmeans::Codebook`] is the Mini-Batch K-Means codebook,
 //! [`comm`] builds the message-encoder input, [`sparse`] stores one-hot observations by
 //! their non-zero inputs, [`checkpoint`] writes and reads atomic checkpoints and
-//! [`metrics`] the per-update CSV. The agent binary adds the bus.
+//! [`metrics`] the per-update CSV. [`node`] runs the agent on a bus:
+//! [`node::run`] is written against the [`node::AgentBus`] trait, with
+//! [`node::ZenohAgentBus`] as its zenoh edge.
 //!
 //! The learner does no I/O; agents share no parameters — only protocol messages cross a
 //! process boundary.
@@ -20,6 +23,7 @@ pub mod kmeans;
 pub mod learner;
 pub mod metrics;
 pub mod net;
+pub mod node;
 pub mod ppo;
 pub mod sparse;
 
@@ -54,6 +58,21 @@ pub enum Error {
         .0.display()
     )]
     NoCheckpoint(std::path::PathBuf),
+    /// This agent cannot join its run (no env server, an id out of range, a mode or K
+    /// that differs from the run's).
+    #[error("{0}")]
+    Join(String),
+    /// The bus failed (a session, a declaration, a query).
+    #[error("bus: {0}")]
+    Bus(String),
+    /// A file or folder could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Path {
+        /// The file or folder.
+        path: std::path::PathBuf,
+        /// What went wrong.
+        source: std::io::Error,
+    },
     /// libtorch failed.
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
@@ -66,6 +85,16 @@ pub enum Error {
     /// JSON (de)serialisation failed.
     #[error("json: {0}")]
     Json(#[from] serde_json::Error),
+}
+
+impl Error {
+    /// An I/O error at `path`.
+    pub fn at(path: &std::path::Path, source: std::io::Error) -> Self {
+        Error::Path {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
 }
 
 /// `--kmeans-batch 64, checkpoint 256; …`
