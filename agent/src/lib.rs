@@ -5,8 +5,8 @@
 //! [`config::AgentConfig`] (every hyperparameter, CleanRL style) and
 //! [`config::CommMode`]; [`kmeans::Codebook`] is the Mini-Batch K-Means codebook,
 //! [`comm`] builds the message-encoder input, [`sparse`] stores one-hot observations by
-//! their non-zero inputs, [`checkpoint`] writes and reads atomic checkpoints and
-//! [`metrics`] the per-update CSV. [`node`] runs the agent on a bus:
+//! their non-zero inputs, and [`checkpoint`] writes and reads atomic checkpoints (the
+//! per-update `metrics.csv` is `runfiles::metrics`). [`node`] runs the agent on a bus:
 //! [`node::run`] is written against the [`node::AgentBus`] trait, with
 //! [`node::ZenohAgentBus`] as its zenoh edge.
 //!
@@ -21,7 +21,6 @@ pub mod fastnet;
 pub mod game;
 pub mod kmeans;
 pub mod learner;
-pub mod metrics;
 pub mod net;
 pub mod node;
 pub mod ppo;
@@ -79,9 +78,6 @@ pub enum Error {
     /// A file could not be read or written.
     #[error("io: {0}")]
     Io(#[from] std::io::Error),
-    /// A metrics row could not be written.
-    #[error("metrics: {0}")]
-    Csv(#[from] csv::Error),
     /// JSON (de)serialisation failed.
     #[error("json: {0}")]
     Json(#[from] serde_json::Error),

@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use env_server::cli::EnvArgs;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use runfiles::metrics::MetricsTable;
 
 use protocol::CommMode;
 
@@ -190,9 +191,8 @@ impl Cell {
 }
 
 fn last_global_step(metrics: &Path) -> Option<u64> {
-    let text = std::fs::read_to_string(metrics).ok()?;
-    let last = text.lines().rev().find(|l| !l.is_empty())?;
-    last.split(',').next()?.parse().ok()
+    let step = MetricsTable::read(metrics).ok()?.last("global_step")?;
+    Some(step as u64)
 }
 
 /// Every cell of the grid, environments first, then methods in the paper's order, then seeds.

@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 
 use crate::report::{self, CurvePoint};
+use runfiles::metrics::MetricsTable;
 
 /// The `metrics.csv` columns a record keeps: the x axis, the communication metrics of the
 /// figures, and the learning signals that show a collapse.
@@ -140,33 +141,12 @@ pub fn read_curve(path: &Path) -> Result<Vec<CurvePoint>> {
 
 /// The [`KEPT_COLUMNS`] of a `metrics.csv` (those it has), thinned to [`KEPT_ROWS`] rows.
 fn reduce_metrics(path: &Path) -> Result<String> {
-    let mut rd =
-        csv::Reader::from_path(path).with_context(|| format!("reading {}", path.display()))?;
-    let headers = rd
-        .headers()
-        .with_context(|| format!("parsing the header of {}", path.display()))?
-        .clone();
-    let cols: Vec<(usize, &str)> = KEPT_COLUMNS
-        .iter()
-        .filter_map(|&c| headers.iter().position(|h| h == c).map(|i| (i, c)))
-        .collect();
-    if cols.first().map(|c| c.1) != Some("global_step") {
+    let t = MetricsTable::read(path).with_context(|| format!("reading {}", path.display()))?;
+    if t.column("global_step").is_none() {
         bail!("{} has no global_step column", path.display());
     }
     // A row cut short by a killed writer is left out, as the reports do.
-    let rows: Vec<csv::StringRecord> = rd
-        .records()
-        .filter_map(|r| r.ok())
-        .filter(|r| r.len() == headers.len())
-        .collect();
-    let keep = thin(rows.len(), KEPT_ROWS);
-    let mut w = csv::Writer::from_writer(Vec::new());
-    w.write_record(cols.iter().map(|c| c.1))?;
-    for i in keep {
-        w.write_record(cols.iter().map(|c| rows[i].get(c.0).unwrap_or("")))?;
-    }
-    let bytes = w.into_inner().context("writing the reduced metrics")?;
-    String::from_utf8(bytes).context("the reduced metrics are not UTF-8")
+    Ok(t.to_csv(&KEPT_COLUMNS, &thin(t.len(), KEPT_ROWS)))
 }
 
 /// At most `max` indices of `0..n`, spread evenly, the last one always among them.

@@ -6,9 +6,10 @@
 //! target, and the folder is flushed after the rename. A process killed at any moment
 //! leaves the old file or the new one, never a torn one, and a machine that loses power
 //! after the call returned keeps the new one. [`peak_rss_kb`] and [`vm_hwm_kb`] read the
-//! peak resident memory the reports carry. [`report`] holds the env server's
-//! `env-stats.json`.
+//! peak resident memory the reports carry. [`metrics`] writes and reads the agents'
+//! `metrics.csv`; [`report`] holds the env server's `env-stats.json`.
 
+pub mod metrics;
 pub mod report;
 
 use std::fs;

@@ -32,7 +32,7 @@ use crate::checkpoint;
 use crate::learner::{Learner, LearnerSpec};
 use crate::{Error, Result};
 use hub::{lock, step_loop, Hub, Watch};
-use crate::metrics::MetricsWriter;
+use runfiles::metrics::MetricsWriter;
 use step::Node;
 
 /// An agent's outgoing topics.

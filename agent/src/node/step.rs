@@ -19,7 +19,7 @@ use crate::checkpoint::{self, CheckpointState};
 use crate::comm::{discrete_input, latent_input, Heard};
 use crate::learner::{Learner, Observed, UpdateStats};
 use crate::Result;
-use crate::metrics::MetricsWriter;
+use runfiles::metrics::MetricsWriter;
 
 /// Training episodes and successes seen in the observations since the last metrics row.
 #[derive(Clone, Copy, Debug, Default)]

@@ -5,6 +5,7 @@ use std::time::{Duration, Instant, SystemTime};
 use anyhow::{bail, Context, Result};
 use env_server::cli::EnvArgs;
 use protocol::Keys;
+use runfiles::metrics::MetricsTable;
 use runfiles::report::ServeReport;
 
 use super::procfs::{kb_to_mb, ChildKind, Sampler};
@@ -210,9 +211,10 @@ pub(super) fn training_run(
     let mut share = 0.0;
     for k in 0..agents {
         let path = cfg.run_dir.join(format!("agent-{k}")).join("metrics.csv");
-        let text = std::fs::read_to_string(&path)
-            .with_context(|| format!("reading {}", path.display()))?;
-        let mut ms = csv_column(&text, "time/update_ms")
+        let table =
+            MetricsTable::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        let mut ms = table
+            .finite("time/update_ms")
             .with_context(|| format!("{} has no time/update_ms column", path.display()))?;
         if ms.is_empty() {
             bail!("{} has no update rows", path.display());
@@ -246,30 +248,9 @@ pub(super) fn training_run(
     })
 }
 
-/// The finite values of column `name` of a CSV text with a header line (empty cells, as
-/// `metrics.csv` writes NaN, are skipped); `None` without such a column.
-fn csv_column(text: &str, name: &str) -> Option<Vec<f64>> {
-    let mut lines = text.lines();
-    let col = lines.next()?.split(',').position(|c| c == name)?;
-    Some(
-        lines
-            .filter_map(|l| l.split(',').nth(col)?.trim().parse::<f64>().ok())
-            .filter(|v| v.is_finite())
-            .collect(),
-    )
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn csv_column_skips_empty_cells() {
-        let text = "global_step,update,time/update_ms\n1024,1,12.5\n2048,2,\n3072,3,10\n";
-        assert_eq!(csv_column(text, "time/update_ms"), Some(vec![12.5, 10.0]));
-        assert_eq!(csv_column(text, "nope"), None);
-        assert_eq!(csv_column("", "time/update_ms"), None);
-    }
 
     #[test]
     fn cpu_time_is_interpolated_between_samples() {

@@ -2,6 +2,7 @@
 //! mean ± std band over seeds.
 
 use super::*;
+use runfiles::metrics::MetricsTable;
 
 /// One bin of a training curve.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -259,55 +260,49 @@ pub fn agent_metrics(run_dir: &Path) -> Result<Vec<AgentMetrics>> {
 }
 
 pub(super) fn read_metrics(agent: usize, path: &Path) -> Result<AgentMetrics> {
-    let text = read_whole_rows(path, "the agent writes it after each PPO update")?;
-    let mut rd = csv::Reader::from_reader(text.as_bytes());
-    let headers = rd
-        .headers()
-        .with_context(|| format!("parsing the header of {}", path.display()))?
-        .clone();
-    let c_step = column(&headers, "global_step").ok_or_else(|| {
-        anyhow!(
-            "{} is not an agent metrics.csv: it has no global_step column",
+    let t = MetricsTable::read(path).with_context(|| {
+        format!(
+            "reading {} (the agent writes it after each PPO update)",
             path.display()
         )
     })?;
-    let c_entropy = column(&headers, "comm/message_entropy");
-    let c_churn = column(&headers, "comm/index_churn");
-    let c_msg = column(&headers, "comm/bytes_msg");
-    let c_latent = column(&headers, "comm/bytes_latent");
+    let Some(steps) = t.values("global_step") else {
+        bail!(
+            "{} is not an agent metrics.csv: it has no global_step column",
+            path.display()
+        );
+    };
+    let col = |name| t.values(name).unwrap_or_else(|| vec![None; t.len()]);
+    let (entropy, churn) = (col("comm/message_entropy"), col("comm/index_churn"));
+    let bytes = [col("comm/bytes_msg"), col("comm/bytes_latent")];
     let mut m = AgentMetrics {
         agent,
         ..Default::default()
     };
     let mut prev_step = 0.0;
     let mut prev_bytes = [0.0f64; 2];
-    for rec in rd.records() {
-        let rec = rec.with_context(|| format!("parsing {}", path.display()))?;
-        let get = |c: Option<usize>| c.and_then(|c| rec.get(c)).and_then(num);
-        let Some(step) = get(Some(c_step)) else {
+    for (i, step) in steps.into_iter().enumerate() {
+        let Some(step) = step else {
             continue;
         };
-        if let Some(v) = get(c_entropy) {
+        if let Some(v) = entropy[i] {
             m.message_entropy.push((step, v));
         }
-        if let Some(v) = get(c_churn) {
+        if let Some(v) = churn[i] {
             m.index_churn.push((step, v));
         }
         let dstep = step - prev_step;
-        for (i, (c, series)) in [
-            (c_msg, &mut m.bytes_msg_per_step),
-            (c_latent, &mut m.bytes_latent_per_step),
-        ]
-        .into_iter()
-        .enumerate()
+        for (j, series) in [&mut m.bytes_msg_per_step, &mut m.bytes_latent_per_step]
+            .into_iter()
+            .enumerate()
         {
-            let Some(b) = get(c) else { continue };
-            let db = if b >= prev_bytes[i] {
-                b - prev_bytes[i]
+            let Some(b) = bytes[j][i] else { continue };
+            let db = if b >= prev_bytes[j] {
+                b - prev_bytes[j]
             } else {
                 b
             };
-            prev_bytes[i] = b;
+            prev_bytes[j] = b;
             if dstep > 0.0 {
                 series.push((step, db / dstep));
             }
