@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use protocol::counters::PhaseCounters;
+use runfiles::counters::AgentCounters;
 use runfiles::report::{EpisodeSummary, ServeReport};
 use serde::{Deserialize, Serialize};
 
@@ -198,29 +198,6 @@ pub struct FaultsSummary {
     pub cost: Vec<crate::faults::FaultCost>,
 }
 
-/// The counters an agent writes at exit.
-#[derive(Clone, Debug, Default, Deserialize)]
-struct AgentCounters {
-    #[serde(default)]
-    train: PhaseCounters,
-    #[serde(default)]
-    eval: PhaseCounters,
-    #[serde(default)]
-    peak_rss_mb: Option<f64>,
-    #[serde(default)]
-    build: bus::BuildInfo,
-}
-
-fn read_counters(dir: &Path, eval_only: bool) -> Option<AgentCounters> {
-    let name = if eval_only {
-        "counters-eval.json"
-    } else {
-        "counters.json"
-    };
-    let text = std::fs::read_to_string(dir.join(name)).ok()?;
-    serde_json::from_str(&text).ok()
-}
-
 /// The builds the env server and each agent recorded (unknown where one did not).
 fn binaries(cfg: &RunConfig, r: &ServeReport) -> Binaries {
     let eval_only = cfg.steps == 0;
@@ -229,7 +206,7 @@ fn binaries(cfg: &RunConfig, r: &ServeReport) -> Binaries {
         env_server: r.build.clone(),
         agents: (0..cfg.agents)
             .map(|k| {
-                read_counters(&cfg.run_dir.join(format!("agent-{k}")), eval_only)
+                AgentCounters::read(&cfg.run_dir.join(format!("agent-{k}")), eval_only)
                     .map(|c| c.build)
                     .unwrap_or_default()
             })
@@ -242,7 +219,7 @@ pub fn bandwidth(cfg: &RunConfig) -> Option<Bandwidth> {
     let eval_only = cfg.steps == 0;
     let mut agents = Vec::new();
     for k in 0..cfg.agents {
-        let c = read_counters(&cfg.run_dir.join(format!("agent-{k}")), eval_only)?;
+        let c = AgentCounters::read(&cfg.run_dir.join(format!("agent-{k}")), eval_only)?;
         let p = if eval_only { &c.eval } else { &c.train };
         let per = |x: u64| {
             if p.steps == 0 {

@@ -15,7 +15,6 @@
 pub mod build;
 mod codec;
 pub mod comm;
-pub mod counters;
 pub mod defaults;
 mod keys;
 pub mod layout;

@@ -7,8 +7,10 @@
 //! leaves the old file or the new one, never a torn one, and a machine that loses power
 //! after the call returned keeps the new one. [`peak_rss_kb`] and [`vm_hwm_kb`] read the
 //! peak resident memory the reports carry. [`metrics`] writes and reads the agents'
-//! `metrics.csv`; [`report`] holds the env server's `env-stats.json`.
+//! `metrics.csv`; [`report`] holds the env server's `env-stats.json` and
+//! [`counters`] each agent's `counters.json`.
 
+pub mod counters;
 pub mod metrics;
 pub mod report;
 

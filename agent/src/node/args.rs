@@ -5,18 +5,26 @@ use std::time::Duration;
 
 use bus::StepWindow;
 use protocol::{Obs, Phase};
-use serde::Serialize;
 
 use crate::config::{AgentConfig, Origin};
 
 /// How a CentroidComm agent talks at evaluation.
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum CentroidEval {
     /// Send the frozen centres once, then only indices on the discrete topic (the paper).
     Indices,
     /// Keep sending the centroid vectors on the latent topic, as in training.
     Vectors,
+}
+
+impl CentroidEval {
+    /// The flag's value.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CentroidEval::Indices => "indices",
+            CentroidEval::Vectors => "vectors",
+        }
+    }
 }
 
 /// Flags of the agent binary.

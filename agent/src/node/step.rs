@@ -6,11 +6,11 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
-use protocol::counters::PhaseCounters;
 use protocol::{
     encode_into, Act, AgentState, Centroids, CommMode, Latent, Msg, Obs, Phase, Status, TrainStats,
 };
 use rand::{Rng, SeedableRng};
+use runfiles::counters::{AgentCounters, InjectedFaults, PhaseCounters};
 
 use super::args::{CentroidEval, FaultPlan, NodeConfig};
 use super::hub::{lock, FastRule, Hub};
@@ -554,36 +554,27 @@ impl Node {
     /// `counters.json`: what this agent sent and heard, per phase, and its peak memory.
     pub(crate) fn write_counters(&self) -> Result<()> {
         let [train, eval] = self.counters.phase;
-        let v = serde_json::json!({
-            "agent": self.me,
-            "comm": self.mode.as_str(),
-            "copies": self.learner.spec().copies,
-            "k": self.k,
-            "train": train,
-            "eval": eval,
-            "centroid_eval": if self.mode == CommMode::Centroid {
-                serde_json::to_value(self.centroid_eval)?
-            } else {
-                serde_json::Value::Null
+        AgentCounters {
+            agent: self.me,
+            comm: Some(self.mode),
+            copies: self.learner.spec().copies,
+            k: self.k,
+            train,
+            eval,
+            centroid_eval: (self.mode == CommMode::Centroid)
+                .then(|| self.centroid_eval.as_str().to_owned()),
+            sent_indices_at_eval: self.send_indices,
+            malformed_received: self.bus.malformed(),
+            faults: InjectedFaults {
+                delay_ms: self.faults.delay.as_millis() as u64,
+                delay_window: self.faults.delay_window.to_string(),
+                drop: self.faults.drop,
+                drop_window: self.faults.drop_window.to_string(),
             },
-            "sent_indices_at_eval": self.send_indices,
-            "malformed_received": self.bus.malformed(),
-            "faults": {
-                "delay_ms": self.faults.delay.as_millis() as u64,
-                "delay_window": self.faults.delay_window.to_string(),
-                "drop": self.faults.drop,
-                "drop_window": self.faults.drop_window.to_string(),
-            },
-            "peak_rss_mb": runfiles::peak_rss_kb().map(|kb| kb as f64 / 1024.0),
-            "build": bus::build_info::current(),
-        });
-        // An evaluation of a trained run (no training steps) keeps the training counters.
-        let name = if train.steps == 0 && eval.steps > 0 {
-            "counters-eval.json"
-        } else {
-            "counters.json"
-        };
-        runfiles::write_json_atomic(&self.run_dir.join(name), &v)?;
+            peak_rss_mb: runfiles::peak_rss_kb().map(|kb| kb as f64 / 1024.0),
+            build: bus::build_info::current(),
+        }
+        .write(&self.run_dir)?;
         Ok(())
     }
 

@@ -1,0 +1,160 @@
+//! `agent-<k>/counters.json`: what one agent sent and heard, per phase, written by the
+//! agent at exit ([`AgentCounters::write`]) and read by the launcher for `summary.json`
+//! "bandwidth", "faults" and "binaries" ([`AgentCounters::read`]). An evaluation of a
+//! trained run (no training steps) writes `counters-eval.json` instead, so that the
+//! training counters stay.
+
+use std::io;
+use std::path::Path;
+
+use protocol::build::BuildInfo;
+use protocol::CommMode;
+use serde::{Deserialize, Serialize};
+
+/// One agent's traffic and faults in one phase (training or evaluation).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PhaseCounters {
+    /// Lock-steps acted.
+    pub steps: u64,
+    /// Env steps acted (lock-steps × copies).
+    pub env_steps: u64,
+    /// Payloads on the discrete topic.
+    pub msg_payloads: u64,
+    /// Their bytes (header included).
+    pub msg_bytes: u64,
+    /// Payloads on the latent topic.
+    pub latent_payloads: u64,
+    /// Their bytes.
+    pub latent_bytes: u64,
+    /// Centroid exchanges (CentroidComm evaluation).
+    pub centroid_payloads: u64,
+    /// Their bytes.
+    pub centroid_bytes: u64,
+    /// Action payloads.
+    pub act_payloads: u64,
+    /// Their bytes.
+    pub act_bytes: u64,
+    /// Messages lost on purpose (`--fault-drop`).
+    pub dropped: u64,
+    /// Steps held back on purpose (`--fault-delay-ms`).
+    pub delayed: u64,
+    /// Other agents' messages that did not arrive in time (heard as silence).
+    pub silences_received: u64,
+    /// Own actions that missed the env server's deadline.
+    pub missed_actions: u64,
+}
+
+/// The faults injected into an agent on purpose, as its flags set them.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct InjectedFaults {
+    /// `--fault-delay-ms`.
+    pub delay_ms: u64,
+    /// `--fault-delay-window` (`FROM..TO` training env steps).
+    pub delay_window: String,
+    /// `--fault-drop` (share of messages lost).
+    pub drop: f64,
+    /// `--fault-drop-window`.
+    pub drop_window: String,
+}
+
+/// One agent's `counters.json`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct AgentCounters {
+    /// The agent's id.
+    pub agent: usize,
+    /// Its communication mode (`None` in a file without one).
+    pub comm: Option<CommMode>,
+    /// Copies B per lock-step.
+    pub copies: usize,
+    /// Codebook size K.
+    pub k: usize,
+    /// The training phase.
+    pub train: PhaseCounters,
+    /// The evaluation phase.
+    pub eval: PhaseCounters,
+    /// How a CentroidComm agent talked at evaluation (`indices` or `vectors`; `None` for
+    /// the other modes).
+    pub centroid_eval: Option<String>,
+    /// Whether it sent indices (its centres having gone out) at evaluation.
+    pub sent_indices_at_eval: bool,
+    /// Bad payloads it dropped.
+    pub malformed_received: u64,
+    /// The faults injected into it.
+    pub faults: InjectedFaults,
+    /// Its peak resident memory (VmHWM), MiB, where the kernel says.
+    pub peak_rss_mb: Option<f64>,
+    /// The build of the agent binary.
+    pub build: BuildInfo,
+}
+
+impl AgentCounters {
+    /// The file name: `counters-eval.json` for a process that only evaluated.
+    pub fn file_name(eval_only: bool) -> &'static str {
+        if eval_only {
+            "counters-eval.json"
+        } else {
+            "counters.json"
+        }
+    }
+
+    /// Writes the file into the agent's folder `dir`, atomically; its name follows
+    /// from the steps counted.
+    pub fn write(&self, dir: &Path) -> io::Result<()> {
+        let eval_only = self.train.steps == 0 && self.eval.steps > 0;
+        crate::write_json_atomic(&dir.join(Self::file_name(eval_only)), self)
+    }
+
+    /// Reads the agent folder `dir`'s file (`eval_only`: that of an evaluation run);
+    /// `None` where it is missing or not one.
+    pub fn read(dir: &Path, eval_only: bool) -> Option<Self> {
+        let text = std::fs::read_to_string(dir.join(Self::file_name(eval_only))).ok()?;
+        serde_json::from_str(&text).ok()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counters_round_trip_and_an_evaluation_keeps_the_training_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = AgentCounters {
+            agent: 1,
+            comm: Some(CommMode::Cluster),
+            copies: 16,
+            k: 8,
+            ..Default::default()
+        };
+        c.train.steps = 10;
+        c.write(dir.path()).unwrap();
+        assert_eq!(AgentCounters::read(dir.path(), false), Some(c.clone()));
+        let e = AgentCounters {
+            eval: PhaseCounters {
+                steps: 5,
+                ..Default::default()
+            },
+            ..c.clone()
+        };
+        let e = AgentCounters {
+            train: PhaseCounters::default(),
+            ..e
+        };
+        e.write(dir.path()).unwrap();
+        assert_eq!(AgentCounters::read(dir.path(), true), Some(e));
+        assert_eq!(
+            AgentCounters::read(dir.path(), false),
+            Some(c),
+            "training file kept"
+        );
+        // An older file with fewer fields still reads.
+        std::fs::write(dir.path().join("counters.json"), r#"{"train":{"steps":3}}"#).unwrap();
+        assert_eq!(
+            AgentCounters::read(dir.path(), false).unwrap().train.steps,
+            3
+        );
+    }
+}
