@@ -8,11 +8,13 @@
 //! after the call returned keeps the new one. [`peak_rss_kb`] and [`vm_hwm_kb`] read the
 //! peak resident memory the reports carry. [`metrics`] writes and reads the agents'
 //! `metrics.csv`; [`report`] holds the env server's `env-stats.json` and
-//! [`counters`] each agent's `counters.json`.
+//! [`counters`] each agent's `counters.json`; [`tensorboard`] writes the event files
+//! TensorBoard reads.
 
 pub mod counters;
 pub mod metrics;
 pub mod report;
+pub mod tensorboard;
 
 use std::fs;
 use std::io::{self, Write};
