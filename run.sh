@@ -7,9 +7,10 @@
 #   ./run.sh env-server ... | ./run.sh agent ...       run another binary (release)
 #   ./run.sh build                                     build the release binaries only
 #   ./run.sh bench-lbf [--install]                     LBF stepping speed vs Python lbforaging
+#   ./run.sh tensorboard [--logdir runs]               TensorBoard over the runs' event files
 #
-# Caches live in ${CLUSTERCOMM_CACHE:-~/.cache/clustercomm}: the torch install and the
-# cargo target folder. Nothing needs to be set by hand.
+# Caches live in ${CLUSTERCOMM_CACHE:-~/.cache/clustercomm}: the torch and TensorBoard
+# installs and the cargo target folder. Nothing needs to be set by hand.
 set -euo pipefail
 here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 cd "$here"
@@ -33,6 +34,8 @@ case "$cmd" in
         # dependencies change the features of shared ones, so a binaries-only build would
         # compile zenoh and its tree a second time for the tests.
         cargo build --release --workspace --all-targets
+        # TensorBoard's own reader checks the event files (tests/tests/tensorboard.rs).
+        ensure_tensorboard
         log=$(mktemp)
         trap 'rm -f "$log"' EXIT
         set +e
@@ -45,11 +48,16 @@ case "$cmd" in
         echo "summary: $passed passed, $failed failed"
         exit "$status"
         ;;
+    tensorboard)
+        ensure_tensorboard
+        [ $# -eq 0 ] && set -- --logdir runs
+        exec "$CLUSTERCOMM_TB" "$@"
+        ;;
     bench-lbf)
         exec bash scripts/bench-lbf.sh "$@"
         ;;
     help|-h|--help)
-        sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
+        sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'
         ;;
     *)
         echo "unknown command '$cmd'; try ./run.sh help" >&2

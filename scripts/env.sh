@@ -9,6 +9,7 @@
 set -euo pipefail
 
 TORCH_VERSION=2.13.0
+TENSORBOARD_VERSION=2.22.0
 CLUSTERCOMM_CACHE=${CLUSTERCOMM_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/clustercomm}
 CLUSTERCOMM_TORCH=${CLUSTERCOMM_TORCH:-cpu}
 CLUSTERCOMM_PYTHON=${CLUSTERCOMM_PYTHON:-python3}
@@ -67,6 +68,25 @@ ensure_torch() {
         export CLUSTERCOMM_TORCH_LIB="$view/lib"
     fi
     unset LIBTORCH_USE_PYTORCH
+}
+
+# ensure_tensorboard: a venv with TensorBoard from PyPI, for `./run.sh tensorboard` and
+# for the test that reads the event files back with TensorBoard's own reader; exports
+# CLUSTERCOMM_TB_PYTHON (its python) and CLUSTERCOMM_TB (its tensorboard command).
+ensure_tensorboard() {
+    local venv="$CLUSTERCOMM_CACHE/tensorboard-$TENSORBOARD_VERSION"
+    if [ ! -f "$venv/.complete" ]; then
+        command -v "$CLUSTERCOMM_PYTHON" >/dev/null || {
+            log "error: $CLUSTERCOMM_PYTHON not found; install Python 3 (apt-get install python3-venv)"; return 1; }
+        log "installing tensorboard $TENSORBOARD_VERSION from PyPI into $venv (once)"
+        rm -rf "$venv"
+        mkdir -p "$CLUSTERCOMM_CACHE"
+        "$CLUSTERCOMM_PYTHON" -m venv "$venv"
+        "$venv/bin/pip" install -q "tensorboard==$TENSORBOARD_VERSION"
+        touch "$venv/.complete"
+    fi
+    export CLUSTERCOMM_TB_PYTHON="$venv/bin/python"
+    export CLUSTERCOMM_TB="$venv/bin/tensorboard"
 }
 
 ensure_rust() {

@@ -369,7 +369,7 @@ impl Core {
                 "nothing to do: both the training budget and the evaluation episodes are 0".into(),
             ));
         }
-        let episodes_out = EpisodeWriter::open(cfg.run_dir.as_ref(), n)?;
+        let episodes_out = EpisodeWriter::open(cfg, n)?;
         let now = Instant::now();
         let train_lock_steps = cfg.train_steps.div_ceil(b as u64);
         let phase = if train_lock_steps > 0 {
@@ -777,6 +777,8 @@ impl Core {
             reason: reason.into(),
         }));
         self.episodes_out.flush()?;
+        self.episodes_out
+            .finish(report.train_env_steps, report.eval.as_ref())?;
         if let Some(dir) = &self.cfg.run_dir {
             write_json_atomic(&dir.join("env-stats.json"), &*report)?;
         }
@@ -856,16 +858,54 @@ fn write_json_atomic<T: Serialize>(path: &std::path::Path, value: &T) -> Result<
     Ok(())
 }
 
-/// `episodes.csv`: one whole row per finished episode.
+/// `episodes.csv`: one whole row per finished episode; and the team's curve in
+/// TensorBoard.
 struct EpisodeWriter {
     out: Option<std::io::BufWriter<std::fs::File>>,
+    board: Option<TeamBoard>,
+}
+
+/// The team's training curve in an event file beside `episodes.csv`: the mean success,
+/// episode length and return over windows of env steps (about 500 points per run, each
+/// episode in one window), and the evaluation's figures at the end.
+struct TeamBoard {
+    events: runfiles::tensorboard::EventWriter,
+    copies: u64,
+    /// Env steps per window.
+    window: u64,
+    /// Where the current window ends.
+    next: u64,
+    acc: Acc,
+}
+
+impl TeamBoard {
+    /// Writes the current window's means at `env_steps`, if it holds an episode.
+    fn point(&mut self, env_steps: u64) -> Result<()> {
+        if self.acc.n == 0 {
+            return Ok(());
+        }
+        let s = std::mem::take(&mut self.acc).summary();
+        self.events.scalars(
+            env_steps,
+            [
+                ("team/success_rate", s.success_rate),
+                ("team/episode_length", s.mean_steps),
+                ("team/mean_return", s.mean_reward),
+                ("team/episodes", s.episodes as f64),
+            ],
+        )?;
+        Ok(())
+    }
 }
 
 impl EpisodeWriter {
-    fn open(dir: Option<&PathBuf>, agents: usize) -> Result<Self> {
+    fn open(cfg: &ServeConfig, agents: usize) -> Result<Self> {
         use std::io::Write;
-        let Some(dir) = dir else {
-            return Ok(Self { out: None });
+        let Some(dir) = &cfg.run_dir else {
+            return Ok(Self {
+                out: None,
+                board: None,
+            });
         };
         std::fs::create_dir_all(dir)?;
         let mut f = std::io::BufWriter::new(std::fs::File::create(dir.join("episodes.csv"))?);
@@ -874,7 +914,21 @@ impl EpisodeWriter {
             header.push_str(&format!(",return_{k}"));
         }
         writeln!(f, "{header}")?;
-        Ok(Self { out: Some(f) })
+        let mut events = runfiles::tensorboard::EventWriter::create(dir)?;
+        let text = serde_json::to_string_pretty(cfg).unwrap_or_default();
+        events.text("config", 0, &format!("```json\n{text}\n```"))?;
+        let copies = cfg.copies.max(1) as u64;
+        let window = (cfg.train_steps / 500).max(copies);
+        Ok(Self {
+            out: Some(f),
+            board: Some(TeamBoard {
+                events,
+                copies,
+                window,
+                next: window,
+                acc: Acc::default(),
+            }),
+        })
     }
 
     fn write(&mut self, step: u64, phase: Phase, eps: &[Episode]) -> Result<()> {
@@ -882,14 +936,14 @@ impl EpisodeWriter {
         let Some(f) = &mut self.out else {
             return Ok(());
         };
-        let phase = match phase {
+        let phase_name = match phase {
             Phase::Train => "train",
             Phase::Eval => "eval",
         };
         for e in eps {
             let mean = e.returns.iter().sum::<f32>() / e.returns.len().max(1) as f32;
             let mut line = format!(
-                "{step},{phase},{},{},{},{mean:.5}",
+                "{step},{phase_name},{},{},{},{mean:.5}",
                 e.copy, e.success as u8, e.steps
             );
             for r in &e.returns {
@@ -898,6 +952,37 @@ impl EpisodeWriter {
             line.push('\n');
             f.write_all(line.as_bytes())?;
         }
+        if let (Some(b), Phase::Train) = (&mut self.board, phase) {
+            for e in eps {
+                b.acc.add(&e.returns, e.success, e.steps);
+            }
+            let env_steps = (step + 1) * b.copies;
+            if env_steps >= b.next {
+                b.point(env_steps)?;
+                b.next = env_steps + b.window;
+            }
+        }
+        Ok(())
+    }
+
+    /// The last training window at `train_env_steps`, and the evaluation's figures there.
+    fn finish(&mut self, train_env_steps: u64, eval: Option<&EpisodeSummary>) -> Result<()> {
+        let Some(b) = &mut self.board else {
+            return Ok(());
+        };
+        b.point(train_env_steps)?;
+        if let Some(e) = eval {
+            b.events.scalars(
+                train_env_steps,
+                [
+                    ("eval/success_rate", e.success_rate),
+                    ("eval/episode_length", e.mean_steps),
+                    ("eval/mean_return", e.mean_reward),
+                    ("eval/episodes", e.episodes as f64),
+                ],
+            )?;
+        }
+        b.events.sync()?;
         Ok(())
     }
 

@@ -80,7 +80,7 @@ pub fn run(cfg: NodeConfig, bus: Arc<dyn AgentBus>, cancel: &Cancel) -> Result<(
     let me = cfg.id;
     std::fs::create_dir_all(&cfg.run_dir).map_err(|e| Error::at(&cfg.run_dir, e))?;
     let info = bus.run_info(cfg.join_timeout)?;
-    let (learner, expect) = join(&cfg, &info)?;
+    let (learner, expect, config) = join(&cfg, &info)?;
     let n = info.agents as usize;
     let mode = learner.config().base.comm;
     let (k, copies) = (learner.config().k, learner.spec().copies);
@@ -103,6 +103,7 @@ pub fn run(cfg: NodeConfig, bus: Arc<dyn AgentBus>, cancel: &Cancel) -> Result<(
         n,
         bus.clone(),
         hub.clone(),
+        &config,
     )?));
     let attached = bus.attach(Inlet::new(me, hub.clone(), node.clone()), &expect)?;
     tracing::info!(agent = me, run = %cfg.run, env = %info.env, comm = mode.as_str(), k, copies, "joined");
@@ -129,6 +130,7 @@ pub fn run(cfg: NodeConfig, bus: Arc<dyn AgentBus>, cancel: &Cancel) -> Result<(
         tracing::error!(agent = me, error = %e, "final checkpoint failed");
     }
     n.metrics.sync().ok();
+    n.board.sync().ok();
     if let Err(e) = n.write_counters() {
         tracing::error!(agent = me, error = %e, "writing counters.json failed");
     }
@@ -148,8 +150,8 @@ pub fn run(cfg: NodeConfig, bus: Arc<dyn AgentBus>, cancel: &Cancel) -> Result<(
 
 /// Checks that this agent fits the run `info` describes and builds its learner (resumed
 /// from its newest checkpoint with `--resume`); writes `agent-config.json`. Returns the
-/// learner and what the agent's payloads must fit.
-fn join(cfg: &NodeConfig, info: &RunInfo) -> Result<(Learner, Expect)> {
+/// learner, what the agent's payloads must fit, and the configuration written.
+fn join(cfg: &NodeConfig, info: &RunInfo) -> Result<(Learner, Expect, serde_json::Value)> {
     let me = cfg.id;
     let n = info.agents as usize;
     if me >= n {
@@ -182,15 +184,13 @@ fn join(cfg: &NodeConfig, info: &RunInfo) -> Result<(Learner, Expect)> {
     if cfg.resume {
         resume(cfg, &mut learner, info)?;
     }
-    runfiles::write_json_atomic(
-        &cfg.run_dir.join("agent-config.json"),
-        &serde_json::json!({
-            "run": cfg.run, "id": me, "config": lc, "spec": spec, "info": {
-                "env": info.env, "agents": n, "copies": info.copies, "obs_dim": info.obs_dim,
-                "actions": info.actions, "train_steps": info.train_steps },
-            "parameters": learner.parameter_count(),
-        }),
-    )?;
+    let config = serde_json::json!({
+        "run": cfg.run, "id": me, "config": lc, "spec": spec, "info": {
+            "env": info.env, "agents": n, "copies": info.copies, "obs_dim": info.obs_dim,
+            "actions": info.actions, "train_steps": info.train_steps },
+        "parameters": learner.parameter_count(),
+    });
+    runfiles::write_json_atomic(&cfg.run_dir.join("agent-config.json"), &config)?;
     let expect = Expect {
         agents: Some(n),
         copies: Some(spec.copies),
@@ -199,7 +199,7 @@ fn join(cfg: &NodeConfig, info: &RunInfo) -> Result<(Learner, Expect)> {
         latent_dim: Some(lc.base.hidden),
         ..Default::default()
     };
-    Ok((learner, expect))
+    Ok((learner, expect, config))
 }
 
 /// Restores `learner` from the newest checkpoint in the run folder, if there is one,

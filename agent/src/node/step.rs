@@ -20,6 +20,7 @@ use crate::comm::{discrete_input, latent_input, Heard};
 use crate::learner::{Learner, Observed, UpdateStats};
 use crate::Result;
 use runfiles::metrics::MetricsWriter;
+use runfiles::tensorboard::EventWriter;
 
 /// Training episodes and successes seen in the observations since the last metrics row.
 #[derive(Clone, Copy, Debug, Default)]
@@ -127,6 +128,8 @@ pub(crate) struct Node {
     hidden: usize,
     pub(crate) learner: Learner,
     pub(crate) metrics: MetricsWriter,
+    /// The metrics rows' scalars for TensorBoard, beside metrics.csv.
+    pub(crate) board: EventWriter,
     bus: Arc<dyn AgentBus>,
     /// The mailbox lives in the hub's gate, written by the receive callbacks.
     hub: Arc<Hub>,
@@ -165,18 +168,24 @@ pub(crate) struct Node {
 }
 
 impl Node {
-    /// The node of `learner` in a team of `n`, publishing on `bus`.
+    /// The node of `learner` in a team of `n`, publishing on `bus`; `config` (the
+    /// resolved configuration, as `agent-config.json` holds it) goes into the event file
+    /// as text.
     pub(crate) fn new(
         cfg: &NodeConfig,
         learner: Learner,
         n: usize,
         bus: Arc<dyn AgentBus>,
         hub: Arc<Hub>,
+        config: &serde_json::Value,
     ) -> Result<Self> {
         let mut columns: Vec<String> = vec!["global_step".into(), "update".into()];
         columns.extend(UpdateStats::columns(learner.spec().actions));
         columns.extend(EXTRA_COLUMNS.map(String::from));
         let metrics = MetricsWriter::open(&cfg.run_dir.join("metrics.csv"), columns)?;
+        let mut board = EventWriter::create(&cfg.run_dir)?;
+        let text = serde_json::to_string_pretty(config)?;
+        board.text("config", 0, &format!("```json\n{text}\n```"))?;
         let lc = learner.config().clone();
         let b = learner.spec().copies;
         Ok(Self {
@@ -205,6 +214,7 @@ impl Node {
             },
             learner,
             metrics,
+            board,
             bus,
             hub,
             ckpt_dir: cfg.run_dir.join(protocol::layout::CHECKPOINTS),
@@ -610,6 +620,11 @@ impl Node {
         ];
         row.extend(extra);
         self.metrics.row(&row)?;
+        let named_values = named.iter().map(|(k, v)| (k.as_str(), *v));
+        self.board.scalars(
+            s.global_step,
+            named_values.chain(EXTRA_COLUMNS.iter().copied().zip(extra)),
+        )?;
         let mut values: Vec<(String, f64)> = named;
         values.extend(
             EXTRA_COLUMNS
