@@ -111,6 +111,10 @@ struct ServeArgs {
     /// Folder for episodes.csv and env-stats.json.
     #[arg(long)]
     run_dir: Option<PathBuf>,
+    /// Write copy 0's state (grid, each agent's view, rewards) at every evaluation
+    /// lock-step to this JSON-lines file, for `launcher replay`.
+    #[arg(long, value_name = "PATH")]
+    record_frames: Option<PathBuf>,
     /// The run's communication mode (the agents' --comm), served in the run information:
     /// an agent with another one refuses to join. Unchecked when absent (`launcher up`
     /// always sets it).
@@ -252,6 +256,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         run_dir: a.run_dir.clone(),
         counters_every: Duration::from_millis(250),
         eval_time_limit,
+        record_frames: a.record_frames.clone(),
         build: bus::build_info::current(),
     };
     let cancel = Arc::new(AtomicBool::new(false));

@@ -60,6 +60,9 @@ pub struct ServeConfig {
     pub eval_time_limit: Option<Duration>,
     /// The build of this env server, for `env-stats.json`.
     pub build: BuildInfo,
+    /// Write copy 0's state at every evaluation lock-step to this JSON-lines file
+    /// ([`FrameWriter`]; `launcher replay` draws it).
+    pub record_frames: Option<PathBuf>,
 }
 
 /// What the receive path hands to the step loop.
@@ -352,6 +355,8 @@ struct Core {
     step: u64,
     closing_rounds: u64,
     episodes_out: EpisodeWriter,
+    /// Copy 0's states in evaluation (`--record-frames`).
+    frames: Option<FrameWriter>,
     /// A round closed on the receive thread failed; the step loop returns it.
     failed: Option<Error>,
     fast_rounds: u64,
@@ -370,6 +375,10 @@ impl Core {
             ));
         }
         let episodes_out = EpisodeWriter::open(cfg, n)?;
+        let frames = match &cfg.record_frames {
+            Some(p) => Some(FrameWriter::create(p)?),
+            None => None,
+        };
         let now = Instant::now();
         let train_lock_steps = cfg.train_steps.div_ceil(b as u64);
         let phase = if train_lock_steps > 0 {
@@ -442,6 +451,7 @@ impl Core {
             step: 0,
             closing_rounds: 0,
             episodes_out,
+            frames,
             failed: None,
             fast_rounds: 0,
             slow_rounds: 0,
@@ -463,6 +473,13 @@ impl Core {
 
     /// Opens a round: publishes each agent its own observation.
     fn publish(&mut self, bus: &dyn ServerBus) {
+        if let (Some(f), Phase::Eval) = (&mut self.frames, self.phase) {
+            let (done, success) = (self.dones[0], self.successes[0]);
+            if let Err(e) = f.write(self.step, &self.venv, &self.rewards, done, success) {
+                tracing::warn!(error = %e, "recording a frame failed; no more frames");
+                self.frames = None;
+            }
+        }
         let obs = &mut self.obs;
         for k in 0..self.n {
             obs.step = self.step;
@@ -779,6 +796,9 @@ impl Core {
         self.episodes_out.flush()?;
         self.episodes_out
             .finish(report.train_env_steps, report.eval.as_ref())?;
+        if let Some(f) = &mut self.frames {
+            f.flush()?;
+        }
         if let Some(dir) = &self.cfg.run_dir {
             write_json_atomic(&dir.join("env-stats.json"), &*report)?;
         }
@@ -856,6 +876,76 @@ fn peak_rss_kb() -> u64 {
 fn write_json_atomic<T: Serialize>(path: &std::path::Path, value: &T) -> Result<()> {
     runfiles::write_json_atomic(path, value)?;
     Ok(())
+}
+
+/// One evaluation lock-step of copy 0 as `--record-frames` writes it: one JSON object
+/// per line.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct Frame {
+    /// The evaluation lock-step (0 at the start of the evaluation).
+    pub step: u64,
+    /// The grid as text, one string per row ([`VecEnv::render`]: `#` wall, `.` floor,
+    /// `G` goal, `R`/`B` closed and `r`/`b` open doors, `F` food, digits the agents).
+    pub grid: Vec<String>,
+    /// Each agent's view, one string per row (`?` for cells it cannot see).
+    pub views: Vec<Vec<String>>,
+    /// Each agent's reward of the previous step.
+    pub rewards: Vec<f32>,
+    /// Whether the previous step ended the episode (this grid starts a new one).
+    pub done: bool,
+    /// Whether that episode was a success.
+    pub success: bool,
+}
+
+/// Writes [`Frame`]s of copy 0, one line each.
+struct FrameWriter {
+    out: std::io::BufWriter<std::fs::File>,
+}
+
+impl FrameWriter {
+    fn create(path: &std::path::Path) -> Result<Self> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)?;
+        }
+        Ok(Self {
+            out: std::io::BufWriter::new(std::fs::File::create(path)?),
+        })
+    }
+
+    fn write(
+        &mut self,
+        step: u64,
+        venv: &VecEnv,
+        rewards: &[Vec<f32>],
+        done: bool,
+        success: bool,
+    ) -> Result<()> {
+        use std::io::Write;
+        let lines = |t: String| t.lines().map(str::to_owned).collect::<Vec<_>>();
+        let frame = Frame {
+            step,
+            grid: lines(venv.render(0)),
+            views: (0..rewards.len())
+                .map(|k| lines(venv.render_view(0, k)))
+                .collect(),
+            rewards: rewards
+                .iter()
+                .map(|r| r.first().copied().unwrap_or(0.0))
+                .collect(),
+            done,
+            success,
+        };
+        let mut line = serde_json::to_string(&frame).map_err(std::io::Error::other)?;
+        line.push('\n');
+        self.out.write_all(line.as_bytes())?;
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        use std::io::Write;
+        self.out.flush()?;
+        Ok(())
+    }
 }
 
 /// `episodes.csv`: one whole row per finished episode; and the team's curve in
@@ -1069,6 +1159,7 @@ mod tests {
             run_dir: None,
             counters_every: Duration::from_millis(250),
             eval_time_limit: None,
+            record_frames: None,
             build: BuildInfo::default(),
         };
         let (tx, rx) = std::sync::mpsc::channel();
