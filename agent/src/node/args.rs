@@ -84,6 +84,10 @@ pub struct Args {
     /// Training env steps FROM..TO of --fault-drop.
     #[arg(long, default_value = "..")]
     pub fault_drop_window: StepWindow,
+    /// At evaluation, write every cluster index this agent sends to
+    /// DIR/messages-agent-<id>.csv (`step,copy,sender,index`; vectors are not written).
+    #[arg(long, value_name = "DIR")]
+    pub record_messages: Option<PathBuf>,
     #[command(flatten)]
     pub cfg: AgentConfig,
     #[command(flatten)]
@@ -139,6 +143,8 @@ pub struct NodeConfig {
     pub centroid_eval: CentroidEval,
     /// Faults injected on purpose.
     pub faults: FaultPlan,
+    /// Where to write the indices sent at evaluation (`--record-messages`).
+    pub record_messages: Option<PathBuf>,
     /// The learner's configuration, before it is resolved for the run's environment.
     pub cfg: AgentConfig,
     /// Where `cfg.comm` came from (for a mismatch with the run's).
@@ -169,6 +175,7 @@ impl Args {
                 drop: self.fault_drop.clamp(0.0, 1.0),
                 drop_window: self.fault_drop_window,
             },
+            record_messages: self.record_messages.clone(),
             cfg: self.cfg.clone(),
             comm_origin,
         }

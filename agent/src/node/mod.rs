@@ -131,6 +131,9 @@ pub fn run(cfg: NodeConfig, bus: Arc<dyn AgentBus>, cancel: &Cancel) -> Result<(
     }
     n.metrics.sync().ok();
     n.board.sync().ok();
+    if let Err(e) = n.flush_recorded() {
+        tracing::error!(agent = me, error = %e, "writing the recorded messages failed");
+    }
     if let Err(e) = n.write_counters() {
         tracing::error!(agent = me, error = %e, "writing counters.json failed");
     }

@@ -2,6 +2,7 @@
 //! the action and the message out; skipped observations; the metrics row after an
 //! update; checkpoints and `counters.json`. Runs on whichever thread holds the turn.
 
+use std::io::Write;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
@@ -145,6 +146,9 @@ pub(crate) struct Node {
     announce_centres: bool,
     faults: FaultPlan,
     fault_rng: rand_pcg::Pcg64,
+    /// `--record-messages`: the folder, and the file once the evaluation began.
+    record_dir: Option<PathBuf>,
+    recorded: Option<std::io::BufWriter<std::fs::File>>,
     out: Outbox,
     msg_in: Vec<f32>,
     /// The message input of truncated copies' final observations (what was heard before
@@ -228,6 +232,8 @@ impl Node {
             fault_rng: rand_pcg::Pcg64::seed_from_u64(
                 cfg.seed.wrapping_mul(7919).wrapping_add(cfg.id as u64),
             ),
+            record_dir: cfg.record_messages.clone(),
+            recorded: None,
             in_eval: false,
             trained: false,
             saved_update: None,
@@ -358,6 +364,15 @@ impl Node {
         self.learner.discard_rollout();
         self.checkpoint()?;
         tracing::info!(agent = self.me, step = t, "evaluating (no learning)");
+        if let Some(dir) = &self.record_dir {
+            std::fs::create_dir_all(dir).map_err(|e| crate::Error::at(dir, e))?;
+            let path = dir.join(format!("messages-agent-{}.csv", self.me));
+            let mut f = std::io::BufWriter::new(
+                std::fs::File::create(&path).map_err(|e| crate::Error::at(&path, e))?,
+            );
+            f.write_all(b"step,copy,sender,index\n")?;
+            self.recorded = Some(f);
+        }
         if self.mode == CommMode::Centroid && self.centroid_eval == CentroidEval::Indices {
             if self.learner.codebook().is_some_and(|cb| cb.is_ready()) {
                 self.send_indices = true;
@@ -486,7 +501,7 @@ impl Node {
             self.send_centres(ph);
         }
         self.send_act(t, ph);
-        self.send_message(t, ph, dropped);
+        self.send_message(t, ph, dropped)?;
         if let Some(s) = stats {
             self.after_update(&s, tally)?;
         }
@@ -526,9 +541,18 @@ impl Node {
         c.act_bytes += out.buf.len() as u64;
     }
 
+    /// Flushes the recorded messages, if any.
+    pub(crate) fn flush_recorded(&mut self) -> Result<()> {
+        if let Some(f) = &mut self.recorded {
+            f.flush()?;
+        }
+        Ok(())
+    }
+
     /// This step's message: indices on the discrete topic, vectors on the latent one, or
-    /// nothing (no channel, or lost on purpose).
-    fn send_message(&mut self, t: u64, ph: usize, dropped: bool) {
+    /// nothing (no channel, or lost on purpose); at evaluation with `--record-messages`
+    /// the indices also go to the file.
+    fn send_message(&mut self, t: u64, ph: usize, dropped: bool) -> Result<()> {
         let discrete = match self.mode {
             CommMode::Centroid => Some(self.send_indices),
             m if m.discrete() => Some(true),
@@ -547,6 +571,14 @@ impl Node {
                 self.bus.put(Topic::Msg, &out.buf);
                 c.msg_payloads += 1;
                 c.msg_bytes += out.buf.len() as u64;
+                // After the put: the file is off the lock-step's critical path.
+                if let Some(f) = self.recorded.as_mut().filter(|_| ph == 1) {
+                    let mut rows = String::with_capacity(16 * out.msg.indices.len());
+                    for (copy, index) in out.msg.indices.iter().enumerate() {
+                        rows.push_str(&format!("{t},{copy},{},{index}\n", self.me));
+                    }
+                    f.write_all(rows.as_bytes())?;
+                }
             }
             Some(false) => {
                 out.latent.step = t;
@@ -559,6 +591,7 @@ impl Node {
             }
             None => {}
         }
+        Ok(())
     }
 
     /// `counters.json`: what this agent sent and heard, per phase, and its peak memory.
