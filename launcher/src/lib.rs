@@ -13,6 +13,7 @@ pub mod faults;
 pub mod paper;
 pub mod progress;
 pub mod records;
+pub mod replay;
 pub mod report;
 pub mod run;
 pub mod settings;

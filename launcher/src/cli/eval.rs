@@ -1,6 +1,9 @@
 //! `launcher eval`: evaluate the trained agents of a run folder.
 
+use std::path::Path;
+
 use super::*;
+use crate::summary::Summary;
 
 #[derive(clap::Args)]
 pub(super) struct EvalArgs {
@@ -25,58 +28,17 @@ pub(super) struct EvalArgs {
 }
 
 pub(super) fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
-    let path = a.run_dir.join("config.json");
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "reading {}: is {} a run folder of `launcher up`?",
-            path.display(),
-            a.run_dir.display()
-        )
-    })?;
-    let trained: RunConfig =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-    if a.episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
-    check_checkpoints(&trained)?;
-    let eval_dir = a.run_dir.join(format!("eval-{}", chrono_like_now()));
-    std::fs::create_dir_all(&eval_dir)?;
-    // Agents read their checkpoints from the trained run's agent folders.
-    let mut cfg = trained.clone();
-    cfg.run_id = run_id(&eval_dir);
-    cfg.steps = 0;
-    cfg.eval_episodes = a.episodes;
-    cfg.resume = true;
-    // Evaluation never updates: its agents need no GPU, whatever the training used (a
-    // user's own --agent-arg=--device=… after this one still wins).
-    cfg.agent_args.push("--device=cpu".into());
-    cfg.agent_args.extend(a.agent_args.iter().cloned());
-    // Faults belong to the training run, not to its evaluation; the build is this one.
-    cfg.faults = Default::default();
-    cfg.build = bus::build_info::current();
-    cfg.listen = endpoint()?;
-    cfg.agent_listen = (0..cfg.agents).map(|_| endpoint()).collect::<Result<_>>()?;
-    if let Some(d) = a.bin_dir {
-        cfg.bin_dir = d;
-    } else {
-        cfg.bin_dir = run::default_bin_dir()?;
-    }
-    // The env server writes its files into the eval folder; agents keep their own folders.
-    cfg.env_out = Some(eval_dir.clone());
-    summary::write_json(&eval_dir.join("config.json"), &cfg)?;
-    let start = Instant::now();
-    let outcome = run_with_progress(&cfg, cancel, a.quiet || a.json)?;
-    if outcome == Outcome::Interrupted {
-        std::process::exit(130);
-    }
-    let mut report_cfg = cfg.clone();
-    report_cfg.run_dir = eval_dir.clone();
-    let mut s = summary::write(&report_cfg, start.elapsed().as_secs_f64())?;
-    // The agents wrote their evaluation counters into their own (trained) folders.
-    if let Some(bw) = summary::bandwidth(&cfg) {
-        s.bandwidth = Some(bw);
-        summary::write_json(&eval_dir.join("summary.json"), &s)?;
-    }
+    let run = EvalRun {
+        episodes: a.episodes,
+        agent_args: a.agent_args,
+        env_args: Vec::new(),
+        seed: None,
+        bin_dir: a.bin_dir,
+        quiet: a.quiet || a.json,
+        prefix: "eval",
+        copies: None,
+    };
+    let (_, s) = run.run(&a.run_dir, cancel)?;
     let e = s
         .eval
         .clone()
@@ -87,6 +49,115 @@ pub(super) fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         println!("{}", summary::table(&s));
     }
     Ok(())
+}
+
+/// An evaluation of a trained run: its agents from their checkpoints (read-only), in a
+/// new folder `<run>/<prefix>-<time>` for the env server's files.
+pub(super) struct EvalRun {
+    pub(super) episodes: u64,
+    /// Extra arguments for every agent, after the run's own.
+    pub(super) agent_args: Vec<String>,
+    /// Extra arguments for the env server, after the run's own.
+    pub(super) env_args: Vec<String>,
+    /// The environments' seed (the run's own when `None`).
+    pub(super) seed: Option<u64>,
+    pub(super) bin_dir: Option<PathBuf>,
+    pub(super) quiet: bool,
+    pub(super) prefix: &'static str,
+    /// Env copies B [default: the run's].
+    pub(super) copies: Option<usize>,
+}
+
+impl EvalRun {
+    /// The folder the evaluation will write (made here).
+    pub(super) fn folder(&self, run_dir: &Path) -> Result<PathBuf> {
+        let dir = run_dir.join(format!("{}-{}", self.prefix, chrono_like_now()));
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        Ok(dir)
+    }
+
+    /// Runs it into a new folder; returns the folder and its summary.
+    pub(super) fn run(
+        &self,
+        run_dir: &Path,
+        cancel: &Arc<AtomicBool>,
+    ) -> Result<(PathBuf, Summary)> {
+        let trained = self.trained(run_dir)?;
+        let eval_dir = self.folder(run_dir)?;
+        let s = self.run_in(&trained, &eval_dir, cancel)?;
+        Ok((eval_dir, s))
+    }
+
+    /// The trained run's configuration, once it is known that it can be evaluated (so
+    /// that nothing is created for a run that cannot).
+    pub(super) fn trained(&self, run_dir: &Path) -> Result<RunConfig> {
+        let path = run_dir.join("config.json");
+        let trained = RunConfig::read(run_dir).with_context(|| {
+            format!(
+                "reading {}: is {} a run folder of `launcher up`?",
+                path.display(),
+                run_dir.display()
+            )
+        })?;
+        if self.episodes == 0 {
+            bail!("--episodes must be at least 1");
+        }
+        check_checkpoints(&trained)?;
+        Ok(trained)
+    }
+
+    /// Runs it with the env server's files in `eval_dir`; `trained` from
+    /// [`EvalRun::trained`].
+    pub(super) fn run_in(
+        &self,
+        trained: &RunConfig,
+        eval_dir: &Path,
+        cancel: &Arc<AtomicBool>,
+    ) -> Result<Summary> {
+        // Agents read their checkpoints from the trained run's agent folders.
+        let mut cfg = trained.clone();
+        cfg.run_id = run_id(eval_dir);
+        cfg.steps = 0;
+        cfg.eval_episodes = self.episodes;
+        cfg.resume = true;
+        if let Some(seed) = self.seed {
+            cfg.seed = seed;
+        }
+        if let Some(copies) = self.copies {
+            cfg.copies = copies;
+        }
+        // Evaluation never updates: its agents need no GPU, whatever the training used (a
+        // user's own --agent-arg=--device=… after this one still wins).
+        cfg.agent_args.push("--device=cpu".into());
+        cfg.agent_args.extend(self.agent_args.iter().cloned());
+        cfg.env_args.extend(self.env_args.iter().cloned());
+        // Faults belong to the training run, not to its evaluation; the build is this one.
+        cfg.faults = Default::default();
+        cfg.build = bus::build_info::current();
+        cfg.listen = endpoint()?;
+        cfg.agent_listen = (0..cfg.agents).map(|_| endpoint()).collect::<Result<_>>()?;
+        cfg.bin_dir = match &self.bin_dir {
+            Some(d) => d.clone(),
+            None => run::default_bin_dir()?,
+        };
+        // The env server writes its files into the eval folder; agents keep their own folders.
+        cfg.env_out = Some(eval_dir.to_path_buf());
+        summary::write_json(&eval_dir.join("config.json"), &cfg)?;
+        let start = Instant::now();
+        let outcome = run_with_progress(&cfg, cancel, self.quiet)?;
+        if outcome == Outcome::Interrupted {
+            std::process::exit(130);
+        }
+        let mut report_cfg = cfg.clone();
+        report_cfg.run_dir = eval_dir.to_path_buf();
+        let mut s = summary::write(&report_cfg, start.elapsed().as_secs_f64())?;
+        // The agents wrote their evaluation counters into their own (trained) folders.
+        if let Some(bw) = summary::bandwidth(&cfg) {
+            s.bandwidth = Some(bw);
+            summary::write_json(&eval_dir.join("summary.json"), &s)?;
+        }
+        Ok(s)
+    }
 }
 
 /// Refuses to evaluate a run in which an agent has no checkpoint: its process would

@@ -21,10 +21,12 @@ use protocol::Keys;
 
 mod eval;
 mod grid;
+mod replay;
 mod up;
 
 use eval::EvalArgs;
 use grid::{CompactArgs, ExperimentArgs};
+use replay::ReplayArgs;
 use up::{endpoint, run_id, ExtraArgs, FaultArgs, UpArgs};
 
 #[derive(Parser)]
@@ -44,6 +46,9 @@ enum Command {
     Up(Box<UpArgs>),
     /// Evaluate the trained agents of a run folder (each in its own process, no learning).
     Eval(EvalArgs),
+    /// Let the trained agents of a run play a few episodes (separate processes,
+    /// read-only checkpoints) and draw them: an animated GIF and PNG frames.
+    Replay(ReplayArgs),
     /// Run a grid of environments × communication modes × seeds (each cell a real
     /// multi-process run), resumably, and write results.md/.csv/.json and the curves.
     Experiment(Box<ExperimentArgs>),
@@ -76,6 +81,7 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Up(a) => up::up(*a, &cancel),
         Command::Eval(a) => eval::eval(a, &cancel),
+        Command::Replay(a) => replay::replay(a, &cancel),
         Command::Experiment(a) => grid::experiment(*a, &cancel),
         Command::Compact(a) => grid::compact(&a),
         // --- launcher bench ---
