@@ -34,8 +34,10 @@ case "$cmd" in
         # dependencies change the features of shared ones, so a binaries-only build would
         # compile zenoh and its tree a second time for the tests.
         cargo build --release --workspace --all-targets
-        # TensorBoard's own reader checks the event files (tests/tests/tensorboard.rs).
+        # TensorBoard's own reader checks the event files (tests/tests/tensorboard.rs);
+        # a Python agent takes a seat in a Rust team (tests/tests/mixed_team.rs).
         ensure_tensorboard
+        ensure_pyclient
         log=$(mktemp)
         trap 'rm -f "$log"' EXIT
         set +e

@@ -10,6 +10,7 @@ set -euo pipefail
 
 TORCH_VERSION=2.13.0
 TENSORBOARD_VERSION=2.22.0
+ZENOH_PY_VERSION=1.10.2
 CLUSTERCOMM_CACHE=${CLUSTERCOMM_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/clustercomm}
 CLUSTERCOMM_TORCH=${CLUSTERCOMM_TORCH:-cpu}
 CLUSTERCOMM_PYTHON=${CLUSTERCOMM_PYTHON:-python3}
@@ -87,6 +88,24 @@ ensure_tensorboard() {
     fi
     export CLUSTERCOMM_TB_PYTHON="$venv/bin/python"
     export CLUSTERCOMM_TB="$venv/bin/tensorboard"
+}
+
+# ensure_pyclient: a venv with eclipse-zenoh from PyPI (the version of the Rust side), for
+# the test that seats a Python agent in a Rust team; exports CLUSTERCOMM_PYCLIENT_PYTHON.
+# The clustercomm package itself is used from python/ (PYTHONPATH), not installed.
+ensure_pyclient() {
+    local venv="$CLUSTERCOMM_CACHE/pyclient-zenoh-$ZENOH_PY_VERSION"
+    if [ ! -f "$venv/.complete" ]; then
+        command -v "$CLUSTERCOMM_PYTHON" >/dev/null || {
+            log "error: $CLUSTERCOMM_PYTHON not found; install Python 3 (apt-get install python3-venv)"; return 1; }
+        log "installing eclipse-zenoh $ZENOH_PY_VERSION from PyPI into $venv (once)"
+        rm -rf "$venv"
+        mkdir -p "$CLUSTERCOMM_CACHE"
+        "$CLUSTERCOMM_PYTHON" -m venv "$venv"
+        "$venv/bin/pip" install -q "eclipse-zenoh==$ZENOH_PY_VERSION"
+        touch "$venv/.complete"
+    fi
+    export CLUSTERCOMM_PYCLIENT_PYTHON="$venv/bin/python"
 }
 
 ensure_rust() {
