@@ -11,6 +11,7 @@ set -euo pipefail
 TORCH_VERSION=2.13.0
 TENSORBOARD_VERSION=2.22.0
 ZENOH_PY_VERSION=1.10.2
+PETTINGZOO_VERSION=1.25.0
 CLUSTERCOMM_CACHE=${CLUSTERCOMM_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/clustercomm}
 CLUSTERCOMM_TORCH=${CLUSTERCOMM_TORCH:-cpu}
 CLUSTERCOMM_PYTHON=${CLUSTERCOMM_PYTHON:-python3}
@@ -90,19 +91,21 @@ ensure_tensorboard() {
     export CLUSTERCOMM_TB="$venv/bin/tensorboard"
 }
 
-# ensure_pyclient: a venv with eclipse-zenoh from PyPI (the version of the Rust side), for
-# the test that seats a Python agent in a Rust team; exports CLUSTERCOMM_PYCLIENT_PYTHON.
-# The clustercomm package itself is used from python/ (PYTHONPATH), not installed.
+# ensure_pyclient: a venv with eclipse-zenoh (the version of the Rust side) and PettingZoo
+# from PyPI, for the tests that seat a Python agent in a Rust team and run PettingZoo's
+# API test over the bus; exports CLUSTERCOMM_PYCLIENT_PYTHON. The clustercomm package
+# itself is used from python/ (PYTHONPATH), not installed.
 ensure_pyclient() {
-    local venv="$CLUSTERCOMM_CACHE/pyclient-zenoh-$ZENOH_PY_VERSION"
+    local venv="$CLUSTERCOMM_CACHE/pyclient-zenoh-$ZENOH_PY_VERSION-pettingzoo-$PETTINGZOO_VERSION"
     if [ ! -f "$venv/.complete" ]; then
         command -v "$CLUSTERCOMM_PYTHON" >/dev/null || {
             log "error: $CLUSTERCOMM_PYTHON not found; install Python 3 (apt-get install python3-venv)"; return 1; }
-        log "installing eclipse-zenoh $ZENOH_PY_VERSION from PyPI into $venv (once)"
+        log "installing eclipse-zenoh $ZENOH_PY_VERSION and pettingzoo $PETTINGZOO_VERSION from PyPI into $venv (once)"
         rm -rf "$venv"
         mkdir -p "$CLUSTERCOMM_CACHE"
         "$CLUSTERCOMM_PYTHON" -m venv "$venv"
-        "$venv/bin/pip" install -q "eclipse-zenoh==$ZENOH_PY_VERSION"
+        "$venv/bin/pip" install -q "eclipse-zenoh==$ZENOH_PY_VERSION" \
+            "pettingzoo==$PETTINGZOO_VERSION"
         touch "$venv/.complete"
     fi
     export CLUSTERCOMM_PYCLIENT_PYTHON="$venv/bin/python"

@@ -1,6 +1,8 @@
 //! A mixed team: one Rust agent and one Python agent (`python/clustercomm/agent.py`, a
 //! random policy that sends index 0) train and evaluate on ClosedRooms with ClusterComm,
-//! each its own process, talking only over zenoh.
+//! each its own process, talking only over zenoh. And PettingZoo's own API test on the
+//! Python `ParallelEnv` that plays every seat of a real env server
+//! (`python/tests/test_parallel_env.py`).
 //!
 //! Needs the Python of a venv with `eclipse-zenoh` in `CLUSTERCOMM_PYCLIENT_PYTHON`, which
 //! `./run.sh test` installs and sets (`scripts/env.sh`, `ensure_pyclient`); without it the
@@ -108,4 +110,32 @@ fn a_rust_agent_and_a_python_agent_play_closedrooms_to_the_end() {
         scratch.join("agent-0").join("metrics.csv").is_file(),
         "the Rust agent trained"
     );
+}
+
+#[test]
+fn pettingzoo_s_api_test_passes_on_the_env_server_over_the_bus() {
+    let Some(python) = python() else {
+        return;
+    };
+    let _heavy = heavy_lock();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let out = std::process::Command::new(&python)
+        .arg(root.join("python/tests/test_parallel_env.py"))
+        .env("CLUSTERCOMM_ENV_SERVER", env_server_bin())
+        .output()
+        .expect("run python/tests/test_parallel_env.py");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "python/tests/test_parallel_env.py failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for env in ["closedrooms", "lbf"] {
+        assert!(
+            stdout.contains(&format!(
+                "{env}: parallel_api_test passed, seeded replay equal"
+            )),
+            "{stdout}"
+        );
+    }
 }
