@@ -27,6 +27,9 @@ pub enum Error {
     /// A file could not be read or written.
     #[error("io: {0}")]
     Io(#[from] std::io::Error),
+    /// A picture could not be drawn.
+    #[error("drawing: {0}")]
+    Draw(String),
 }
 
 /// Result alias of the env-server library.

@@ -1,7 +1,8 @@
 //! The ClusterComm environment server: a small gridworld engine, the four environments of
 //! the paper ([`envs`]), B copies stepped together ([`vec_env::VecEnv`]), random-policy
-//! rollouts and benchmarks ([`rollout`]), and the lock-step server ([`server`]) that
-//! serves them to agent processes over zenoh.
+//! rollouts and benchmarks ([`rollout`]), the lock-step server ([`server`]) that
+//! serves them to agent processes over zenoh, and pictures of their states
+//! ([`picture`]).
 //!
 //! Everything but [`zenoh_bus`] works in-process without zenoh; a [`server::Server`] takes
 //! its transport as a [`server::ServerBus`] (outgoing) and [`server::Event`]s handed to
@@ -11,6 +12,7 @@ pub mod cli;
 pub mod envs;
 pub mod error;
 pub mod latency;
+pub mod picture;
 pub mod rollout;
 pub mod server;
 pub mod vec_env;

@@ -55,6 +55,9 @@ enum Command {
         /// Random steps to take (the state after each is printed).
         #[arg(long, default_value_t = 0)]
         steps: usize,
+        /// Also draw the last state into this PNG, as `launcher replay` draws its frames.
+        #[arg(long, value_name = "PATH")]
+        png: Option<PathBuf>,
     },
     /// Measure env steps per second with random actions and every observation encoded.
     Bench {
@@ -156,7 +159,12 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
-        Command::Render { env, seed, steps } => render(&env, seed, steps),
+        Command::Render {
+            env,
+            seed,
+            steps,
+            png,
+        } => render(&env, seed, steps, png.as_deref()),
         Command::Bench {
             env,
             copies,
@@ -189,7 +197,7 @@ fn check_copies(copies: usize) -> Result<()> {
     Ok(())
 }
 
-fn render(env: &EnvArgs, seed: u64, steps: usize) -> Result<()> {
+fn render(env: &EnvArgs, seed: u64, steps: usize, png: Option<&std::path::Path>) -> Result<()> {
     use rand::{Rng, SeedableRng};
     let cfg = env.to_config()?;
     let mut v = VecEnv::new(&cfg, 1, seed)?;
@@ -222,6 +230,26 @@ fn render(env: &EnvArgs, seed: u64, steps: usize) -> Result<()> {
             v.dones()[0]
         );
         show(&v, t);
+    }
+    if let Some(path) = png {
+        let frame = env_server::server::Frame {
+            step: steps as u64,
+            grid: v.render(0).lines().map(str::to_owned).collect(),
+            views: (0..spec.agents)
+                .map(|k| v.render_view(0, k).lines().map(str::to_owned).collect())
+                .collect(),
+            rewards: v.rewards().to_vec(),
+            done: false,
+            success: false,
+        };
+        let title = format!("{} · {} agents · seed {seed}", spec.name, spec.agents);
+        let legend = env_server::picture::Legend {
+            title: &title,
+            k: None,
+        };
+        let size = env_server::picture::frame_size(std::slice::from_ref(&frame));
+        env_server::picture::png(&frame, (1, false), &|_, _| None, &legend, size, path)?;
+        println!("drew step {steps} into {}", path.display());
     }
     Ok(())
 }

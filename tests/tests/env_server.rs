@@ -982,3 +982,32 @@ fn rollout_prints_json() {
         "the rollout is not reproducible with the same seed"
     );
 }
+
+#[test]
+fn render_png_draws_the_last_state_of_every_environment() {
+    let scratch = Scratch::new("render-png");
+    let bin = env_server_bin();
+    for env in ["closedrooms", "bottleneck", "redbluedoors", "lbf"] {
+        let path = scratch.join(format!("{env}.png"));
+        let path_s = path.display().to_string();
+        let out = run_cli(
+            &bin,
+            &["render", "--env", env, "--steps", "3", "--png", &path_s],
+            scratch.path(),
+            &format!("render-{env}"),
+        );
+        assert!(out.status.success(), "{env}: {}", out.stderr);
+        assert!(out.stdout.contains("drew step 3"), "{}", out.stdout);
+        let mut decoder = png::Decoder::new(std::fs::File::open(&path).expect("the PNG"));
+        decoder.set_transformations(png::Transformations::EXPAND);
+        let reader = decoder.read_info().expect("a PNG");
+        let info = reader.info();
+        // A grid of 36-pixel cells and the legend's panel beside it.
+        assert!(
+            info.width > 420 + 5 * 36 && info.height >= 5 * 36,
+            "{env}: {}×{}",
+            info.width,
+            info.height
+        );
+    }
+}

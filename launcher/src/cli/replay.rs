@@ -2,7 +2,8 @@
 
 use super::eval::EvalRun;
 use super::*;
-use crate::replay::{self, Legend, SentIndices};
+use crate::replay::{self, SentIndices};
+use env_server::picture::Legend;
 
 #[derive(clap::Args)]
 pub(super) struct ReplayArgs {

@@ -17,7 +17,6 @@
 //! - [`write_all`]: every file above into `OUT`.
 
 use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
 
 use anyhow::{anyhow, bail, Context, Result};
 use bus::BuildInfo;

@@ -3,19 +3,11 @@
 
 use super::*;
 
-pub(crate) const FONT: &str = "sans-serif";
-/// DejaVu Sans (Bitstream Vera license, `assets/DejaVuSans-LICENSE.txt`).
-pub(super) static FONT_BYTES: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
+pub(crate) use env_server::picture::FONT;
 
+/// Registers the embedded font (the env server's, shared with its pictures).
 pub(crate) fn ensure_font() -> Result<()> {
-    static REGISTERED: OnceLock<std::result::Result<(), String>> = OnceLock::new();
-    REGISTERED
-        .get_or_init(|| {
-            plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES)
-                .map_err(|_| "the embedded DejaVu Sans font does not parse".to_owned())
-        })
-        .clone()
-        .map_err(|e| anyhow!(e))
+    env_server::picture::ensure_font().map_err(|e| anyhow!(e))
 }
 
 /// A method's colour, the same in every figure.
