@@ -170,6 +170,42 @@ fn every_payload_has_the_recorded_wire_bytes() {
     });
 }
 
+/// Decodes `bytes` as a `T` and encodes it again: the bytes a Rust receiver accepts.
+fn reencode<T: protocol::Payload>(bytes: &[u8]) -> Vec<u8> {
+    let v: T = protocol::decode(bytes, &protocol::Expect::default())
+        .unwrap_or_else(|e| panic!("the recorded bytes do not decode: {e}"));
+    encode(&v)
+}
+
+/// The recorded bytes are also what `python/tests/test_wire.py` encodes byte for byte,
+/// so this is Rust's decoder on the Python client's bytes: each decodes, and encodes back
+/// to the same bytes.
+#[test]
+fn every_recorded_payload_decodes_and_encodes_back_to_the_same_bytes() {
+    let recorded = read_json(&golden_dir().join("wire.json"));
+    let recorded = recorded.as_object().expect("wire.json is an object");
+    for (name, hex) in recorded {
+        let hex = hex.as_str().expect("hex strings");
+        let bytes: Vec<u8> = (0..hex.len())
+            .step_by(2)
+            .map(|i| u8::from_str_radix(&hex[i..i + 2], 16).expect("hex digits"))
+            .collect();
+        let again = match name.as_str() {
+            "obs" | "obs_eval" => reencode::<Obs>(&bytes),
+            "act" => reencode::<protocol::Act>(&bytes),
+            "msg_k8" | "msg_k16_silence" => reencode::<Msg>(&bytes),
+            "latent" => reencode::<Latent>(&bytes),
+            "centroids" => reencode::<Centroids>(&bytes),
+            "status" => reencode::<Status>(&bytes),
+            "episodes" => reencode::<EpisodeStats>(&bytes),
+            "run_info" => reencode::<RunInfo>(&bytes),
+            "control" => reencode::<Control>(&bytes),
+            other => panic!("wire.json names an unknown payload `{other}`"),
+        };
+        assert_eq!(again, bytes, "`{name}` does not encode back to its bytes");
+    }
+}
+
 /// Columns of `metrics.csv` that measure the machine, not the learning.
 const TIMINGS: [&str; 3] = ["time/update_ms", "charts/SPS", "time/wall_s"];
 
