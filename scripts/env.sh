@@ -72,42 +72,40 @@ ensure_torch() {
     unset LIBTORCH_USE_PYTORCH
 }
 
-# ensure_tensorboard: a venv with TensorBoard from PyPI, for `./run.sh tensorboard` and
-# for the test that reads the event files back with TensorBoard's own reader; exports
-# CLUSTERCOMM_TB_PYTHON (its python) and CLUSTERCOMM_TB (its tensorboard command).
-ensure_tensorboard() {
-    local venv="$CLUSTERCOMM_CACHE/tensorboard-$TENSORBOARD_VERSION"
+# ensure_venv DIR PACKAGE...: a venv in DIR with PACKAGEs from PyPI, made once (DIR/.complete
+# marks a finished install, so an interrupted one starts over).
+ensure_venv() {
+    local venv=$1
+    shift
     if [ ! -f "$venv/.complete" ]; then
         command -v "$CLUSTERCOMM_PYTHON" >/dev/null || {
             log "error: $CLUSTERCOMM_PYTHON not found; install Python 3 (apt-get install python3-venv)"; return 1; }
-        log "installing tensorboard $TENSORBOARD_VERSION from PyPI into $venv (once)"
+        log "installing $* from PyPI into $venv (once)"
         rm -rf "$venv"
         mkdir -p "$CLUSTERCOMM_CACHE"
         "$CLUSTERCOMM_PYTHON" -m venv "$venv"
-        "$venv/bin/pip" install -q "tensorboard==$TENSORBOARD_VERSION"
+        "$venv/bin/pip" install -q "$@"
         touch "$venv/.complete"
     fi
+}
+
+# ensure_tensorboard: TensorBoard from PyPI, for `./run.sh tensorboard` and for the test
+# that reads the event files back with TensorBoard's own reader; exports
+# CLUSTERCOMM_TB_PYTHON (its python) and CLUSTERCOMM_TB (its tensorboard command).
+ensure_tensorboard() {
+    local venv="$CLUSTERCOMM_CACHE/tensorboard-$TENSORBOARD_VERSION"
+    ensure_venv "$venv" "tensorboard==$TENSORBOARD_VERSION"
     export CLUSTERCOMM_TB_PYTHON="$venv/bin/python"
     export CLUSTERCOMM_TB="$venv/bin/tensorboard"
 }
 
-# ensure_pyclient: a venv with eclipse-zenoh (the version of the Rust side) and PettingZoo
-# from PyPI, for the tests that seat a Python agent in a Rust team and run PettingZoo's
-# API test over the bus; exports CLUSTERCOMM_PYCLIENT_PYTHON. The clustercomm package
-# itself is used from python/ (PYTHONPATH), not installed.
+# ensure_pyclient: eclipse-zenoh (the version of the Rust side) and PettingZoo from PyPI,
+# for the tests that seat a Python agent in a Rust team and run PettingZoo's API test over
+# the bus; exports CLUSTERCOMM_PYCLIENT_PYTHON. The clustercomm package itself is used
+# from python/ (PYTHONPATH), not installed.
 ensure_pyclient() {
     local venv="$CLUSTERCOMM_CACHE/pyclient-zenoh-$ZENOH_PY_VERSION-pettingzoo-$PETTINGZOO_VERSION"
-    if [ ! -f "$venv/.complete" ]; then
-        command -v "$CLUSTERCOMM_PYTHON" >/dev/null || {
-            log "error: $CLUSTERCOMM_PYTHON not found; install Python 3 (apt-get install python3-venv)"; return 1; }
-        log "installing eclipse-zenoh $ZENOH_PY_VERSION and pettingzoo $PETTINGZOO_VERSION from PyPI into $venv (once)"
-        rm -rf "$venv"
-        mkdir -p "$CLUSTERCOMM_CACHE"
-        "$CLUSTERCOMM_PYTHON" -m venv "$venv"
-        "$venv/bin/pip" install -q "eclipse-zenoh==$ZENOH_PY_VERSION" \
-            "pettingzoo==$PETTINGZOO_VERSION"
-        touch "$venv/.complete"
-    fi
+    ensure_venv "$venv" "eclipse-zenoh==$ZENOH_PY_VERSION" "pettingzoo==$PETTINGZOO_VERSION"
     export CLUSTERCOMM_PYCLIENT_PYTHON="$venv/bin/python"
 }
 

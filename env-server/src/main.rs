@@ -232,16 +232,8 @@ fn render(env: &EnvArgs, seed: u64, steps: usize, png: Option<&std::path::Path>)
         show(&v, t);
     }
     if let Some(path) = png {
-        let frame = env_server::server::Frame {
-            step: steps as u64,
-            grid: v.render(0).lines().map(str::to_owned).collect(),
-            views: (0..spec.agents)
-                .map(|k| v.render_view(0, k).lines().map(str::to_owned).collect())
-                .collect(),
-            rewards: v.rewards().to_vec(),
-            done: false,
-            success: false,
-        };
+        let rewards = v.rewards().to_vec();
+        let frame = env_server::server::Frame::capture(&v, steps as u64, rewards, false, false);
         let title = format!("{} · {} agents · seed {seed}", spec.name, spec.agents);
         let legend = env_server::picture::Legend {
             title: &title,

@@ -897,6 +897,23 @@ pub struct Frame {
     pub success: bool,
 }
 
+impl Frame {
+    /// Copy 0 of `venv` as it is now, with each agent's `rewards` of the previous step.
+    pub fn capture(venv: &VecEnv, step: u64, rewards: Vec<f32>, done: bool, success: bool) -> Self {
+        let lines = |t: String| t.lines().map(str::to_owned).collect::<Vec<_>>();
+        Self {
+            step,
+            grid: lines(venv.render(0)),
+            views: (0..venv.spec().agents)
+                .map(|k| lines(venv.render_view(0, k)))
+                .collect(),
+            rewards,
+            done,
+            success,
+        }
+    }
+}
+
 /// Writes [`Frame`]s of copy 0, one line each.
 struct FrameWriter {
     out: std::io::BufWriter<std::fs::File>,
@@ -921,20 +938,8 @@ impl FrameWriter {
         success: bool,
     ) -> Result<()> {
         use std::io::Write;
-        let lines = |t: String| t.lines().map(str::to_owned).collect::<Vec<_>>();
-        let frame = Frame {
-            step,
-            grid: lines(venv.render(0)),
-            views: (0..rewards.len())
-                .map(|k| lines(venv.render_view(0, k)))
-                .collect(),
-            rewards: rewards
-                .iter()
-                .map(|r| r.first().copied().unwrap_or(0.0))
-                .collect(),
-            done,
-            success,
-        };
+        let rewards = rewards.iter().map(|r| r.first().copied().unwrap_or(0.0));
+        let frame = Frame::capture(venv, step, rewards.collect(), done, success);
         let mut line = serde_json::to_string(&frame).map_err(std::io::Error::other)?;
         line.push('\n');
         self.out.write_all(line.as_bytes())?;
@@ -968,23 +973,42 @@ struct TeamBoard {
     acc: Acc,
 }
 
+/// Tags of an [`EpisodeSummary`]: success rate, episode length, mean return, episodes.
+type SummaryTags = [&'static str; 4];
+const TEAM_TAGS: SummaryTags = [
+    "team/success_rate",
+    "team/episode_length",
+    "team/mean_return",
+    "team/episodes",
+];
+const EVAL_TAGS: SummaryTags = [
+    "eval/success_rate",
+    "eval/episode_length",
+    "eval/mean_return",
+    "eval/episodes",
+];
+
 impl TeamBoard {
+    /// `s` at `env_steps` under `tags`.
+    fn summary(&mut self, env_steps: u64, tags: SummaryTags, s: &EpisodeSummary) -> Result<()> {
+        let values = [
+            s.success_rate,
+            s.mean_steps,
+            s.mean_reward,
+            s.episodes as f64,
+        ];
+        self.events
+            .scalars(env_steps, tags.into_iter().zip(values))?;
+        Ok(())
+    }
+
     /// Writes the current window's means at `env_steps`, if it holds an episode.
     fn point(&mut self, env_steps: u64) -> Result<()> {
         if self.acc.n == 0 {
             return Ok(());
         }
         let s = std::mem::take(&mut self.acc).summary();
-        self.events.scalars(
-            env_steps,
-            [
-                ("team/success_rate", s.success_rate),
-                ("team/episode_length", s.mean_steps),
-                ("team/mean_return", s.mean_reward),
-                ("team/episodes", s.episodes as f64),
-            ],
-        )?;
-        Ok(())
+        self.summary(env_steps, TEAM_TAGS, &s)
     }
 }
 
@@ -1005,8 +1029,7 @@ impl EpisodeWriter {
         }
         writeln!(f, "{header}")?;
         let mut events = runfiles::tensorboard::EventWriter::create(dir)?;
-        let text = serde_json::to_string_pretty(cfg).unwrap_or_default();
-        events.text("config", 0, &format!("```json\n{text}\n```"))?;
+        events.json_text("config", cfg)?;
         let copies = cfg.copies.max(1) as u64;
         let window = (cfg.train_steps / 500).max(copies);
         Ok(Self {
@@ -1062,15 +1085,7 @@ impl EpisodeWriter {
         };
         b.point(train_env_steps)?;
         if let Some(e) = eval {
-            b.events.scalars(
-                train_env_steps,
-                [
-                    ("eval/success_rate", e.success_rate),
-                    ("eval/episode_length", e.mean_steps),
-                    ("eval/mean_return", e.mean_reward),
-                    ("eval/episodes", e.episodes as f64),
-                ],
-            )?;
+            b.summary(train_env_steps, EVAL_TAGS, e)?;
         }
         b.events.sync()?;
         Ok(())

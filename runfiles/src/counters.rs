@@ -45,6 +45,30 @@ pub struct PhaseCounters {
     pub missed_actions: u64,
 }
 
+impl std::ops::Add for PhaseCounters {
+    type Output = Self;
+
+    /// Field by field (both phases of one agent, for example).
+    fn add(self, o: Self) -> Self {
+        Self {
+            steps: self.steps + o.steps,
+            env_steps: self.env_steps + o.env_steps,
+            msg_payloads: self.msg_payloads + o.msg_payloads,
+            msg_bytes: self.msg_bytes + o.msg_bytes,
+            latent_payloads: self.latent_payloads + o.latent_payloads,
+            latent_bytes: self.latent_bytes + o.latent_bytes,
+            centroid_payloads: self.centroid_payloads + o.centroid_payloads,
+            centroid_bytes: self.centroid_bytes + o.centroid_bytes,
+            act_payloads: self.act_payloads + o.act_payloads,
+            act_bytes: self.act_bytes + o.act_bytes,
+            dropped: self.dropped + o.dropped,
+            delayed: self.delayed + o.delayed,
+            silences_received: self.silences_received + o.silences_received,
+            missed_actions: self.missed_actions + o.missed_actions,
+        }
+    }
+}
+
 /// The faults injected into an agent on purpose, as its flags set them.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]

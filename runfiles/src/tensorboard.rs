@@ -209,6 +209,16 @@ impl EventWriter {
         self.summary(step, &[(tag, Value::Text(text))])
     }
 
+    /// `value` as pretty JSON in a code block under `tag` at step 0 (a configuration).
+    pub fn json_text<T: serde::Serialize + ?Sized>(
+        &mut self,
+        tag: &str,
+        value: &T,
+    ) -> io::Result<()> {
+        let json = serde_json::to_string_pretty(value).map_err(io::Error::other)?;
+        self.text(tag, 0, &format!("```json\n{json}\n```"))
+    }
+
     /// Flushes the file to disk.
     pub fn sync(&mut self) -> io::Result<()> {
         self.file.sync_data()

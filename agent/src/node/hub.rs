@@ -62,6 +62,16 @@ pub(crate) struct FastRule {
 }
 
 impl FastRule {
+    /// The rule of `learner` in (or out of) evaluation.
+    pub(crate) fn of(learner: &crate::learner::Learner, in_eval: bool, faults: FaultPlan) -> Self {
+        Self {
+            in_eval,
+            update_due: learner.will_update(true),
+            copies: learner.spec().copies,
+            faults,
+        }
+    }
+
     /// Whether `obs` may run on the receive thread: no update, no switch of phase, no
     /// injected delay (each of those blocks for a while, which the bus's threads must
     /// not).

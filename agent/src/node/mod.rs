@@ -84,17 +84,11 @@ pub fn run(cfg: NodeConfig, bus: Arc<dyn AgentBus>, cancel: &Cancel) -> Result<(
     let n = info.agents as usize;
     let mode = learner.config().base.comm;
     let (k, copies) = (learner.config().k, learner.spec().copies);
-    // The hub starts with a rule the node replaces at its first step.
     let hub = Arc::new(Hub::new(
         me,
         n,
         mode,
-        hub::FastRule {
-            in_eval: false,
-            update_due: learner.will_update(true),
-            copies,
-            faults: cfg.faults,
-        },
+        hub::FastRule::of(&learner, false, cfg.faults),
     ));
     cancel.bind(&hub);
     let node = Arc::new(Mutex::new(Node::new(

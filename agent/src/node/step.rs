@@ -73,22 +73,7 @@ impl Counters {
     /// Both phases together (the metrics rows count from the start of the process).
     fn total(&self) -> PhaseCounters {
         let [a, b] = self.phase;
-        PhaseCounters {
-            steps: a.steps + b.steps,
-            env_steps: a.env_steps + b.env_steps,
-            msg_payloads: a.msg_payloads + b.msg_payloads,
-            msg_bytes: a.msg_bytes + b.msg_bytes,
-            latent_payloads: a.latent_payloads + b.latent_payloads,
-            latent_bytes: a.latent_bytes + b.latent_bytes,
-            centroid_payloads: a.centroid_payloads + b.centroid_payloads,
-            centroid_bytes: a.centroid_bytes + b.centroid_bytes,
-            act_payloads: a.act_payloads + b.act_payloads,
-            act_bytes: a.act_bytes + b.act_bytes,
-            dropped: a.dropped + b.dropped,
-            delayed: a.delayed + b.delayed,
-            silences_received: a.silences_received + b.silences_received,
-            missed_actions: a.missed_actions + b.missed_actions,
-        }
+        a + b
     }
 
     pub(crate) fn count(&mut self, by: Stepper) {
@@ -188,8 +173,7 @@ impl Node {
         columns.extend(EXTRA_COLUMNS.map(String::from));
         let metrics = MetricsWriter::open(&cfg.run_dir.join("metrics.csv"), columns)?;
         let mut board = EventWriter::create(&cfg.run_dir)?;
-        let text = serde_json::to_string_pretty(config)?;
-        board.text("config", 0, &format!("```json\n{text}\n```"))?;
+        board.json_text("config", config)?;
         let lc = learner.config().clone();
         let b = learner.spec().copies;
         Ok(Self {
@@ -248,12 +232,7 @@ impl Node {
 
     /// What the receive thread needs to know to step the next observation itself.
     pub(crate) fn rule(&self) -> FastRule {
-        FastRule {
-            in_eval: self.in_eval,
-            update_due: self.learner.will_update(true),
-            copies: self.learner.spec().copies,
-            faults: self.faults,
-        }
+        FastRule::of(&self.learner, self.in_eval, self.faults)
     }
 
     /// Publishes this agent's state.
@@ -393,8 +372,7 @@ impl Node {
         let b = self.learner.spec().copies;
         let prev = obs.step.checked_sub(1);
         let cut = obs.truncated.contains(&true);
-        let hub = self.hub.clone();
-        let mut gate = lock(&hub.gate);
+        let mut gate = lock(&self.hub.gate);
         if std::mem::take(&mut gate.peer_joined) && self.send_indices {
             tracing::info!(agent = self.me, "a peer joined: sending the centres again");
             self.announce_centres = true;

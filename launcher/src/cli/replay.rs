@@ -27,7 +27,7 @@ pub(super) struct ReplayArgs {
 }
 
 pub(super) fn replay(a: ReplayArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
-    let run = EvalRun {
+    let mut run = EvalRun {
         episodes: a.episodes,
         agent_args: Vec::new(),
         env_args: Vec::new(),
@@ -35,18 +35,14 @@ pub(super) fn replay(a: ReplayArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         bin_dir: a.bin_dir,
         quiet: a.quiet,
         prefix: "replay",
-        copies: None,
+        // One copy: copy 0, the one recorded, plays every episode.
+        copies: Some(1),
     };
     let trained = run.trained(&a.run_dir)?;
     let dir = run.folder(&a.run_dir)?;
     let frames_file = dir.join("frames.jsonl");
-    let run = EvalRun {
-        // One copy: copy 0, the one recorded, plays every episode.
-        copies: Some(1),
-        env_args: vec![format!("--record-frames={}", frames_file.display())],
-        agent_args: vec![format!("--record-messages={}", dir.display())],
-        ..run
-    };
+    run.env_args = vec![format!("--record-frames={}", frames_file.display())];
+    run.agent_args = vec![format!("--record-messages={}", dir.display())];
     let s = run.run_in(&trained, &dir, cancel)?;
     let frames = replay::read_frames(&frames_file)?;
     let sent = SentIndices::read(&dir, trained.agents)?;
