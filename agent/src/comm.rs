@@ -1,45 +1,53 @@
 //! What an agent feeds its message encoder: the other agents' previous messages, one-hot
-//! over K indices plus silence for the discrete modes, vectors plus a silence flag for the
+//! over K indices plus silence for the discrete modes (M one-hots per sender with
+//! `--msg-indices M`), vectors plus a silence flag for the
 //! continuous baselines. A copy whose episode just started hears silence.
 
 use protocol::SILENCE;
 
 use crate::config::CommMode;
 
-/// Length of the message-encoder input for `mode` (0: no message encoder).
-pub fn msg_in_dim(mode: CommMode, agents: usize, k: usize, hidden: usize) -> usize {
+/// Length of the message-encoder input for `mode` (0: no message encoder), with `m`
+/// indices per message in the discrete modes.
+pub fn msg_in_dim(mode: CommMode, agents: usize, k: usize, m: usize, hidden: usize) -> usize {
     let others = agents.saturating_sub(1);
     match mode {
         CommMode::None | CommMode::Random => 0,
-        CommMode::Cluster | CommMode::ClusterSpherical => others * (k + 1),
+        CommMode::Cluster | CommMode::ClusterSpherical => others * m * (k + 1),
         CommMode::Latent | CommMode::Centroid => others * (hidden + 1),
     }
 }
 
-/// Writes the one-hot message input of `copies` copies into `out` (copies × others·(K+1)).
+/// Writes the one-hot message input of `copies` copies into `out`
+/// (copies × others·M·(K+1)): sender by sender, each of its M indices one-hot over K plus
+/// silence.
 ///
 /// `received[j]` holds the indices sent by the j-th other agent (in agent-id order,
-/// skipping oneself), or `None` if nothing arrived in time (silence). `fresh[b]` marks
-/// copies whose episode just started: they hear silence whatever was sent.
+/// skipping oneself; M per copy, copy-major), or `None` if nothing arrived in time
+/// (silence). `fresh[b]` marks copies whose episode just started: they hear silence
+/// whatever was sent.
 pub fn discrete_input(
     out: &mut [f32],
     received: &[Option<&[u8]>],
     fresh: &[bool],
     copies: usize,
     k: usize,
+    m: usize,
 ) {
     let width = k + 1;
-    let row = received.len() * width;
+    let row = received.len() * m * width;
     debug_assert_eq!(out.len(), copies * row);
     out.iter_mut().for_each(|x| *x = 0.0);
     for b in 0..copies {
         for (j, msg) in received.iter().enumerate() {
-            let idx = match msg {
-                Some(m) if !fresh[b] => m.get(b).copied().unwrap_or(SILENCE),
-                _ => SILENCE,
-            };
-            let slot = if (idx as usize) < k { idx as usize } else { k };
-            out[b * row + j * width + slot] = 1.0;
+            for p in 0..m {
+                let idx = match msg {
+                    Some(heard) if !fresh[b] => heard.get(b * m + p).copied().unwrap_or(SILENCE),
+                    _ => SILENCE,
+                };
+                let slot = if (idx as usize) < k { idx as usize } else { k };
+                out[b * row + (j * m + p) * width + slot] = 1.0;
+            }
         }
     }
 }
@@ -99,9 +107,10 @@ mod tests {
 
     #[test]
     fn dims() {
-        assert_eq!(msg_in_dim(CommMode::Cluster, 4, 8, 32), 27);
-        assert_eq!(msg_in_dim(CommMode::Latent, 2, 8, 32), 33);
-        assert_eq!(msg_in_dim(CommMode::None, 4, 8, 32), 0);
+        assert_eq!(msg_in_dim(CommMode::Cluster, 4, 8, 1, 32), 27);
+        assert_eq!(msg_in_dim(CommMode::Cluster, 4, 8, 2, 32), 54);
+        assert_eq!(msg_in_dim(CommMode::Latent, 2, 8, 1, 32), 33);
+        assert_eq!(msg_in_dim(CommMode::None, 4, 8, 1, 32), 0);
     }
 
     #[test]
@@ -109,7 +118,7 @@ mod tests {
         // Two other agents, K = 2, two copies; agent 1 silent, copy 1 fresh.
         let mut out = vec![9.0; 2 * 2 * 3];
         let a: &[u8] = &[1, 0];
-        discrete_input(&mut out, &[Some(a), None], &[false, true], 2, 2);
+        discrete_input(&mut out, &[Some(a), None], &[false, true], 2, 2, 1);
         assert_eq!(
             out,
             vec![
@@ -123,8 +132,23 @@ mod tests {
     fn out_of_range_index_reads_as_silence() {
         let mut out = vec![0.0; 3];
         let a: &[u8] = &[7];
-        discrete_input(&mut out, &[Some(a)], &[false], 1, 2);
+        discrete_input(&mut out, &[Some(a)], &[false], 1, 2, 1);
         assert_eq!(out, vec![0.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn two_indices_per_message_each_get_their_one_hot() {
+        // One other agent, K = 2, M = 2, two copies: copy 0 sends (1, 0), copy 1 (SILENCE, 1).
+        let mut out = vec![9.0; 2 * 2 * 3];
+        let a: &[u8] = &[1, 0, SILENCE, 1];
+        discrete_input(&mut out, &[Some(a)], &[false, false], 2, 2, 2);
+        assert_eq!(
+            out,
+            vec![
+                0.0, 1.0, 0.0, 1.0, 0.0, 0.0, // copy 0: part 0 = 1 | part 1 = 0
+                0.0, 0.0, 1.0, 0.0, 1.0, 0.0, // copy 1: silence | part 1 = 1
+            ]
+        );
     }
 
     #[test]

@@ -29,6 +29,12 @@ pub struct AgentConfig {
     /// Codebook size K [default: 8 for bottleneck and closedrooms, 16 for redbluedoors and lbf].
     #[arg(long)]
     pub k: Option<usize>,
+    /// Indices per message M (cluster and cluster-spherical): z is split into M equal
+    /// parts, each quantised by its own K-Means codebook (product quantisation), so a
+    /// message costs M·⌈log2 K⌉ bits per env copy. 1 is the paper's single index.
+    #[arg(long, default_value_t = 1)]
+    #[serde(default = "one")]
+    pub msg_indices: usize,
     /// Frames stacked in the observation.
     #[arg(long, default_value_t = 3)]
     pub frames: usize,
@@ -111,6 +117,10 @@ pub struct AgentConfig {
     pub device: String,
 }
 
+fn one() -> usize {
+    1
+}
+
 fn cpu() -> String {
     "cpu".into()
 }
@@ -172,6 +182,38 @@ pub struct Resolved {
 }
 
 impl AgentConfig {
+    /// `--msg-indices`: 1 to [`protocol::MAX_MSG_INDICES`], a divisor of `--hidden`, and
+    /// above 1 only where messages are cluster indices.
+    fn check_msg_indices(&self) -> crate::Result<()> {
+        let m = self.msg_indices;
+        let max = protocol::MAX_MSG_INDICES;
+        let fail = |why: String| Err(crate::Error::Config(why));
+        if !(1..=max).contains(&m) {
+            return fail(format!(
+                "--msg-indices must be between 1 and {max}, got {m}"
+            ));
+        }
+        if m > 1 && !self.comm.discrete() {
+            return fail(format!(
+                "--msg-indices {m} splits a cluster index into parts; --comm {} sends {}: \
+                 use --comm cluster or cluster-spherical, or leave --msg-indices at 1",
+                self.comm,
+                if self.comm.communicates() {
+                    "vectors"
+                } else {
+                    "no messages"
+                }
+            ));
+        }
+        if !self.hidden.is_multiple_of(m) {
+            return fail(format!(
+                "--msg-indices {m} must divide --hidden {} (z is split into equal parts)",
+                self.hidden
+            ));
+        }
+        Ok(())
+    }
+
     /// Fills the environment-dependent defaults for environment `env` with `agents` agents.
     pub fn resolve(&self, env: &str, agents: usize) -> crate::Result<Resolved> {
         let small = matches!(env, "bottleneck" | "closedrooms");
@@ -187,6 +229,7 @@ impl AgentConfig {
                 protocol::MAX_K
             )));
         }
+        self.check_msg_indices()?;
         let num_steps = self
             .num_steps
             .unwrap_or_else(|| protocol::defaults::rollout_steps(env));
@@ -404,5 +447,32 @@ mod tests {
         let c = P::try_parse_from(["agent", "--device=cuda", "--device", "cpu"]).unwrap();
         assert_eq!(c.c.device, "cpu");
         assert_eq!(P::parse_from(["agent"]).c.device, "cpu");
+    }
+
+    #[test]
+    fn msg_indices_are_checked() {
+        let with = |comm, m, hidden| AgentConfig {
+            comm,
+            msg_indices: m,
+            hidden,
+            ..AgentConfig::default()
+        };
+        let ok = with(CommMode::Cluster, 4, 32)
+            .resolve("closedrooms", 2)
+            .unwrap();
+        assert_eq!(ok.base.msg_indices, 4);
+        assert!(with(CommMode::ClusterSpherical, 2, 32)
+            .resolve("closedrooms", 2)
+            .is_ok());
+        let err = |c: AgentConfig| c.resolve("closedrooms", 2).unwrap_err().to_string();
+        assert!(err(with(CommMode::Latent, 2, 32)).contains("use --comm cluster"));
+        assert!(err(with(CommMode::Centroid, 2, 32)).contains("--comm centroid sends vectors"));
+        assert!(err(with(CommMode::Cluster, 3, 32)).contains("must divide --hidden 32"));
+        assert!(err(with(CommMode::Cluster, 0, 32)).contains("between 1 and 8"));
+        assert!(err(with(CommMode::Cluster, 9, 36)).contains("between 1 and 8"));
+        // The paper's single index is valid everywhere.
+        assert!(with(CommMode::Latent, 1, 32)
+            .resolve("closedrooms", 2)
+            .is_ok());
     }
 }

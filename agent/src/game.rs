@@ -14,10 +14,12 @@ use crate::learner::{Learner, LearnerSpec, Observed};
 use crate::Result;
 
 /// Trains a speaker and a listener for `updates` PPO updates with `copies` copies, then
-/// returns the listener's success rate over `eval_episodes` evaluation episodes.
+/// returns the listener's success rate over `eval_episodes` evaluation episodes; messages
+/// of the discrete modes carry `msg_indices` indices (`--msg-indices`).
 #[allow(clippy::needless_range_loop)] // k indexes several per-agent arrays at once
 pub fn referential_game(
     mode: CommMode,
+    msg_indices: usize,
     updates: u64,
     copies: usize,
     seed: u64,
@@ -26,6 +28,7 @@ pub fn referential_game(
     let cfg = AgentConfig {
         comm: mode,
         k: Some(4),
+        msg_indices,
         num_steps: Some(16),
         learning_rate: Some(5e-3),
         ..AgentConfig::default()
@@ -87,6 +90,7 @@ pub fn referential_game(
                     &dones,
                     copies,
                     cfg.k,
+                    cfg.base.msg_indices,
                 ),
                 CommMode::Latent | CommMode::Centroid => latent_input(
                     &mut msg[k],
@@ -144,15 +148,21 @@ mod tests {
 
     #[test]
     fn cluster_solves_the_referential_game_and_none_cannot() {
-        let cluster = referential_game(CommMode::Cluster, 60, 16, 7, 400).unwrap();
-        let none = referential_game(CommMode::None, 60, 16, 7, 400).unwrap();
+        let cluster = referential_game(CommMode::Cluster, 1, 60, 16, 7, 400).unwrap();
+        let none = referential_game(CommMode::None, 1, 60, 16, 7, 400).unwrap();
         assert!(cluster >= 0.95, "cluster success {cluster}");
         assert!((0.35..=0.65).contains(&none), "none success {none}");
     }
 
     #[test]
     fn latent_solves_the_referential_game() {
-        let latent = referential_game(CommMode::Latent, 60, 16, 3, 400).unwrap();
+        let latent = referential_game(CommMode::Latent, 1, 60, 16, 3, 400).unwrap();
         assert!(latent >= 0.95, "latent success {latent}");
+    }
+
+    #[test]
+    fn two_indices_per_message_solve_the_referential_game() {
+        let pq = referential_game(CommMode::Cluster, 2, 60, 16, 7, 400).unwrap();
+        assert!(pq >= 0.95, "cluster with --msg-indices 2: success {pq}");
     }
 }

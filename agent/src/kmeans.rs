@@ -284,6 +284,129 @@ fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
 }
 
+/// M codebooks over the M equal parts of a representation (product quantisation,
+/// `--msg-indices M`): a message is M indices, part p's index the nearest centre of
+/// codebook p to the p-th slice of z. With M = 1 it is exactly one [`Codebook`] over the
+/// whole vector.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ProductCodebook {
+    /// One codebook per part, each over `dim / M` entries.
+    pub parts: Vec<Codebook>,
+}
+
+impl ProductCodebook {
+    /// M empty codebooks of `k` centres over the M slices of a `dim`-vector; `None` unless
+    /// M divides `dim`.
+    pub fn new(k: usize, dim: usize, m: usize) -> Option<Self> {
+        (m >= 1 && dim.is_multiple_of(m)).then(|| Self {
+            parts: (0..m).map(|_| Codebook::new(k, dim / m)).collect(),
+        })
+    }
+
+    /// Builds the product from codebooks already made (a checkpoint's); `None` when they
+    /// are empty or differ in K or length.
+    pub fn from_parts(parts: Vec<Codebook>) -> Option<Self> {
+        let first = parts.first()?;
+        let same = parts.iter().all(|p| p.k == first.k && p.dim == first.dim);
+        same.then_some(Self { parts })
+    }
+
+    /// Indices per message M.
+    pub fn m(&self) -> usize {
+        self.parts.len()
+    }
+
+    /// Centres per codebook K.
+    pub fn k(&self) -> usize {
+        self.parts[0].k
+    }
+
+    /// Length of the whole vector (M × part length).
+    pub fn dim(&self) -> usize {
+        self.parts[0].dim * self.parts.len()
+    }
+
+    /// Whether every part has centres yet.
+    pub fn is_ready(&self) -> bool {
+        self.parts.iter().all(Codebook::is_ready)
+    }
+
+    /// The M indices of every row of `data` (n × dim), row-major (row r's part p at
+    /// `r·M + p`), into `out`; silence for a part before its first fit.
+    pub fn assign(&self, data: &[f32], out: &mut Vec<u8>) {
+        if let [one] = self.parts.as_slice() {
+            return one.assign(data, out);
+        }
+        out.clear();
+        let d = self.parts[0].dim;
+        for x in data.chunks_exact(self.dim()) {
+            for (p, cb) in self.parts.iter().enumerate() {
+                let i = cb.nearest(&x[p * d..(p + 1) * d]);
+                out.push(i.map_or(protocol::SILENCE, |c| c as u8));
+            }
+        }
+    }
+
+    /// Absorbs the rows of `data` (n × dim): each part's codebook its slice of every row,
+    /// in part order, from the same random stream.
+    pub fn update<R: Rng>(&mut self, data: &[f32], rng: &mut R) {
+        if let [one] = self.parts.as_mut_slice() {
+            one.update(data, rng);
+            return;
+        }
+        let (dim, d) = (self.dim(), self.parts[0].dim);
+        let mut slice = Vec::with_capacity(data.len() / self.parts.len());
+        for (p, cb) in self.parts.iter_mut().enumerate() {
+            slice.clear();
+            for x in data.chunks_exact(dim) {
+                slice.extend_from_slice(&x[p * d..(p + 1) * d]);
+            }
+            cb.update(&slice, rng);
+        }
+    }
+
+    /// Distinct messages (M-tuples without silence) in `indices` (M per row).
+    pub fn used(&self, indices: &[u8]) -> usize {
+        if let [one] = self.parts.as_slice() {
+            return one.used(indices);
+        }
+        self.tuples(indices).len()
+    }
+
+    /// Entropy (bits) of the distribution of messages (M-tuples, silence excluded).
+    pub fn usage_entropy(&self, indices: &[u8]) -> f64 {
+        if let [one] = self.parts.as_slice() {
+            return one.usage_entropy(indices);
+        }
+        let hist = self.tuples(indices);
+        let n: u64 = hist.values().sum();
+        let mut counts: Vec<u64> = hist.into_values().collect();
+        counts.sort_unstable();
+        counts
+            .iter()
+            .map(|&h| {
+                let p = h as f64 / n as f64;
+                -p * p.log2()
+            })
+            .sum()
+    }
+
+    fn tuples<'a>(&self, indices: &'a [u8]) -> std::collections::HashMap<&'a [u8], u64> {
+        let mut hist = std::collections::HashMap::new();
+        for t in indices.chunks_exact(self.parts.len()) {
+            if t.iter().all(|&i| (i as usize) < self.k()) {
+                *hist.entry(t).or_insert(0) += 1;
+            }
+        }
+        hist
+    }
+
+    /// Centres re-seeded so far, over all parts.
+    pub fn reseeds(&self) -> u64 {
+        self.parts.iter().map(|p| p.reseeds).sum()
+    }
+}
+
 fn on_off(b: bool) -> &'static str {
     if b {
         "on"
@@ -468,5 +591,55 @@ mod tests {
         let mut out = Vec::new();
         cb.assign(&[1.0, 2.0], &mut out);
         assert_eq!(out, vec![protocol::SILENCE]);
+    }
+
+    #[test]
+    fn product_of_one_is_the_plain_codebook() {
+        let mut rng = Pcg64Mcg::seed_from_u64(3);
+        let data: Vec<f32> = (0..64 * 4).map(|_| rng.random::<f32>()).collect();
+        let mut plain = Codebook::new(4, 4);
+        let mut product = ProductCodebook::new(4, 4, 1).unwrap();
+        let (mut r1, mut r2) = (Pcg64Mcg::seed_from_u64(9), Pcg64Mcg::seed_from_u64(9));
+        plain.update(&data, &mut r1);
+        product.update(&data, &mut r2);
+        assert_eq!(product.parts[0], plain);
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        plain.assign(&data, &mut a);
+        product.assign(&data, &mut b);
+        assert_eq!(a, b);
+        assert_eq!(product.usage_entropy(&b), plain.usage_entropy(&a));
+        assert_eq!(product.used(&b), plain.used(&a));
+    }
+
+    #[test]
+    fn product_parts_quantise_their_own_slices() {
+        // Part 0 sees x ∈ {0, 10}, part 1 sees y ∈ {0, 10, 20, 30}: two and four clusters.
+        let mut data = Vec::new();
+        for r in 0..400 {
+            data.extend_from_slice(&[(r % 2) as f32 * 10.0, ((r / 2) % 4) as f32 * 10.0]);
+        }
+        let mut pc = ProductCodebook::new(4, 2, 2).unwrap();
+        assert!(
+            ProductCodebook::new(4, 3, 2).is_none(),
+            "2 does not divide 3"
+        );
+        let mut rng = Pcg64Mcg::seed_from_u64(1);
+        for _ in 0..5 {
+            pc.update(&data, &mut rng);
+        }
+        assert!(pc.is_ready());
+        let mut out = Vec::new();
+        pc.assign(&data, &mut out);
+        assert_eq!(out.len(), 800);
+        // The same x always gets the same part-0 index, distinct x distinct ones.
+        let p0 = |x: usize| out[2 * x];
+        assert_ne!(p0(0), p0(1));
+        assert!((0..400).all(|r| p0(r) == p0(r % 2)));
+        let p1 = |r: usize| out[2 * r + 1];
+        let distinct: std::collections::BTreeSet<u8> = (0..8).map(p1).collect();
+        assert_eq!(distinct.len(), 4);
+        // 8 distinct (x, y) messages, uniform: 3 bits.
+        assert_eq!(pc.used(&out), 8);
+        assert!((pc.usage_entropy(&out) - 3.0).abs() < 1e-9);
     }
 }

@@ -21,7 +21,7 @@ use crate::adam::Adam;
 use crate::comm::msg_in_dim;
 use crate::config::{CommMode, Resolved, RewardNorm};
 use crate::fastnet::ActNet;
-use crate::kmeans::{churn, Codebook};
+use crate::kmeans::{churn, Codebook, ProductCodebook};
 use crate::net::{logprob_entropy, with_torch_rng, NetShape, Policy};
 use crate::ppo::{explained_variance, gae, ppo_losses, LossCoefs, Minibatch, Transitions};
 use crate::sparse::SparseRows;
@@ -268,8 +268,11 @@ pub struct LearnerState {
     pub adam_t: u64,
     /// The agent's random generator.
     pub rng: Pcg64Mcg,
-    /// The codebook (if the mode has one).
+    /// The codebook (if the mode has one); with `--msg-indices M`, that of part 0.
     pub codebook: Option<Codebook>,
+    /// Parts 1 … M−1's codebooks (`--msg-indices M`; empty for the paper's single index).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub more_codebooks: Vec<Codebook>,
     /// Running reward statistics for `--reward-norm`.
     #[serde(default)]
     pub reward_stats: RewardStats,
@@ -338,7 +341,7 @@ pub struct Learner {
     /// The acting copy of `net`, refreshed after every update and restore.
     fast: ActNet,
     opt: Adam,
-    codebook: Option<Codebook>,
+    codebook: Option<ProductCodebook>,
     rng: Pcg64Mcg,
     frames: Vec<f32>,
     /// Where the rollout's bookkeeping stands between observations.
@@ -380,7 +383,8 @@ impl Learner {
         let mode = cfg.base.comm;
         let hidden = cfg.base.hidden;
         let obs_in = cfg.base.frames * spec.obs_dim;
-        let msg_in = msg_in_dim(mode, spec.agents, cfg.k, hidden);
+        let m = cfg.base.msg_indices;
+        let msg_in = msg_in_dim(mode, spec.agents, cfg.k, m, hidden);
         let mut vs = nn::VarStore::new(Device::Cpu);
         let shape = NetShape {
             obs_in: obs_in as i64,
@@ -397,13 +401,20 @@ impl Learner {
         }
         let fast = ActNet::from_vars(&vs.variables(), shape)?;
         let opt = Adam::new(vs.variables().into_iter().collect());
-        let codebook = mode.uses_codebook().then(|| {
-            let mut c = Codebook::new(cfg.k, hidden);
-            c.batch = cfg.base.kmeans_batch.max(1);
-            c.decay = cfg.base.kmeans_decay;
-            c.reseed = cfg.base.kmeans_reseed;
-            c
-        });
+        let codebook = match mode.uses_codebook() {
+            false => None,
+            true => {
+                let mut pc = ProductCodebook::new(cfg.k, hidden, m).ok_or_else(|| {
+                    Error::Config(format!("--msg-indices {m} must divide --hidden {hidden}"))
+                })?;
+                for c in &mut pc.parts {
+                    c.batch = cfg.base.kmeans_batch.max(1);
+                    c.decay = cfg.base.kmeans_decay;
+                    c.reseed = cfg.base.kmeans_reseed;
+                }
+                Some(pc)
+            }
+        };
         let b = spec.copies;
         Ok(Self {
             rng: Pcg64Mcg::seed_from_u64(spec.seed),
@@ -423,7 +434,7 @@ impl Learner {
             global_step: 0,
             episodes: 0,
             actions: vec![0; b],
-            indices: vec![protocol::SILENCE; b],
+            indices: vec![protocol::SILENCE; b * m],
             latent: vec![0.0; b * hidden],
             z: vec![0.0; b * hidden],
             probs: vec![0.0; b * spec.actions],
@@ -468,8 +479,17 @@ impl Learner {
     pub fn global_step(&self) -> u64 {
         self.global_step
     }
-    /// The codebook, if the mode has one.
+    /// The codebook, if the mode has one and sends one index per message (CentroidComm's
+    /// centres; `--msg-indices 1`).
     pub fn codebook(&self) -> Option<&Codebook> {
+        match self.codebook.as_ref().map(|pc| pc.parts.as_slice()) {
+            Some([one]) => Some(one),
+            _ => None,
+        }
+    }
+
+    /// The codebooks of all M parts of a message, if the mode has them.
+    pub fn codebooks(&self) -> Option<&ProductCodebook> {
         self.codebook.as_ref()
     }
     /// Actions chosen at the last step, one per copy.
@@ -779,7 +799,7 @@ impl Learner {
                 }
             }
             CommMode::Centroid => {
-                if let Some(cb) = &self.codebook {
+                if let Some(cb) = self.codebook.as_ref().map(|pc| &pc.parts[0]) {
                     cb.assign(z, &mut self.indices);
                     for c in 0..b {
                         let dst = &mut self.latent[c * h..(c + 1) * h];
@@ -809,7 +829,7 @@ impl Learner {
     fn probe_indices(
         fast: &mut ActNet,
         probe: Option<&SparseRows>,
-        codebook: Option<&Codebook>,
+        codebook: Option<&ProductCodebook>,
     ) -> Option<Vec<u8>> {
         let (probe, cb) = (probe?, codebook?);
         if !cb.is_ready() {
@@ -1007,7 +1027,7 @@ impl Learner {
             index_churn,
             codebook_usage: usage,
             message_entropy: msg_entropy,
-            codebook_reseeds: self.codebook.as_ref().map_or(0.0, |c| c.reseeds as f64),
+            codebook_reseeds: self.codebook.as_ref().map_or(0.0, |c| c.reseeds() as f64),
             update_ms: start.elapsed().as_secs_f64() * 1e3,
         })
     }
@@ -1038,7 +1058,11 @@ impl Learner {
             episodes: self.episodes,
             adam_t: self.opt.t,
             rng: self.rng.clone(),
-            codebook: self.codebook.clone(),
+            codebook: self.codebook.as_ref().map(|pc| pc.parts[0].clone()),
+            more_codebooks: self
+                .codebook
+                .as_ref()
+                .map_or_else(Vec::new, |pc| pc.parts[1..].to_vec()),
             reward_stats: self.reward_stats.clone(),
         };
         (tensors, state)
@@ -1083,11 +1107,21 @@ impl Learner {
             }
             None => None,
         };
-        if let (Some(cb), Some(saved)) = (&self.codebook, &state.codebook) {
-            if cb.k != saved.k || cb.dim != saved.dim {
+        if let (Some(pc), Some(first)) = (&self.codebook, state.codebook) {
+            let mut parts = vec![first];
+            parts.extend(state.more_codebooks);
+            let cb = &pc.parts[0];
+            let saved = &parts[0];
+            if cb.k != saved.k || cb.dim != saved.dim || parts.len() != pc.m() {
                 return Err(Error::Checkpoint(format!(
-                    "codebook K={} dim={} in the checkpoint, this agent needs K={} dim={}",
-                    saved.k, saved.dim, cb.k, cb.dim
+                    "codebook K={} dim={} M={} in the checkpoint, this agent needs K={} dim={} \
+                     M={} (--k, --hidden, --msg-indices)",
+                    saved.k,
+                    saved.dim,
+                    parts.len(),
+                    cb.k,
+                    cb.dim,
+                    pc.m()
                 )));
             }
             // The saved codebook replaces this one, settings and all: flags that differ
@@ -1096,8 +1130,10 @@ impl Learner {
             if !differ.is_empty() {
                 return Err(Error::CodebookSettings(differ));
             }
+            self.codebook = Some(ProductCodebook::from_parts(parts).ok_or_else(|| {
+                Error::Checkpoint("the checkpoint's codebooks differ in K or length".into())
+            })?);
         }
-        self.codebook = state.codebook.or(self.codebook.take());
         self.update = state.update;
         self.global_step = state.global_step;
         self.episodes = state.episodes;
@@ -1183,6 +1219,49 @@ mod tests {
             l.step(&o, &msg, &msg, true).unwrap();
         }
         msg
+    }
+
+    /// `--msg-indices 2`: two indices per copy from two codebooks over the halves of z,
+    /// both saved and restored; a one-index checkpoint keeps its old form.
+    #[test]
+    fn two_part_messages_are_sent_and_their_codebooks_checkpointed() {
+        let pq = |m| AgentConfig {
+            comm: CommMode::Cluster,
+            msg_indices: m,
+            num_steps: Some(8),
+            ..AgentConfig::default()
+        };
+        let mut l = learner_with(pq(2), 0, 1);
+        assert_eq!(
+            l.msg_in(),
+            2 * 9,
+            "one sender, two one-hots over K = 8 and silence"
+        );
+        drive(&mut l, 10);
+        let pc = l.codebooks().unwrap();
+        assert_eq!((pc.m(), pc.k(), pc.dim()), (2, 8, 32));
+        assert!(pc.is_ready(), "fitted at the first update");
+        assert!(l.codebook().is_none(), "no single codebook to share");
+        assert_eq!(l.indices().len(), 3 * 2);
+        assert!(l.indices().iter().all(|&i| i < 8));
+        let (tensors, state) = l.snapshot();
+        assert_eq!(state.more_codebooks.len(), 1);
+        let json = serde_json::to_string(&state).unwrap();
+        let back: LearnerState = serde_json::from_str(&json).unwrap();
+        let mut again = learner_with(pq(2), 0, 5);
+        again.restore(&tensors, back).unwrap();
+        assert_eq!(again.codebooks(), l.codebooks());
+        let mut single = learner_with(pq(1), 0, 1);
+        assert!(
+            single.restore(&tensors, state).is_err(),
+            "M = 1 cannot take M = 2"
+        );
+        drive(&mut single, 10);
+        let json = serde_json::to_string(&single.snapshot().1).unwrap();
+        assert!(
+            !json.contains("more_codebooks"),
+            "the paper's checkpoint form is unchanged"
+        );
     }
 
     /// A resumed codebook keeps its own update settings: `--kmeans-*` flags that differ

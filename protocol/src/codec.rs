@@ -172,6 +172,8 @@ pub struct Expect {
     pub copies: Option<usize>,
     /// Codebook size K.
     pub k: Option<usize>,
+    /// Indices per copy in a discrete message (`--msg-indices`; absent: 1).
+    pub msg_indices: Option<usize>,
     /// Number of actions |A|.
     pub actions: Option<usize>,
     /// Observation length per copy.

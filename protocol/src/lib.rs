@@ -42,6 +42,20 @@ pub const MAX_PAYLOAD: usize = 8 << 20;
 pub const MAX_AGENTS: usize = 64;
 /// Largest number of parallel env copies in a run.
 pub const MAX_COPIES: usize = 4096;
+/// Largest number of indices one agent sends per env copy (`--msg-indices`: product
+/// quantisation of its message into M parts, one codebook each).
+pub const MAX_MSG_INDICES: usize = 8;
+/// Largest number of indices in one discrete message (copies × indices per copy).
+pub const MAX_INDICES: usize = MAX_COPIES * MAX_MSG_INDICES;
+/// Bits of one index into a codebook of `k` centres: ⌈log2 k⌉ (1 for k ≤ 2).
+pub const fn bits_for(k: usize) -> u32 {
+    if k <= 2 {
+        1
+    } else {
+        usize::BITS - (k - 1).leading_zeros()
+    }
+}
+
 /// Steps at or beyond this are refused by every decoder unless the receiver sets its own
 /// bound ([`Expect::max_step`]): 2^32 lock-steps is far beyond any run (2.7·10^11 env steps
 /// at 64 copies), and a forged far-future step must not reach a learner.

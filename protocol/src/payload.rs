@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::codec::{DecodeError, Expect, Kind, Payload};
-use crate::{CommMode, MAX_AGENTS, MAX_COPIES, MAX_K, SILENCE};
+use crate::{CommMode, MAX_AGENTS, MAX_COPIES, MAX_INDICES, MAX_K, SILENCE};
 
 /// Whether the env server is training or evaluating; agents learn only in `Train`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -129,15 +129,17 @@ impl Payload for Act {
     }
 }
 
-/// `cc/<run>/msg/<k>`, **the discrete topic**: a step number and one cluster index per
-/// env copy (or [`SILENCE`]), nothing else. The sender is named by the key. On the wire
-/// the indices are bit-packed at the width their largest value needs (⌈log2 K⌉ bits for a
-/// codebook of K centres), see [`packed`].
+/// `cc/<run>/msg/<k>`, **the discrete topic**: a step number and M cluster indices per
+/// env copy (or [`SILENCE`]), nothing else; M is 1 (the paper) unless the agents run with
+/// `--msg-indices M`. The sender is named by the key. On the wire the indices are
+/// bit-packed at the width their largest value needs (⌈log2 K⌉ bits for a codebook of K
+/// centres, so M·⌈log2 K⌉ bits per copy), see [`packed`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Msg {
     /// The step at which the sender computed these messages.
     pub step: u64,
-    /// One index per copy, < K or [`SILENCE`].
+    /// M indices per copy, copy-major (copy b's part p at `b·M + p`), each < K or
+    /// [`SILENCE`].
     #[serde(with = "packed")]
     pub indices: Vec<u8>,
 }
@@ -150,7 +152,7 @@ pub mod packed {
     use serde::de::Error as _;
     use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-    use crate::{MAX_COPIES, SILENCE};
+    use crate::{MAX_INDICES, SILENCE};
 
     fn bits(x: u32) -> u32 {
         32 - x.leading_zeros()
@@ -240,9 +242,9 @@ pub mod packed {
             return Err(D::Error::custom(format!("bad index code {code:#x}")));
         }
         let count = count as usize;
-        if count > MAX_COPIES {
+        if count > MAX_INDICES {
             return Err(D::Error::custom(format!(
-                "{count} indices (at most {MAX_COPIES})"
+                "{count} indices (at most {MAX_INDICES})"
             )));
         }
         unpack(&bytes, count, (code & 0x0f) as u32, code & 0x10 != 0).ok_or_else(|| {
@@ -259,9 +261,13 @@ impl Payload for Msg {
     const KIND: Kind = Kind::Msg;
     fn validate(&self, e: &Expect) -> Result<(), DecodeError> {
         check_step(self.step, e)?;
-        check_bounded("indices", self.indices.len(), MAX_COPIES)?;
+        check_bounded("indices", self.indices.len(), MAX_INDICES)?;
         if let Some(b) = e.copies {
-            check_len("indices", b, self.indices.len())?;
+            check_len(
+                "indices",
+                b * e.msg_indices.unwrap_or(1),
+                self.indices.len(),
+            )?;
         }
         let k = e.k.unwrap_or(MAX_K);
         if let Some(&bad) = self

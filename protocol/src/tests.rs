@@ -9,6 +9,7 @@ fn expect() -> Expect {
         agents: Some(2),
         copies: Some(3),
         k: Some(8),
+        msg_indices: None,
         actions: Some(5),
         obs_dim: Some(4),
         latent_dim: Some(2),
@@ -196,6 +197,57 @@ fn packed_indices_round_trip_at_every_width_with_silence() {
         decode::<Msg>(&encode(&empty), &Expect::default()).unwrap(),
         empty
     );
+}
+
+#[test]
+fn multi_index_messages_pack_at_m_times_log2_k_bits_per_copy() {
+    // Every (M, K) within the limits: 5 copies of M indices, the largest K − 1, so the
+    // width is ⌈log2 K⌉; the packed bytes are ⌈5·M·⌈log2 K⌉ / 8⌉ and decode back.
+    let copies = 5;
+    for m in 1..=MAX_MSG_INDICES {
+        for k in 2..=MAX_K {
+            let bits = (usize::BITS - (k - 1).leading_zeros()) as usize;
+            assert!(1 << bits >= k && 1 << (bits - 1) < k, "K {k}");
+            let mut v: Vec<u8> = (0..copies * m).map(|i| ((i * 7 + 3) % k) as u8).collect();
+            v[1] = (k - 1) as u8;
+            let msg = Msg {
+                step: 2,
+                indices: v,
+            };
+            let bytes = encode(&msg);
+            let packed = (copies * m * bits).div_ceil(8);
+            // Header 4, step 1, code 1, count 1, byte length 1 (all < 251), the bytes.
+            assert_eq!(bytes.len(), 8 + packed, "M {m} K {k}");
+            assert_eq!(bytes[5] as usize, bits, "M {m} K {k}");
+            let e = Expect {
+                copies: Some(copies),
+                k: Some(k),
+                msg_indices: Some(m),
+                ..Expect::default()
+            };
+            assert_eq!(decode::<Msg>(&bytes, &e).unwrap(), msg, "M {m} K {k}");
+        }
+    }
+}
+
+#[test]
+fn a_message_with_another_number_of_indices_per_copy_is_refused() {
+    let msg = Msg {
+        step: 1,
+        indices: vec![1; 6],
+    };
+    let expect = |m| Expect {
+        copies: Some(3),
+        msg_indices: m,
+        ..Expect::default()
+    };
+    let bytes = encode(&msg);
+    assert!(decode::<Msg>(&bytes, &expect(Some(2))).is_ok());
+    assert!(
+        decode::<Msg>(&bytes, &expect(None)).is_err(),
+        "M = 1 expects 3"
+    );
+    assert!(decode::<Msg>(&bytes, &expect(Some(4))).is_err());
 }
 
 #[test]

@@ -21,6 +21,8 @@ VERSION = 3
 SILENCE = 255
 MAX_PAYLOAD = 8 << 20
 MAX_COPIES = 4096
+MAX_MSG_INDICES = 8
+MAX_INDICES = MAX_COPIES * MAX_MSG_INDICES
 
 KINDS = {
     "obs": 1,
@@ -190,8 +192,8 @@ def pack_indices(indices):
 def unpack_indices(code, count, data):
     if code & ~0x1F:
         raise WireError(f"bad index code {code:#x}")
-    if count > MAX_COPIES:
-        raise WireError(f"{count} indices (at most {MAX_COPIES})")
+    if count > MAX_INDICES:
+        raise WireError(f"{count} indices (at most {MAX_INDICES})")
     w, silence = code & 0x0F, bool(code & 0x10)
     if not 1 <= w <= 8 or len(data) != (count * w + 7) // 8:
         raise WireError(f"{len(data)} bytes do not hold {count} indices of {w} bits")

@@ -95,6 +95,12 @@ pub struct AgentCounters {
     pub copies: usize,
     /// Codebook size K.
     pub k: usize,
+    /// Indices per discrete message M (`--msg-indices`; 1 in older run folders).
+    #[serde(default = "one")]
+    pub msg_indices: usize,
+    /// Length of a latent vector (`--hidden`; 32 in older run folders).
+    #[serde(default = "hidden")]
+    pub hidden: usize,
     /// The training phase.
     pub train: PhaseCounters,
     /// The evaluation phase.
@@ -115,6 +121,21 @@ pub struct AgentCounters {
 }
 
 impl AgentCounters {
+    /// Bits of content one evaluation message carries per env copy: M·⌈log2 K⌉ for the
+    /// cluster modes, 32 per float of a vector (LatentComm; CentroidComm unless it sent
+    /// indices), ⌈log2 K⌉ for CentroidComm's indices, 0 without a channel.
+    pub fn eval_message_bits(&self) -> f64 {
+        let index = protocol::bits_for(self.k) as f64;
+        let vector = 32.0 * self.hidden as f64;
+        match self.comm {
+            Some(CommMode::Cluster | CommMode::ClusterSpherical) => self.msg_indices as f64 * index,
+            Some(CommMode::Latent) => vector,
+            Some(CommMode::Centroid) if self.sent_indices_at_eval => index,
+            Some(CommMode::Centroid) => vector,
+            Some(CommMode::None | CommMode::Random) | None => 0.0,
+        }
+    }
+
     /// The file name: `counters-eval.json` for a process that only evaluated.
     pub fn file_name(eval_only: bool) -> &'static str {
         if eval_only {
@@ -137,6 +158,16 @@ impl AgentCounters {
         let text = std::fs::read_to_string(dir.join(Self::file_name(eval_only))).ok()?;
         serde_json::from_str(&text).ok()
     }
+}
+
+/// The paper's single index, for run folders written before `--msg-indices`.
+fn one() -> usize {
+    1
+}
+
+/// The agents' default `--hidden`, for run folders written before it was recorded.
+fn hidden() -> usize {
+    32
 }
 
 #[cfg(test)]
@@ -180,5 +211,34 @@ mod tests {
             AgentCounters::read(dir.path(), false).unwrap().train.steps,
             3
         );
+    }
+
+    #[test]
+    fn message_bits_follow_the_channel() {
+        let c = |comm, k, m, indices| AgentCounters {
+            comm: Some(comm),
+            k,
+            msg_indices: m,
+            hidden: 32,
+            sent_indices_at_eval: indices,
+            ..Default::default()
+        };
+        assert_eq!(c(CommMode::Cluster, 8, 1, false).eval_message_bits(), 3.0);
+        assert_eq!(
+            c(CommMode::ClusterSpherical, 64, 4, false).eval_message_bits(),
+            24.0
+        );
+        assert_eq!(c(CommMode::Cluster, 2, 2, false).eval_message_bits(), 2.0);
+        assert_eq!(c(CommMode::Latent, 8, 1, false).eval_message_bits(), 1024.0);
+        assert_eq!(c(CommMode::Centroid, 16, 1, true).eval_message_bits(), 4.0);
+        assert_eq!(
+            c(CommMode::Centroid, 16, 1, false).eval_message_bits(),
+            1024.0
+        );
+        assert_eq!(c(CommMode::None, 8, 1, false).eval_message_bits(), 0.0);
+        // An older file: one index, 32-float vectors.
+        let old: AgentCounters = serde_json::from_str(r#"{"comm":"cluster","k":16}"#).unwrap();
+        assert_eq!((old.msg_indices, old.hidden), (1, 32));
+        assert_eq!(old.eval_message_bits(), 4.0);
     }
 }

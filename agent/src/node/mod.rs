@@ -192,6 +192,7 @@ fn join(cfg: &NodeConfig, info: &RunInfo) -> Result<(Learner, Expect, serde_json
         agents: Some(n),
         copies: Some(spec.copies),
         k: Some(lc.k),
+        msg_indices: Some(lc.base.msg_indices),
         obs_dim: Some(spec.obs_dim),
         latent_dim: Some(lc.base.hidden),
         ..Default::default()

@@ -111,6 +111,8 @@ pub(crate) struct Node {
     me: usize,
     mode: CommMode,
     k: usize,
+    /// Indices per discrete message M.
+    msg_indices: usize,
     hidden: usize,
     pub(crate) learner: Learner,
     pub(crate) metrics: MetricsWriter,
@@ -180,6 +182,7 @@ impl Node {
             me: cfg.id,
             mode: lc.base.comm,
             k: lc.k,
+            msg_indices: lc.base.msg_indices,
             hidden: lc.base.hidden,
             msg_in: vec![0.0; learner.msg_in() * b],
             final_msg_in: vec![0.0; learner.msg_in() * b],
@@ -188,7 +191,7 @@ impl Node {
                 buf: Vec::with_capacity(4096),
                 msg: Msg {
                     step: 0,
-                    indices: Vec::with_capacity(b),
+                    indices: Vec::with_capacity(b * lc.base.msg_indices),
                 },
                 latent: Latent {
                     step: 0,
@@ -282,6 +285,7 @@ impl Node {
                 &self.no_fresh,
                 b,
                 self.k,
+                self.msg_indices,
             );
         } else if self.mode.communicates() {
             let none: [Option<Heard<'_>>; protocol::MAX_AGENTS] = [None; protocol::MAX_AGENTS];
@@ -349,7 +353,7 @@ impl Node {
             let mut f = std::io::BufWriter::new(
                 std::fs::File::create(&path).map_err(|e| crate::Error::at(&path, e))?,
             );
-            f.write_all(b"step,copy,sender,index\n")?;
+            f.write_all(messages_header(self.msg_indices).as_bytes())?;
             self.recorded = Some(f);
         }
         if self.mode == CommMode::Centroid && self.centroid_eval == CentroidEval::Indices {
@@ -387,9 +391,10 @@ impl Node {
                     .map(|v| v.as_slice());
             }
             let rec = &heard[..self.others.len()];
-            discrete_input(&mut self.msg_in, rec, &obs.dones, b, self.k);
+            let (k, m) = (self.k, self.msg_indices);
+            discrete_input(&mut self.msg_in, rec, &obs.dones, b, k, m);
             if cut {
-                discrete_input(&mut self.final_msg_in, rec, &self.no_fresh, b, self.k);
+                discrete_input(&mut self.final_msg_in, rec, &self.no_fresh, b, k, m);
             }
             rec.iter().filter(|r| r.is_none()).count()
         } else if self.mode.communicates() {
@@ -552,8 +557,12 @@ impl Node {
                 // After the put: the file is off the lock-step's critical path.
                 if let Some(f) = self.recorded.as_mut().filter(|_| ph == 1) {
                     let mut rows = String::with_capacity(16 * out.msg.indices.len());
-                    for (copy, index) in out.msg.indices.iter().enumerate() {
-                        rows.push_str(&format!("{t},{copy},{},{index}\n", self.me));
+                    for (copy, parts) in out.msg.indices.chunks(self.msg_indices).enumerate() {
+                        rows.push_str(&format!("{t},{copy},{}", self.me));
+                        for index in parts {
+                            rows.push_str(&format!(",{index}"));
+                        }
+                        rows.push('\n');
                     }
                     f.write_all(rows.as_bytes())?;
                 }
@@ -580,6 +589,8 @@ impl Node {
             comm: Some(self.mode),
             copies: self.learner.spec().copies,
             k: self.k,
+            msg_indices: self.msg_indices,
+            hidden: self.hidden,
             train,
             eval,
             centroid_eval: (self.mode == CommMode::Centroid)
@@ -667,4 +678,16 @@ impl Node {
         }
         Ok(())
     }
+}
+
+/// The header of `messages-agent-<id>.csv`: `step,copy,sender,index` for one index per
+/// message, `index_0 … index_{M-1}` for M.
+pub fn messages_header(m: usize) -> String {
+    let mut h = String::from("step,copy,sender");
+    match m {
+        1 => h.push_str(",index"),
+        _ => (0..m).for_each(|p| h.push_str(&format!(",index_{p}"))),
+    }
+    h.push('\n');
+    h
 }
