@@ -124,6 +124,61 @@ pub struct ExperimentConfig {
     pub report_only: bool,
     /// Aggregate runs built from different commits into one cell (else an error).
     pub allow_mixed: bool,
+    /// The channel axes (`--k`, `--msg-indices`): codebook sizes and indices per message
+    /// that the codebook modes' cells range over (empty: the agents' defaults, one cell).
+    pub ks: Vec<usize>,
+    /// Indices per message M of the cluster modes' cells (empty: 1 when `ks` is given).
+    pub msg_indices: Vec<usize>,
+}
+
+impl ExperimentConfig {
+    /// Whether the grid has channel axes (then the frontier is written).
+    pub fn has_channel_axes(&self) -> bool {
+        !self.ks.is_empty() || !self.msg_indices.is_empty()
+    }
+
+    /// The channel points of `comm`'s cells in `env`: K × M for the cluster modes, K for
+    /// CentroidComm (one centroid per message), none for the other modes or without axes.
+    fn channel_points(&self, env: &EnvSpec, comm: CommMode) -> Vec<Option<ChannelPoint>> {
+        if !self.has_channel_axes() || !comm.uses_codebook() {
+            return vec![None];
+        }
+        let ks = match self.ks.as_slice() {
+            [] => vec![protocol::defaults::codebook_size(&env.name)],
+            ks => ks.to_vec(),
+        };
+        let ms = match self.msg_indices.as_slice() {
+            ms if comm.discrete() && !ms.is_empty() => ms.to_vec(),
+            _ => vec![1],
+        };
+        let mut out = Vec::new();
+        for &k in &ks {
+            for &m in &ms {
+                let p = Some(ChannelPoint { k, m });
+                if !out.contains(&p) {
+                    out.push(p);
+                }
+            }
+        }
+        out
+    }
+}
+
+/// One point on the channel axes: codebook size K and indices per message M, so
+/// M·⌈log2 K⌉ bits per agent per env step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ChannelPoint {
+    /// Codebook size K.
+    pub k: usize,
+    /// Indices per message M.
+    pub m: usize,
+}
+
+impl ChannelPoint {
+    /// Bits of content per agent per env step: M·⌈log2 K⌉.
+    pub fn bits(&self) -> u32 {
+        self.m as u32 * protocol::bits_for(self.k)
+    }
 }
 
 /// One cell of the grid.
@@ -135,6 +190,8 @@ pub struct Cell {
     pub comm: CommMode,
     /// Seed.
     pub seed: u64,
+    /// K and M where the grid has channel axes.
+    pub channel: Option<ChannelPoint>,
     /// Training budget (env steps).
     pub steps: u64,
     /// Copies.
@@ -145,7 +202,16 @@ pub struct Cell {
 
 impl Cell {
     fn name(&self) -> String {
-        format!("{}/{}/seed-{}", self.env.dir(), self.comm, self.seed)
+        format!("{}/{}/seed-{}", self.env.dir(), self.method(), self.seed)
+    }
+
+    /// The row of the cell in the tables and its folder: the mode (`cluster`), with K and
+    /// M on channel axes (`cluster-k8-m2`).
+    pub fn method(&self) -> String {
+        match self.channel {
+            Some(p) => format!("{}-k{}-m{}", self.comm, p.k, p.m),
+            None => self.comm.to_string(),
+        }
     }
 
     /// Whether the cell has a finished run that matches this experiment.
@@ -179,7 +245,7 @@ impl Cell {
             bail!("{}: summary.json has no evaluation", self.dir.display());
         }
         let mut r = RunRecord::of(&self.env.label(), &self.dir, &s);
-        r.comm = self.comm.to_string();
+        r.comm = self.method();
         r.seed = self.seed;
         Ok(r)
     }
@@ -202,25 +268,31 @@ pub fn cells(cfg: &ExperimentConfig) -> Vec<Cell> {
     comms.dedup();
     let mut out = Vec::new();
     for env in &cfg.envs {
-        for comm in &comms {
+        for (comm, channel) in comms
+            .iter()
+            .flat_map(|&c| cfg.channel_points(env, c).into_iter().map(move |p| (c, p)))
+        {
             for seed in cfg.seeds.for_cell(&env.label(), comm.as_str()) {
-                out.push(Cell {
+                let mut cell = Cell {
                     env: env.clone(),
-                    comm: *comm,
+                    comm,
                     seed,
+                    channel,
                     steps: cfg
                         .steps
                         .unwrap_or_else(|| default_steps(&env.name, env.agents)),
                     copies: cfg
                         .copies
                         .unwrap_or_else(|| default_copies(&env.name, env.agents)),
-                    dir: cfg
-                        .out
-                        .join("runs")
-                        .join(env.dir())
-                        .join(comm.as_str())
-                        .join(format!("seed-{seed}")),
-                });
+                    dir: PathBuf::new(),
+                };
+                cell.dir = cfg
+                    .out
+                    .join("runs")
+                    .join(env.dir())
+                    .join(cell.method())
+                    .join(format!("seed-{seed}"));
+                out.push(cell);
             }
         }
     }
@@ -384,6 +456,9 @@ pub fn run(cfg: &ExperimentConfig, cancel: &AtomicBool) -> Result<ExperimentRepo
     } else {
         report::write_all(&cfg.out, &records, cfg.allow_mixed)?
     };
+    if cfg.has_channel_axes() && !records.is_empty() {
+        files.extend(report::write_frontier(&cfg.out, &records)?);
+    }
     if cfg.paper && !records.is_empty() {
         let path = cfg.out.join("paper.md");
         report::write_atomic(&path, paper::paper_markdown(&records).as_bytes())?;
@@ -407,7 +482,7 @@ fn check_commits(cfg: &ExperimentConfig, all: &[Cell], todo: &VecDeque<Cell>) ->
         .filter_map(|c| c.record().ok())
         .collect();
     let this = bus::build_info::current();
-    let labels: Vec<String> = todo.iter().map(|c| c.env.label()).collect();
+    let labels: Vec<(String, String)> = todo.iter().map(|c| (c.env.label(), c.method())).collect();
     let runs = finished
         .iter()
         .map(|r| {
@@ -421,7 +496,7 @@ fn check_commits(cfg: &ExperimentConfig, all: &[Cell], todo: &VecDeque<Cell>) ->
         .chain(
             todo.iter()
                 .zip(&labels)
-                .map(|(c, l)| (l.as_str(), c.comm.as_str(), c.seed, this.commit.as_str())),
+                .map(|(c, (l, m))| (l.as_str(), m.as_str(), c.seed, this.commit.as_str())),
         );
     let mixed = report::mixed_cells(runs);
     if mixed.is_empty() {
@@ -464,6 +539,10 @@ fn start(cfg: &ExperimentConfig, cell: &Cell) -> Result<Child> {
         args.extend(["--bin-dir".into(), b.display().to_string()]);
     }
     args.extend(cfg.up_args.iter().cloned());
+    if let Some(p) = cell.channel {
+        args.push(format!("--agent-arg=--k={}", p.k));
+        args.push(format!("--agent-arg=--msg-indices={}", p.m));
+    }
     let log = std::fs::File::create(cell.dir.join("up.log"))?;
     let err = log.try_clone()?;
     Command::new(&cfg.launcher)
@@ -499,6 +578,8 @@ mod tests {
             quiet: true,
             report_only: false,
             allow_mixed: false,
+            ks: vec![],
+            msg_indices: vec![],
         }
     }
 

@@ -273,6 +273,7 @@ mod tests {
             absent_steps: 0,
             silences_received: 0,
             faults: false,
+            channel: None,
         }
     }
 

@@ -51,6 +51,10 @@ pub struct Summary {
     /// What was sent on each topic, per agent (from each agent's `counters.json`).
     #[serde(default)]
     pub bandwidth: Option<Bandwidth>,
+    /// The channel's shape and the content bits of an evaluation message (agent 0's;
+    /// absent in run folders written before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub channel: Option<Channel>,
     /// Injected faults and what they cost (only when faults were given).
     #[serde(default)]
     pub faults: Option<FaultsSummary>,
@@ -132,6 +136,19 @@ pub struct Bandwidth {
     pub copies: usize,
     /// Per agent.
     pub agents: Vec<AgentBandwidth>,
+}
+
+/// The channel of a run: what one message is made of, and what it carries.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct Channel {
+    /// Codebook size K (the agents' `--k`, also where the mode has no codebook).
+    pub k: usize,
+    /// Indices per discrete message M.
+    pub msg_indices: usize,
+    /// Bits of content per agent per env step at evaluation: M·⌈log2 K⌉ for ClusterComm,
+    /// 1024 for LatentComm's 32 floats, 0 for NoComm (framing not counted; the measured
+    /// wire bits are in `bandwidth`).
+    pub bits_per_env_step: f64,
 }
 
 /// One agent's traffic in one phase.
@@ -315,6 +332,13 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
         lockstep_us_p50: r.lockstep.p50_us,
         lockstep_us_p99: r.lockstep.p99_us,
         bandwidth: None,
+        channel: AgentCounters::read(&cfg.run_dir.join("agent-0"), cfg.steps == 0).map(|c| {
+            Channel {
+                k: c.k,
+                msg_indices: c.msg_indices,
+                bits_per_env_step: c.eval_message_bits(),
+            }
+        }),
         faults: None,
         build: cfg.build.clone(),
         binaries: None,
@@ -393,6 +417,7 @@ mod tests {
             lockstep_us_p50: 0.0,
             lockstep_us_p99: 0.0,
             bandwidth: None,
+            channel: None,
             faults: None,
             build: Default::default(),
             binaries: None,

@@ -63,6 +63,42 @@ pub(super) struct ExperimentArgs {
     /// (refused otherwise); results.md then lists each cell's commits.
     #[arg(long)]
     allow_mixed: bool,
+    /// Channel axis: codebook sizes K, comma-separated (e.g. 2,4,8,16,64). Each cluster,
+    /// cluster-spherical and centroid cell becomes one per K, named `<comm>-k<K>-m<M>`;
+    /// with either channel axis the frontier (success against bits per agent per env
+    /// step) is written too [default: the agents' K per env].
+    #[arg(long = "k", value_delimiter = ',', conflicts_with = "preset")]
+    ks: Vec<usize>,
+    /// Channel axis: indices per message M, comma-separated (e.g. 1,2,4), for the cluster
+    /// and cluster-spherical cells (CentroidComm sends one centroid) [default: 1].
+    #[arg(long = "msg-indices", value_delimiter = ',', conflicts_with = "preset")]
+    msg_indices: Vec<usize>,
+}
+
+/// `--k` and `--msg-indices` values within the channel's limits, and not also given to the
+/// agents directly (the axis sets them per cell).
+fn check_channel_axes(a: &ExperimentArgs) -> Result<()> {
+    if let Some(&k) = a.ks.iter().find(|&&k| !(2..=protocol::MAX_K).contains(&k)) {
+        bail!("--k {k}: a codebook has 2 to {} centres", protocol::MAX_K);
+    }
+    let max = protocol::MAX_MSG_INDICES;
+    if let Some(&m) = a.msg_indices.iter().find(|&&m| !(1..=max).contains(&m)) {
+        bail!("--msg-indices {m}: a message has 1 to {max} indices");
+    }
+    for (axis, flag) in [
+        (&a.ks.is_empty(), "--k"),
+        (&a.msg_indices.is_empty(), "--msg-indices"),
+    ] {
+        let given = a
+            .extra
+            .agent_args
+            .iter()
+            .any(|x| x == flag || x.starts_with(&format!("{flag}=")));
+        if !axis && given {
+            bail!("{flag} is a grid axis here; drop --agent-arg={flag} (each cell sets its own)");
+        }
+    }
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -139,6 +175,7 @@ pub(super) fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<
     for e in &envs {
         a.faults.plan(e.agents)?;
     }
+    check_channel_axes(&a)?;
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     let mut up_args = Vec::new();
     for x in &a.extra.agent_args {
@@ -164,6 +201,8 @@ pub(super) fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<
         quiet: a.quiet,
         report_only: a.report_only,
         allow_mixed: a.allow_mixed,
+        ks: a.ks.clone(),
+        msg_indices: a.msg_indices.clone(),
     };
     if !cfg.report_only {
         // Every cell's budget against its rollout, before any cell runs.

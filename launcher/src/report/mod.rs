@@ -33,10 +33,12 @@ use serde::ser::SerializeMap;
 use serde::{Deserialize, Serialize, Serializer};
 
 mod curves;
+mod frontier;
 mod plot;
 mod tables;
 
 pub use curves::*;
+pub use frontier::*;
 pub use plot::*;
 pub use tables::*;
 
@@ -75,6 +77,10 @@ pub struct RunRecord {
     /// Whether the run had a fault plan (`summary.json` "faults").
     #[serde(default)]
     pub faults: bool,
+    /// The channel: K, M and the content bits per agent per env step (`summary.json`
+    /// "channel"; absent for runs recorded before it was).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub channel: Option<crate::summary::Channel>,
 }
 
 impl RunRecord {
@@ -206,6 +212,7 @@ impl RunRecord {
             absent_steps: absent.iter().sum(),
             silences_received: silences,
             faults: s.faults.is_some(),
+            channel: s.channel.clone(),
         }
     }
 }

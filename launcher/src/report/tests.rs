@@ -12,7 +12,7 @@ fn ev(episodes: u64, mean_reward: f64, success_rate: f64, mean_steps: f64) -> Ep
 }
 
 #[allow(clippy::too_many_arguments)]
-fn rec(
+pub(super) fn rec(
     env: &str,
     comm: &str,
     seed: u64,
@@ -36,6 +36,7 @@ fn rec(
         absent_steps: 0,
         silences_received: 0,
         faults: false,
+        channel: None,
     }
 }
 
