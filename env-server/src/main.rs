@@ -27,7 +27,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Serve an environment to agent processes over zenoh, in lock-step.
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Roll out a policy locally (no zenoh) and print the mean reward, success and steps.
     Rollout {
         #[command(flatten)]
@@ -118,6 +118,12 @@ struct ServeArgs {
     /// lock-step to this JSON-lines file, for `launcher replay`.
     #[arg(long, value_name = "PATH")]
     record_frames: Option<PathBuf>,
+    /// Write every copy's ground truth per agent (ClosedRooms: the goal corner;
+    /// RedBlueDoors: whether the red door is open; Bottleneck: the agent's cell, distance
+    /// to the gap and row; LBF: direction and distance of the nearest food) at every
+    /// evaluation lock-step to this CSV file, for `launcher analyze`.
+    #[arg(long, value_name = "PATH")]
+    record_truth: Option<PathBuf>,
     /// The run's communication mode (the agents' --comm), served in the run information:
     /// an agent with another one refuses to join. Unchecked when absent (`launcher up`
     /// always sets it).
@@ -134,7 +140,7 @@ struct ServeArgs {
 fn main() -> Result<()> {
     bus::init_tracing("info,zenoh=warn");
     match Cli::parse().command {
-        Command::Serve(a) => serve(a),
+        Command::Serve(a) => serve(*a),
         Command::Rollout {
             env,
             policy,
@@ -277,6 +283,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         counters_every: Duration::from_millis(250),
         eval_time_limit,
         record_frames: a.record_frames.clone(),
+        record_truth: a.record_truth.clone(),
         build: bus::build_info::current(),
     };
     let cancel = Arc::new(AtomicBool::new(false));

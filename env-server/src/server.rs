@@ -63,6 +63,9 @@ pub struct ServeConfig {
     /// Write copy 0's state at every evaluation lock-step to this JSON-lines file
     /// ([`FrameWriter`]; `launcher replay` draws it).
     pub record_frames: Option<PathBuf>,
+    /// Write every copy's ground truth per agent ([`crate::envs::Env::truth`]) at every
+    /// evaluation lock-step to this CSV file ([`TruthWriter`]; `launcher analyze` reads it).
+    pub record_truth: Option<PathBuf>,
 }
 
 /// What the receive path hands to the step loop.
@@ -357,6 +360,7 @@ struct Core {
     episodes_out: EpisodeWriter,
     /// Copy 0's states in evaluation (`--record-frames`).
     frames: Option<FrameWriter>,
+    truth: Option<TruthWriter>,
     /// A round closed on the receive thread failed; the step loop returns it.
     failed: Option<Error>,
     fast_rounds: u64,
@@ -377,6 +381,10 @@ impl Core {
         let episodes_out = EpisodeWriter::open(cfg, n)?;
         let frames = match &cfg.record_frames {
             Some(p) => Some(FrameWriter::create(p)?),
+            None => None,
+        };
+        let truth = match &cfg.record_truth {
+            Some(p) => Some(TruthWriter::create(p)?),
             None => None,
         };
         let now = Instant::now();
@@ -452,6 +460,7 @@ impl Core {
             closing_rounds: 0,
             episodes_out,
             frames,
+            truth,
             failed: None,
             fast_rounds: 0,
             slow_rounds: 0,
@@ -478,6 +487,12 @@ impl Core {
             if let Err(e) = f.write(self.step, &self.venv, &self.rewards, done, success) {
                 tracing::warn!(error = %e, "recording a frame failed; no more frames");
                 self.frames = None;
+            }
+        }
+        if let (Some(f), Phase::Eval) = (&mut self.truth, self.phase) {
+            if let Err(e) = f.write(self.step, &self.venv) {
+                tracing::warn!(error = %e, "recording the ground truth failed; no more of it");
+                self.truth = None;
             }
         }
         let obs = &mut self.obs;
@@ -799,6 +814,9 @@ impl Core {
         if let Some(f) = &mut self.frames {
             f.flush()?;
         }
+        if let Some(f) = &mut self.truth {
+            f.flush()?;
+        }
         if let Some(dir) = &self.cfg.run_dir {
             write_json_atomic(&dir.join("env-stats.json"), &*report)?;
         }
@@ -943,6 +961,62 @@ impl FrameWriter {
         let mut line = serde_json::to_string(&frame).map_err(std::io::Error::other)?;
         line.push('\n');
         self.out.write_all(line.as_bytes())?;
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        use std::io::Write;
+        self.out.flush()?;
+        Ok(())
+    }
+}
+
+/// Writes the ground truth of every copy and agent at each evaluation lock-step:
+/// `step,copy,agent,<variables>` (the environment's [`crate::envs::Env::truth`] names), the
+/// state each agent observes at that step, so a row joins the message the agent sends in
+/// reply to it (`messages-agent-<k>.csv`: the same step, copy and sender).
+struct TruthWriter {
+    out: std::io::BufWriter<std::fs::File>,
+    header: bool,
+    line: String,
+}
+
+impl TruthWriter {
+    fn create(path: &std::path::Path) -> Result<Self> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)?;
+        }
+        Ok(Self {
+            out: std::io::BufWriter::new(std::fs::File::create(path)?),
+            header: false,
+            line: String::new(),
+        })
+    }
+
+    fn write(&mut self, step: u64, venv: &VecEnv) -> Result<()> {
+        use std::fmt::Write as _;
+        use std::io::Write;
+        let agents = venv.spec().agents;
+        self.line.clear();
+        for copy in 0..venv.copies() {
+            for agent in 0..agents {
+                let vars = venv.truth(copy, agent);
+                if !self.header {
+                    self.line.push_str("step,copy,agent");
+                    for (name, _) in &vars {
+                        let _ = write!(self.line, ",{name}");
+                    }
+                    self.line.push('\n');
+                    self.header = true;
+                }
+                let _ = write!(self.line, "{step},{copy},{agent}");
+                for (_, v) in &vars {
+                    let _ = write!(self.line, ",{v}");
+                }
+                self.line.push('\n');
+            }
+        }
+        self.out.write_all(self.line.as_bytes())?;
         Ok(())
     }
 
@@ -1175,6 +1249,7 @@ mod tests {
             counters_every: Duration::from_millis(250),
             eval_time_limit: None,
             record_frames: None,
+            record_truth: None,
             build: BuildInfo::default(),
         };
         let (tx, rx) = std::sync::mpsc::channel();

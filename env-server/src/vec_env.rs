@@ -220,6 +220,15 @@ impl VecEnv {
         &self.returns
     }
 
+    /// Agent `agent`'s ground truth in copy `copy` ([`crate::envs::Env::truth`]; empty
+    /// for a copy or agent that does not exist).
+    pub fn truth(&self, copy: usize, agent: usize) -> Vec<(&'static str, i64)> {
+        match self.envs.get(copy) {
+            Some(e) if agent < self.spec.agents => e.truth(agent),
+            _ => Vec::new(),
+        }
+    }
+
     /// The whole grid of copy `copy` as text (empty for a copy that does not exist).
     pub fn render(&self, copy: usize) -> String {
         self.envs.get(copy).map(|e| e.render()).unwrap_or_default()

@@ -155,6 +155,18 @@ impl Env for Bottleneck {
     fn render_view(&self, agent: usize) -> String {
         self.grid.render_view(agent)
     }
+
+    /// The agent's own place: `cell` (y·7 + x), `gap_distance` (steps to the bottleneck
+    /// cell (3, 2), walls aside: |x − 3| + |y − 2|) and `row` (1 top room, 2 the gap, 3
+    /// bottom room).
+    fn truth(&self, agent: usize) -> Vec<(&'static str, i64)> {
+        let (x, y) = self.grid.agent_pos(agent);
+        vec![
+            ("cell", (y * WIDTH as i32 + x) as i64),
+            ("gap_distance", ((x - 3).abs() + (y - 2).abs()) as i64),
+            ("row", y as i64),
+        ]
+    }
 }
 
 #[cfg(test)]

@@ -137,6 +137,12 @@ impl Env for ClosedRooms {
     fn render_view(&self, agent: usize) -> String {
         self.grid.render_view(agent)
     }
+
+    /// `goal_corner`: the speaker's goal, 0 on the left, 1 on the right (the same for
+    /// both agents; only the speaker sees it).
+    fn truth(&self, _agent: usize) -> Vec<(&'static str, i64)> {
+        vec![("goal_corner", (self.goal_x > 1) as i64)]
+    }
 }
 
 #[cfg(test)]

@@ -211,6 +211,34 @@ impl Env for Lbf {
     fn render_view(&self, agent: usize) -> String {
         self.grid.render_view(agent)
     }
+
+    /// Where the nearest food lies from the agent (Manhattan distance, ties to the first
+    /// in row-major order): `food_direction`, 3·(sign dy + 1) + (sign dx + 1) (0 up-left
+    /// … 4 on it … 8 down-right), and `food_distance`; both −1 when no food is left.
+    fn truth(&self, agent: usize) -> Vec<(&'static str, i64)> {
+        let (ax, ay) = self.grid.agent_pos(agent);
+        let mut best: Option<(i32, i32, i32)> = None;
+        for y in 0..self.grid.height() {
+            for x in 0..self.grid.width() {
+                if matches!(self.grid.tile(x, y), Tile::Food(_)) {
+                    let d = (x - ax).abs() + (y - ay).abs();
+                    if best.is_none_or(|b| d < b.2) {
+                        best = Some((x - ax, y - ay, d));
+                    }
+                }
+            }
+        }
+        match best {
+            Some((dx, dy, d)) => vec![
+                (
+                    "food_direction",
+                    (3 * (dy.signum() + 1) + dx.signum() + 1) as i64,
+                ),
+                ("food_distance", d as i64),
+            ],
+            None => vec![("food_direction", -1), ("food_distance", -1)],
+        }
+    }
 }
 
 #[cfg(test)]

@@ -334,6 +334,10 @@ pub trait Env: Send {
     fn render(&self) -> String;
     /// `agent`'s view as text, hidden cells as `?`.
     fn render_view(&self, agent: usize) -> String;
+    /// The ground-truth variables a message of `agent` may be about, at this state:
+    /// `(name, value)` in a fixed order (what `launcher analyze` measures the mutual
+    /// information against; see each environment's list in docs/ENVIRONMENTS.md).
+    fn truth(&self, agent: usize) -> Vec<(&'static str, i64)>;
 }
 
 /// Builds one copy of the configured environment, ready to step (it is reset with a
@@ -467,6 +471,55 @@ mod tests {
             ..base
         };
         assert!(cfg.validate().is_ok());
+    }
+
+    /// Each environment names its ground truth and its values follow the state: the
+    /// goal corner takes both values over resets, the Bottleneck agent starts 3 steps
+    /// from the gap, the LBF food is within the field.
+    #[test]
+    fn ground_truth_follows_the_state() {
+        let mut rng = test_util::rng(5);
+        let mut names = |name, agents| {
+            let mut env = make(&EnvConfig::new(name, Some(agents)).unwrap()).unwrap();
+            env.reset(&mut rng);
+            (0..agents)
+                .map(|k| env.truth(k).iter().map(|v| v.0).collect::<Vec<_>>())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(names(EnvName::ClosedRooms, 2)[0], ["goal_corner"]);
+        assert_eq!(names(EnvName::RedBlueDoors, 2)[1], ["red_open"]);
+        assert_eq!(
+            names(EnvName::Bottleneck, 4)[3],
+            ["cell", "gap_distance", "row"]
+        );
+        assert_eq!(
+            names(EnvName::Lbf, 2)[0],
+            ["food_direction", "food_distance"]
+        );
+        let cfg = EnvConfig::new(EnvName::ClosedRooms, None).unwrap();
+        let mut env = make(&cfg).unwrap();
+        let mut seen = [false; 2];
+        for _ in 0..40 {
+            env.reset(&mut rng);
+            let t = env.truth(0);
+            assert_eq!(t, env.truth(1), "one goal for both agents");
+            seen[t[0].1 as usize] = true;
+        }
+        assert_eq!(seen, [true, true]);
+        let mut env = make(&EnvConfig::new(EnvName::Bottleneck, Some(2)).unwrap()).unwrap();
+        env.reset(&mut rng);
+        // Agent 0 starts at (1, 1): cell 8, |1 − 3| + |1 − 2| = 3 from the gap, row 1.
+        assert_eq!(
+            env.truth(0),
+            vec![("cell", 8), ("gap_distance", 3), ("row", 1)]
+        );
+        let mut env = make(&EnvConfig::new(EnvName::Lbf, None).unwrap()).unwrap();
+        for _ in 0..20 {
+            env.reset(&mut rng);
+            let t = env.truth(1);
+            assert!((0..9).contains(&t[0].1) && t[0].1 != 4, "{t:?}");
+            assert!((1..=14).contains(&t[1].1), "{t:?}");
+        }
     }
 
     #[test]

@@ -199,6 +199,11 @@ impl Env for RedBlueDoors {
     fn render_view(&self, agent: usize) -> String {
         self.grid.render_view(agent)
     }
+
+    /// `red_open`: whether the red door is open (1) or closed (0).
+    fn truth(&self, _agent: usize) -> Vec<(&'static str, i64)> {
+        vec![("red_open", self.is_open(self.red) as i64)]
+    }
 }
 
 #[cfg(test)]
