@@ -231,6 +231,16 @@ fn binaries(cfg: &RunConfig, r: &ServeReport) -> Binaries {
     }
 }
 
+/// The channel of a run from agent 0's counters (`None` where it wrote none).
+pub fn channel(cfg: &RunConfig) -> Option<Channel> {
+    let c = AgentCounters::read(&cfg.run_dir.join("agent-0"), cfg.steps == 0)?;
+    Some(Channel {
+        k: c.k,
+        msg_indices: c.msg_indices,
+        bits_per_env_step: c.eval_message_bits(),
+    })
+}
+
 /// Bandwidth of a run from its agents' counters (`None` if an agent wrote none).
 pub fn bandwidth(cfg: &RunConfig) -> Option<Bandwidth> {
     let eval_only = cfg.steps == 0;
@@ -332,13 +342,7 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
         lockstep_us_p50: r.lockstep.p50_us,
         lockstep_us_p99: r.lockstep.p99_us,
         bandwidth: None,
-        channel: AgentCounters::read(&cfg.run_dir.join("agent-0"), cfg.steps == 0).map(|c| {
-            Channel {
-                k: c.k,
-                msg_indices: c.msg_indices,
-                bits_per_env_step: c.eval_message_bits(),
-            }
-        }),
+        channel: channel(cfg),
         faults: None,
         build: cfg.build.clone(),
         binaries: None,

@@ -154,6 +154,7 @@ impl EvalRun {
         // The agents wrote their evaluation counters into their own (trained) folders.
         if let Some(bw) = summary::bandwidth(&cfg) {
             s.bandwidth = Some(bw);
+            s.channel = summary::channel(&cfg);
             summary::write_json(&eval_dir.join("summary.json"), &s)?;
         }
         Ok(s)
