@@ -154,8 +154,9 @@ pub fn frontier_markdown(points: &[FrontierPoint]) -> String {
         }
         match knee(points, env, 0.95) {
             Some(p) => md.push_str(&format!(
-                "\nFewest bits that keep ≥ 95 % of LatentComm's success: **{} bits** ({}, success {}).\n",
+                "\nFewest bits that keep ≥ 95 % of LatentComm's success: **{} bit{}** ({}, success {}).\n",
                 p.bits,
+                if p.bits == 1.0 { "" } else { "s" },
                 method_name(&p.method),
                 fixed(p.success, 3)
             )),
@@ -237,7 +238,12 @@ impl Figure for FrontierFigure<'_> {
             .axis_desc_style((FONT, 20))
             .draw()
             .map_err(draw_err)?;
-        let front = pareto(&self.points);
+        let mut front = pareto(&self.points);
+        // Flat to the most bits shown: more bits buy nothing beyond the last step.
+        let most = self.points.iter().map(|p| p.bits).fold(0.0, f64::max);
+        if let Some(&(_, s)) = front.last().filter(|l| l.0 < most) {
+            front.push((most, s));
+        }
         chart
             .draw_series(std::iter::once(PathElement::new(
                 front.iter().map(|&(b, s)| (x_of(b), s)).collect::<Vec<_>>(),
@@ -246,14 +252,23 @@ impl Figure for FrontierFigure<'_> {
             .map_err(draw_err)?
             .label("frontier (no point has fewer bits and more success)")
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.35)));
-        // One series per mode, so the legend names each once.
-        let mut modes: Vec<CommMode> = self.points.iter().map(|p| p.comm).collect();
-        modes.sort();
-        modes.dedup();
-        for (i, mode) in modes.into_iter().enumerate() {
+        // One series per mode and M (the shape: circle 1, triangle 2, square more), so
+        // the legend names each once.
+        let mut groups: Vec<(CommMode, usize)> = self
+            .points
+            .iter()
+            .map(|p| (p.comm, p.msg_indices.unwrap_or(1)))
+            .collect();
+        groups.sort();
+        groups.dedup();
+        let several_m = groups.iter().any(|g| g.1 > 1);
+        for (i, (mode, m)) in groups.into_iter().enumerate() {
             let color = method_color(mode.as_str(), i);
-            let mine: Vec<&&FrontierPoint> =
-                self.points.iter().filter(|p| p.comm == mode).collect();
+            let mine: Vec<&&FrontierPoint> = self
+                .points
+                .iter()
+                .filter(|p| p.comm == mode && p.msg_indices.unwrap_or(1) == m)
+                .collect();
             chart
                 .draw_series(mine.iter().map(|p| {
                     let x = x_of(p.bits);
@@ -266,14 +281,34 @@ impl Figure for FrontierFigure<'_> {
                     )
                 }))
                 .map_err(draw_err)?;
-            chart
-                .draw_series(
-                    mine.iter()
-                        .map(|p| Circle::new((x_of(p.bits), p.success), 7, color.filled())),
-                )
-                .map_err(draw_err)?
-                .label(mode.paper_name())
-                .legend(move |(x, y)| Circle::new((x + 10, y), 7, color.filled()));
+            let label = match (mode.uses_codebook() && several_m, m) {
+                (true, m) => format!("{}, M = {m}", mode.paper_name()),
+                (false, _) => mode.paper_name().to_owned(),
+            };
+            let at = |p: &FrontierPoint| (x_of(p.bits), p.success);
+            let series = match m {
+                1 => chart
+                    .draw_series(mine.iter().map(|p| Circle::new(at(p), 7, color.filled())))
+                    .map_err(draw_err)?,
+                2 => chart
+                    .draw_series(
+                        mine.iter()
+                            .map(|p| TriangleMarker::new(at(p), 9, color.mix(0.8).filled())),
+                    )
+                    .map_err(draw_err)?,
+                _ => chart
+                    .draw_series(mine.iter().map(|p| {
+                        EmptyElement::at(at(p))
+                            + Rectangle::new([(-6, -6), (6, 6)], color.mix(0.6).filled())
+                    }))
+                    .map_err(draw_err)?,
+            };
+            series.label(label).legend(move |(x, y)| match m {
+                1 => Circle::new((x + 10, y), 7, color.filled()).into_dyn(),
+                2 => TriangleMarker::new((x + 10, y), 9, color.mix(0.8).filled()).into_dyn(),
+                _ => Rectangle::new([(x + 4, y - 6), (x + 16, y + 6)], color.mix(0.6).filled())
+                    .into_dyn(),
+            });
         }
         chart
             .configure_series_labels()
