@@ -45,8 +45,9 @@ impl SentIndices {
             }
             let t =
                 MetricsTable::read(&path).with_context(|| format!("reading {}", path.display()))?;
-            let (Some(step), Some(copy), Some(index)) =
-                (t.values("step"), t.values("copy"), t.values("index"))
+            // With --msg-indices M the first of the M indices is drawn.
+            let index = t.values("index").or_else(|| t.values("index_0"));
+            let (Some(step), Some(copy), Some(index)) = (t.values("step"), t.values("copy"), index)
             else {
                 bail!("{} has no step, copy and index columns", path.display());
             };

@@ -19,11 +19,13 @@ use env_server::cli::EnvArgs;
 use protocol::CommMode;
 use protocol::Keys;
 
+mod analyze;
 mod eval;
 mod grid;
 mod replay;
 mod up;
 
+use analyze::AnalyzeArgs;
 use eval::EvalArgs;
 use grid::{CompactArgs, ExperimentArgs};
 use replay::ReplayArgs;
@@ -49,6 +51,12 @@ enum Command {
     /// Let the trained agents of a run play a few episodes (separate processes,
     /// read-only checkpoints) and draw them: an animated GIF and PNG frames.
     Replay(ReplayArgs),
+    /// What each message means: the trained agents play evaluation episodes (separate
+    /// processes, read-only checkpoints) and analysis.md, analysis.json and figures give
+    /// per agent codebook usage, message entropy and the mutual information (bias
+    /// corrected, with a permutation null) between its message and each ground-truth
+    /// variable of the environment.
+    Analyze(AnalyzeArgs),
     /// Run a grid of environments × communication modes × seeds (each cell a real
     /// multi-process run), resumably, and write results.md/.csv/.json and the curves.
     Experiment(Box<ExperimentArgs>),
@@ -82,6 +90,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Up(a) => up::up(*a, &cancel),
         Command::Eval(a) => eval::eval(a, &cancel),
         Command::Replay(a) => replay::replay(a, &cancel),
+        Command::Analyze(a) => analyze::analyze(a, &cancel),
         Command::Experiment(a) => grid::experiment(*a, &cancel),
         Command::Compact(a) => grid::compact(&a),
         // --- launcher bench ---

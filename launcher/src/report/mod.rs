@@ -32,11 +32,13 @@ use plotters::prelude::*;
 use serde::ser::SerializeMap;
 use serde::{Deserialize, Serialize, Serializer};
 
+mod analysis;
 mod curves;
 mod frontier;
 mod plot;
 mod tables;
 
+pub use analysis::*;
 pub use curves::*;
 pub use frontier::*;
 pub use plot::*;
