@@ -23,6 +23,7 @@ fn main() {
         hidden: 32,
         actions: 5,
         spherical: false,
+        set: None,
     };
     let vs = nn::VarStore::new(Device::Cpu);
     let _policy = with_torch_rng(0, || Policy::new(&vs.root(), shape));

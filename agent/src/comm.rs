@@ -6,6 +6,27 @@
 use protocol::SILENCE;
 
 use crate::config::CommMode;
+use crate::net::SetShape;
+
+/// One sender's layout in the message input, for the set encoder: M one-hots over K plus
+/// silence in the discrete modes, a vector plus its silence flag otherwise (`None`
+/// without a channel).
+pub fn set_shape(mode: CommMode, k: usize, m: usize, hidden: usize) -> Option<SetShape> {
+    let group = match mode {
+        CommMode::None | CommMode::Random => return None,
+        CommMode::Cluster | CommMode::ClusterSpherical => k + 1,
+        CommMode::Latent | CommMode::Centroid => {
+            return Some(SetShape {
+                slot: hidden as i64 + 1,
+                group: hidden as i64 + 1,
+            })
+        }
+    };
+    Some(SetShape {
+        slot: (m * group) as i64,
+        group: group as i64,
+    })
+}
 
 /// Length of the message-encoder input for `mode` (0: no message encoder), with `m`
 /// indices per message in the discrete modes.

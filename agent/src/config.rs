@@ -20,6 +20,20 @@ pub enum RewardNorm {
     Standardise,
 }
 
+/// How the message encoder takes the other agents' messages.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MsgEncoder {
+    /// The paper's: the N − 1 messages concatenated, so the network is made for one team
+    /// size.
+    #[default]
+    Concat,
+    /// Any number of senders: each heard message embedded by one shared layer, the
+    /// embeddings averaged over the senders heard, plus ln(1 + their count); a silent
+    /// sender counts as absent. A checkpoint then fits a team of any size.
+    Set,
+}
+
 /// Hyperparameters of one agent.
 #[derive(clap::Args, Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct AgentConfig {
@@ -35,6 +49,11 @@ pub struct AgentConfig {
     #[arg(long, default_value_t = 1)]
     #[serde(default = "one")]
     pub msg_indices: usize,
+    /// Message encoder: `concat` (the paper's, one team size) or `set` (any number of
+    /// senders, invariant to their order).
+    #[arg(long, value_enum, default_value = "concat")]
+    #[serde(default)]
+    pub msg_encoder: MsgEncoder,
     /// Frames stacked in the observation.
     #[arg(long, default_value_t = 3)]
     pub frames: usize,
@@ -230,6 +249,12 @@ impl AgentConfig {
             )));
         }
         self.check_msg_indices()?;
+        if self.msg_encoder == MsgEncoder::Set && !self.comm.communicates() {
+            return Err(crate::Error::Config(format!(
+                "--msg-encoder set encodes messages; --comm {} has none: leave it at concat",
+                self.comm
+            )));
+        }
         let num_steps = self
             .num_steps
             .unwrap_or_else(|| protocol::defaults::rollout_steps(env));

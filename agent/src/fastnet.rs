@@ -17,7 +17,7 @@ use std::collections::HashMap;
 
 use tch::Tensor;
 
-use crate::net::NetShape;
+use crate::net::{NetShape, SetShape};
 use crate::sparse::SparseRows;
 use crate::{Error, Result};
 
@@ -367,12 +367,67 @@ impl Mlp {
     }
 }
 
+/// The message encoder φ_m, as [`crate::net::Policy`]'s.
+#[derive(Clone, Debug)]
+enum MsgEnc {
+    Concat(Mlp),
+    Set {
+        embed: Dense,
+        mlp: Mlp,
+        set: SetShape,
+        /// Scratch: one sender's embedding and the pooled input (hidden + 1).
+        e: Vec<f32>,
+        pooled: Vec<f32>,
+    },
+}
+
+impl MsgEnc {
+    #[inline(always)]
+    fn forward<const FMA: bool>(
+        &mut self,
+        msg: &[f32],
+        nz: &mut [u32],
+        tmp: &mut [f32],
+        out: &mut [f32],
+    ) {
+        match self {
+            MsgEnc::Concat(mlp) => mlp.forward::<FMA>(msg, nz, tmp, out),
+            MsgEnc::Set {
+                embed,
+                mlp,
+                set,
+                e,
+                pooled,
+            } => {
+                let (slot, group) = (set.slot as usize, set.group as usize);
+                let h = e.len();
+                pooled.iter_mut().for_each(|v| *v = 0.0);
+                let mut heard = 0usize;
+                for x in msg.chunks_exact(slot) {
+                    if x.chunks_exact(group).all(|g| g[group - 1] > 0.5) {
+                        continue;
+                    }
+                    embed.forward::<FMA>(x, nz, e);
+                    for (p, &v) in pooled.iter_mut().zip(e.iter()) {
+                        *p += tanh_approx(v);
+                    }
+                    heard += 1;
+                }
+                let n = heard.max(1) as f32;
+                pooled[..h].iter_mut().for_each(|v| *v /= n);
+                pooled[h] = (1.0 + heard as f32).ln();
+                mlp.forward::<FMA>(pooled, nz, tmp, out);
+            }
+        }
+    }
+}
+
 /// The acting copy of a policy. See the module documentation.
 #[derive(Clone, Debug)]
 pub struct ActNet {
     shape: NetShape,
     obs_enc: Mlp,
-    msg_enc: Option<Mlp>,
+    msg_enc: Option<MsgEnc>,
     actor: Head,
     critic: Head,
     radius: Option<f32>,
@@ -410,7 +465,20 @@ impl ActNet {
         let a = shape.actions as usize;
         let obs_enc = Mlp::from_vars(vars, "obs_enc", shape.obs_in as usize, h)?;
         let msg_enc = (shape.msg_in > 0)
-            .then(|| Mlp::from_vars(vars, "msg_enc", shape.msg_in as usize, h))
+            .then(|| -> Result<MsgEnc> {
+                Ok(match shape.set {
+                    None => {
+                        MsgEnc::Concat(Mlp::from_vars(vars, "msg_enc", shape.msg_in as usize, h)?)
+                    }
+                    Some(set) => MsgEnc::Set {
+                        embed: Dense::from_vars(vars, "msg_enc.embed", set.slot as usize, h)?,
+                        mlp: Mlp::from_vars(vars, "msg_enc", h + 1, h)?,
+                        set,
+                        e: vec![0.0; h],
+                        pooled: vec![0.0; h + 1],
+                    },
+                })
+            })
             .transpose()?;
         let joint = if msg_enc.is_some() { 2 * h } else { h };
         let actor = Head::from_dense(&Dense::from_vars(vars, "actor", joint, a)?);
@@ -430,7 +498,7 @@ impl ActNet {
             actor,
             critic,
             radius,
-            nz: vec![0; (shape.obs_in.max(shape.msg_in) as usize).max(joint)],
+            nz: vec![0; (shape.obs_in.max(shape.msg_in) as usize).max(joint + 1)],
             tmp: vec![0.0; h],
             joint: vec![0.0; joint],
             logits: vec![0.0; a],
@@ -586,7 +654,7 @@ impl ActNet {
         self.encode_rows::<FMA>(obs, copies, z);
         for c in 0..copies {
             self.joint[..h].copy_from_slice(&z[c * h..(c + 1) * h]);
-            if let Some(enc) = &self.msg_enc {
+            if let Some(enc) = &mut self.msg_enc {
                 let (_, m_out) = self.joint.split_at_mut(h);
                 enc.forward::<FMA>(
                     &msg[c * mi..(c + 1) * mi],
@@ -709,6 +777,28 @@ mod tests {
     }
 
     #[test]
+    fn equals_libtorch_with_the_set_encoder() {
+        // Three senders of two indices over K = 4 (one-hot groups of 5), and two senders of
+        // 6-float vectors plus their flag.
+        for (set, senders, dense) in [
+            (SetShape { slot: 10, group: 5 }, 3, false),
+            (SetShape { slot: 7, group: 7 }, 2, true),
+        ] {
+            check(
+                NetShape {
+                    obs_in: 40,
+                    msg_in: senders * set.slot,
+                    hidden: 16,
+                    actions: 5,
+                    spherical: false,
+                    set: Some(set),
+                },
+                dense,
+            );
+        }
+    }
+
+    #[test]
     fn equals_libtorch_without_messages() {
         check(
             NetShape {
@@ -717,6 +807,7 @@ mod tests {
                 hidden: 32,
                 actions: 5,
                 spherical: false,
+                set: None,
             },
             false,
         );
@@ -731,6 +822,7 @@ mod tests {
                 hidden: 32,
                 actions: 6,
                 spherical: false,
+                set: None,
             },
             false,
         );
@@ -745,6 +837,7 @@ mod tests {
                 hidden: 16,
                 actions: 4,
                 spherical: true,
+                set: None,
             },
             true,
         );
@@ -761,6 +854,7 @@ mod tests {
                 hidden: 64,
                 actions: 5,
                 spherical: false,
+                set: None,
             },
             false,
         );
@@ -827,6 +921,7 @@ mod tests {
             hidden: 8,
             actions: 3,
             spherical: false,
+            set: None,
         };
         let _ = with_torch_rng(0, || Policy::new(&vs.root(), shape));
         let with_msg = NetShape { msg_in: 5, ..shape };

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Tensor};
 
 use crate::adam::Adam;
-use crate::comm::msg_in_dim;
+use crate::comm::{msg_in_dim, set_shape};
 use crate::config::{CommMode, Resolved, RewardNorm};
 use crate::fastnet::ActNet;
 use crate::kmeans::{churn, Codebook, ProductCodebook};
@@ -392,6 +392,10 @@ impl Learner {
             hidden: hidden as i64,
             actions: spec.actions as i64,
             spherical: mode == CommMode::ClusterSpherical,
+            set: match cfg.base.msg_encoder {
+                crate::config::MsgEncoder::Concat => None,
+                crate::config::MsgEncoder::Set => set_shape(mode, cfg.k, m, hidden),
+            },
         };
         // Initialised on the CPU whatever the device, so that a seed gives the same
         // network everywhere; then moved.
@@ -1262,6 +1266,53 @@ mod tests {
             !json.contains("more_codebooks"),
             "the paper's checkpoint form is unchanged"
         );
+    }
+
+    /// With `--msg-encoder set` the network does not depend on the team size: a
+    /// checkpoint of agent 0 of 3 restores into agent 0 of 2 and of 4, which then act.
+    #[test]
+    fn a_set_encoder_checkpoint_fits_a_team_one_smaller_or_larger() {
+        for comm in [CommMode::Cluster, CommMode::Latent] {
+            let cfg = AgentConfig {
+                comm,
+                msg_encoder: crate::config::MsgEncoder::Set,
+                num_steps: Some(8),
+                ..AgentConfig::default()
+            };
+            let team = |agents: usize| {
+                let spec = LearnerSpec {
+                    agents,
+                    ..spec(0, 1)
+                };
+                Learner::new(cfg.resolve("closedrooms", agents).unwrap(), spec).unwrap()
+            };
+            let mut three = team(3);
+            drive(&mut three, 10);
+            let (tensors, state) = three.snapshot();
+            for agents in [2, 4] {
+                let mut other = team(agents);
+                assert_eq!(other.msg_in(), three.msg_in() / 2 * (agents - 1));
+                other.restore(&tensors, state.clone()).unwrap_or_else(|e| {
+                    panic!("{comm}: a checkpoint of 3 agents restores into {agents}: {e}")
+                });
+                drive(&mut other, 3);
+                assert_eq!(other.actions().len(), 3);
+            }
+        }
+        // The paper's concatenation is made for one team size.
+        let concat = |agents: usize| {
+            let cfg = AgentConfig {
+                comm: CommMode::Cluster,
+                ..AgentConfig::default()
+            };
+            let spec = LearnerSpec {
+                agents,
+                ..spec(0, 1)
+            };
+            Learner::new(cfg.resolve("closedrooms", agents).unwrap(), spec).unwrap()
+        };
+        let (tensors, state) = concat(3).snapshot();
+        assert!(concat(4).restore(&tensors, state).is_err());
     }
 
     /// A resumed codebook keeps its own update settings: `--kmeans-*` flags that differ

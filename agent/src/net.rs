@@ -29,6 +29,64 @@ pub struct NetShape {
     pub actions: i64,
     /// Apply ScaleNorm to the observation encoding.
     pub spherical: bool,
+    /// The set message encoder (`--msg-encoder set`); `None`: the paper's concatenation.
+    pub set: Option<SetShape>,
+}
+
+/// The layout of one sender's part of the message input, for the set encoder: `slot`
+/// entries per sender, in `slot / group` groups whose last entry is the silence flag (a
+/// one-hot over K + 1 per index; a vector plus its flag).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SetShape {
+    /// Entries per sender.
+    pub slot: i64,
+    /// Entries per group (K + 1, or the vector length + 1); a divisor of `slot`.
+    pub group: i64,
+}
+
+/// The message encoder φ_m.
+#[derive(Debug)]
+enum MsgEnc {
+    /// The paper's: two tanh layers over the concatenated messages of the N − 1 others.
+    Concat(Mlp),
+    /// Any number of senders: each heard sender's slot embedded (`tanh(E x + c)`, shared
+    /// by all senders), the embeddings averaged over the senders that are not silent,
+    /// ln(1 + their count) appended, then two tanh layers.
+    Set {
+        embed: nn::Linear,
+        mlp: Mlp,
+        set: SetShape,
+    },
+}
+
+impl MsgEnc {
+    fn forward(&self, msg: &Tensor) -> Tensor {
+        match self {
+            MsgEnc::Concat(mlp) => mlp.forward(msg),
+            MsgEnc::Set { embed, mlp, set } => mlp.forward(&set_pool(embed, *set, msg)),
+        }
+    }
+}
+
+/// The set encoder's pooled input `[mean of the heard senders' embeddings, ln(1 + heard)]`
+/// ([n, hidden + 1]) of a message input of any number of senders ([n, senders × slot]).
+/// A sender is silent when every group's flag is set; silent senders are left out.
+fn set_pool(embed: &nn::Linear, set: SetShape, msg: &Tensor) -> Tensor {
+    let n = msg.size()[0];
+    let senders = msg.size()[1] / set.slot;
+    let x = msg.view([n, senders, set.slot]);
+    let flags = x
+        .view([n, senders, set.slot / set.group, set.group])
+        .select(-1, set.group - 1);
+    let silent = flags
+        .amin([-1i64].as_slice(), false)
+        .gt(0.5)
+        .to_kind(Kind::Float);
+    let heard = (silent.ones_like() - silent).unsqueeze(-1);
+    let e = embed.forward(&x).tanh() * &heard;
+    let count = heard.sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
+    let pooled = e.sum_dim_intlist([1i64].as_slice(), false, Kind::Float) / count.clamp_min(1.0);
+    Tensor::cat(&[pooled, (count + 1.0).log()], 1)
 }
 
 /// Two tanh layers: the observation or message encoder.
@@ -77,7 +135,7 @@ pub struct SparseEncoding<'a> {
 #[derive(Debug)]
 pub struct Policy {
     obs_enc: Mlp,
-    msg_enc: Option<Mlp>,
+    msg_enc: Option<MsgEnc>,
     actor: nn::Linear,
     critic: nn::Linear,
     radius: Option<Tensor>,
@@ -111,7 +169,14 @@ impl Policy {
     pub fn new(p: &nn::Path, shape: NetShape) -> Self {
         let h = shape.hidden;
         let obs_enc = mlp(p / "obs_enc", shape.obs_in, h);
-        let msg_enc = (shape.msg_in > 0).then(|| mlp(p / "msg_enc", shape.msg_in, h));
+        let msg_enc = (shape.msg_in > 0).then(|| match shape.set {
+            None => MsgEnc::Concat(mlp(p / "msg_enc", shape.msg_in, h)),
+            Some(set) => MsgEnc::Set {
+                embed: linear(p / "msg_enc" / "embed", set.slot, h, 2f64.sqrt()),
+                mlp: mlp(p / "msg_enc", h + 1, h),
+                set,
+            },
+        });
         let joint = if msg_enc.is_some() { 2 * h } else { h };
         let actor = linear(p / "actor", joint, shape.actions, 0.01);
         let critic = linear(p / "critic", joint, 1, 1.0);
@@ -322,6 +387,7 @@ mod tests {
             hidden: 8,
             actions: 3,
             spherical: true,
+            set: None,
         };
         let p = with_torch_rng(0, || Policy::new(&vs.root(), shape));
         let names: Vec<String> = vs.variables().into_keys().collect();
@@ -401,6 +467,7 @@ mod tests {
                 hidden,
                 actions,
                 spherical,
+                set: None,
             };
             for kernel in [SparseKernel::Host, SparseKernel::EmbeddingBag] {
                 for empty in [false, true] {
@@ -489,6 +556,7 @@ mod tests {
             hidden: 8,
             actions: 3,
             spherical: false,
+            set: None,
         };
         let p = with_torch_rng(0, || Policy::new(&vs.root(), shape));
         let rows = SparseRows::from_dense(&[0.0, 1.0, 0.0, 0.0, 1.0], 5).unwrap();
@@ -507,6 +575,7 @@ mod tests {
             hidden: 32,
             actions: 5,
             spherical: false,
+            set: None,
         };
         let p = with_torch_rng(0, || Policy::new(&vs.root(), shape));
         let z = p.encode_obs(&Tensor::zeros([4, 6], (Kind::Float, tch::Device::Cpu)));
@@ -514,5 +583,69 @@ mod tests {
         let (l, v) = p.heads(&z, Some(&m));
         assert_eq!(l.size(), vec![4, 5]);
         assert_eq!(v.size(), vec![4]);
+    }
+
+    /// The set encoder: one network for any number of senders, blind to their order and
+    /// to silent ones.
+    #[test]
+    fn the_set_encoder_ignores_order_and_silence_and_takes_any_team() {
+        let set = SetShape { slot: 10, group: 5 }; // K = 4, M = 2
+        let shape = |senders: i64| NetShape {
+            obs_in: 6,
+            msg_in: senders * set.slot,
+            hidden: 8,
+            actions: 3,
+            spherical: false,
+            set: Some(set),
+        };
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let p = with_torch_rng(1, || Policy::new(&vs.root(), shape(3)));
+        let names: Vec<String> = vs.variables().into_keys().collect();
+        assert!(
+            names.iter().any(|n| n == "msg_enc.embed.weight"),
+            "{names:?}"
+        );
+        // A sender's slot: two one-hots over 4 indices and silence.
+        let slot = |a: usize, b: usize| {
+            let mut v = vec![0.0f32; 10];
+            v[a] = 1.0;
+            v[5 + b] = 1.0;
+            v
+        };
+        let silent = slot(4, 4);
+        let row = |senders: &[Vec<f32>]| {
+            let flat: Vec<f32> = senders.concat();
+            Tensor::from_slice(&flat).view([1, flat.len() as i64])
+        };
+        let z = Tensor::ones([1, 8], (Kind::Float, tch::Device::Cpu));
+        let out = |m: &Tensor| {
+            let (logits, value) = tch::no_grad(|| p.heads(&z, Some(m)));
+            let mut v: Vec<f32> = Vec::try_from(logits.flatten(0, -1)).unwrap();
+            v.extend(Vec::<f32>::try_from(value).unwrap());
+            v
+        };
+        let (a, b, c) = (slot(0, 3), slot(2, 1), slot(1, 1));
+        let base = out(&row(&[a.clone(), b.clone(), c.clone()]));
+        for perm in [[&b, &a, &c], [&c, &b, &a], [&a, &c, &b]] {
+            let got = out(&row(&[perm[0].clone(), perm[1].clone(), perm[2].clone()]));
+            for (x, y) in got.iter().zip(&base) {
+                assert!(
+                    (x - y).abs() < 1e-6,
+                    "order changed the output: {got:?} vs {base:?}"
+                );
+            }
+        }
+        // A silent sender is an absent one: 3 senders with one silent = the 2 others.
+        let with_silent = out(&row(&[a.clone(), silent.clone(), b.clone()]));
+        let two = out(&row(&[a.clone(), b.clone()]));
+        assert_eq!(with_silent, two);
+        // And every sender silent is no sender at all; a fourth sender is taken too.
+        assert_eq!(
+            out(&row(&[silent.clone(), silent.clone()])),
+            out(&row(&[silent]))
+        );
+        let four = out(&row(&[a, b, c.clone(), c]));
+        assert_eq!(four.len(), base.len());
+        assert_ne!(four, base, "a fourth voice is heard");
     }
 }
