@@ -9,7 +9,7 @@ pub struct EnvArgs {
     /// Environment: bottleneck, closedrooms, redbluedoors or lbf.
     #[arg(long, value_name = "NAME")]
     pub env: String,
-    /// Number of agents (bottleneck: 2, 3 or 4; the others: 2) [default: the env's].
+    /// Number of agents (bottleneck: 2, 3 or 4; lbf: 2 to 16; the others: 2) [default: 2].
     #[arg(long)]
     pub agents: Option<usize>,
     /// Side of the square view centred on each agent (odd).
@@ -22,12 +22,13 @@ pub struct EnvArgs {
     /// 512 redbluedoors, 128 lbf].
     #[arg(long)]
     pub max_steps: Option<u32>,
-    /// Level-based Foraging grid side.
-    #[arg(long, default_value_t = 8)]
-    pub lbf_size: usize,
-    /// Level-based Foraging food items.
-    #[arg(long, default_value_t = 2)]
-    pub lbf_food: usize,
+    /// Level-based Foraging grid side [default: 8 for 2 players, round(8·√(N/2)) for N,
+    /// the same number of cells per player: 11 for 4, 16 for 8, 23 for 16].
+    #[arg(long)]
+    pub lbf_size: Option<usize>,
+    /// Level-based Foraging food items [default: one per player].
+    #[arg(long)]
+    pub lbf_food: Option<usize>,
     /// Bottleneck with 3 or 4 agents: random start corners each episode (default: agent k
     /// on corner k).
     #[arg(long)]
@@ -44,8 +45,8 @@ impl EnvArgs {
             view: 5,
             see_through_walls: false,
             max_steps: None,
-            lbf_size: 8,
-            lbf_food: 2,
+            lbf_size: None,
+            lbf_food: None,
             random_starts: false,
         }
     }
@@ -57,8 +58,8 @@ impl EnvArgs {
         cfg.view = self.view;
         cfg.see_through_walls = self.see_through_walls;
         cfg.max_steps = self.max_steps;
-        cfg.lbf_size = self.lbf_size;
-        cfg.lbf_food = self.lbf_food;
+        cfg.lbf_size = self.lbf_size.unwrap_or(cfg.lbf_size);
+        cfg.lbf_food = self.lbf_food.unwrap_or(cfg.lbf_food);
         cfg.random_starts = self.random_starts;
         cfg.validate()?;
         Ok(cfg)
@@ -77,8 +78,12 @@ impl EnvArgs {
         if let Some(m) = self.max_steps {
             v.extend(["--max-steps".to_owned(), m.to_string()]);
         }
-        v.extend(["--lbf-size".to_owned(), self.lbf_size.to_string()]);
-        v.extend(["--lbf-food".to_owned(), self.lbf_food.to_string()]);
+        if let Some(s) = self.lbf_size {
+            v.extend(["--lbf-size".to_owned(), s.to_string()]);
+        }
+        if let Some(f) = self.lbf_food {
+            v.extend(["--lbf-food".to_owned(), f.to_string()]);
+        }
         if self.random_starts {
             v.push("--random-starts".to_owned());
         }

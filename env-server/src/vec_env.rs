@@ -262,7 +262,7 @@ mod tests {
         ));
         let bad = EnvConfig {
             agents: 3,
-            ..cfg(EnvName::Lbf)
+            ..cfg(EnvName::ClosedRooms)
         };
         assert!(matches!(
             VecEnv::new(&bad, 2, 0),

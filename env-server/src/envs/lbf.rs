@@ -17,10 +17,15 @@
 //! the same row or column (when no such cell is left the spacing, then the border rule,
 //! is dropped).
 //!
-//! Levels are fixed as in lbforaging's cooperative mode: every agent has level 1 and
-//! every food the sum of the agents' levels, so a food is collected only when all agents
-//! stand on its four neighbours and choose load in the same step. One agent alone loading
-//! does nothing. Since the levels never vary they are not part of the observation.
+//! Levels are fixed as in lbforaging's cooperative mode for two players: every agent has
+//! level 1 and every food level 2, so a food is collected only when two agents stand on
+//! its four neighbours and choose load in the same step (with two players: both of them).
+//! One agent alone loading does nothing. Since the levels never vary they are not part of
+//! the observation.
+//!
+//! Teams of 2 to 16 players: by default the field grows with the team so that each
+//! player has the same room, side round(8·√(N/2)) (8, 11, 16, 23 for 2, 4, 8, 16
+//! players), with one food per player; a food still needs two of them.
 //!
 //! Actions (lbforaging's order): none, north (y − 1), south (y + 1), west (x − 1),
 //! east (x + 1), load. Food is not walkable. Rewards, per agent and step:
@@ -34,6 +39,9 @@ use super::{action_of, Env, EnvConfig, EnvRng, EnvSpec, StepResult};
 /// The load action.
 pub const LOAD: u8 = 5;
 
+/// The level of every food: the sum of two agents' levels (all 1).
+pub const FOOD_LEVEL: u8 = 2;
+
 /// The Level-based Foraging environment; see the module documentation.
 pub struct Lbf {
     spec: EnvSpec,
@@ -42,7 +50,8 @@ pub struct Lbf {
     size: i32,
     food_count: usize,
     food_left: usize,
-    /// Level of every food: the sum of the agents' levels (all 1).
+    /// Level of every food: 2, so two loading agents beside it collect it (with two
+    /// players: both, lbforaging's cooperative mode).
     food_level: u8,
     order: Vec<usize>,
     loading: Vec<bool>,
@@ -78,7 +87,7 @@ impl Lbf {
             size: cfg.lbf_size as i32,
             food_count: cfg.lbf_food,
             food_left: 0,
-            food_level: n as u8,
+            food_level: FOOD_LEVEL,
             order: (0..n).collect(),
             loading: vec![false; n],
         };
@@ -336,6 +345,37 @@ mod tests {
         assert_eq!(res, StepResult::terminated(true));
         assert_eq!(rew, [0.5 - 1.0 / 128.0; 2]);
         assert_eq!(e.steps(), 8);
+    }
+
+    /// A team of four on the scaled field: any two loading beside a food collect it,
+    /// and the others keep their share of the reward.
+    #[test]
+    fn in_a_team_of_four_any_two_collect_a_food() {
+        let cfg = EnvConfig::new(EnvName::Lbf, Some(4)).unwrap();
+        let mut e = Lbf::new(&cfg);
+        e.grid.fill(Tile::Floor);
+        e.grid.clear_agents();
+        e.grid.set_tile(3, 3, Tile::Food(FOOD_LEVEL));
+        for (k, (x, y)) in [(2, 3), (9, 9), (3, 2), (9, 1)].into_iter().enumerate() {
+            e.grid.place_agent(k, x, y);
+        }
+        e.food_left = 4;
+        let mut r = rng(0);
+        let mut rew = [0.0f32; 4];
+        e.step(&[LOAD, LOAD, 0, 0], &mut r, &mut rew);
+        assert_eq!(e.food_left(), 4, "agent 1 is far away");
+        e.step(&[LOAD, 0, LOAD, 0], &mut r, &mut rew);
+        assert_eq!(e.grid.tile(3, 3), Tile::Floor);
+        assert_eq!(e.food_left(), 3);
+        assert_eq!(
+            rew,
+            [0.25 - 1.0 / 128.0; 4],
+            "one food of four, for everyone"
+        );
+        let mut fresh = Lbf::new(&cfg);
+        fresh.reset(&mut r);
+        assert_eq!(fresh.food_left(), 4);
+        assert_eq!(fresh.grid().width(), 11);
     }
 
     #[test]

@@ -97,6 +97,7 @@ impl EnvName {
     pub fn supported_agents(&self) -> &'static [usize] {
         match self {
             EnvName::Bottleneck => &[2, 3, 4],
+            EnvName::Lbf => &[2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16],
             _ => &[2],
         }
     }
@@ -105,6 +106,7 @@ impl EnvName {
     fn supported_text(&self) -> &'static str {
         match self {
             EnvName::Bottleneck => "2, 3, 4",
+            EnvName::Lbf => "2 to 16",
             _ => "2",
         }
     }
@@ -173,18 +175,25 @@ pub struct EnvConfig {
     pub random_starts: bool,
 }
 
+/// The default Level-based Foraging grid side for `players`: 8 for 2 (lbforaging's
+/// `Foraging-8x8-2p-2f`), then the same number of cells per player, round(8·√(N/2)).
+pub fn lbf_default_size(players: usize) -> usize {
+    (8.0 * (players as f64 / 2.0).sqrt()).round() as usize
+}
+
 impl EnvConfig {
     /// The default configuration of `name` with `agents` agents (`None`: the default
     /// count); fails with [`Error::UnsupportedAgents`] for a count the env cannot take.
     pub fn new(name: EnvName, agents: Option<usize>) -> Result<Self> {
+        let agents = agents.unwrap_or_else(|| name.default_agents());
         let cfg = EnvConfig {
             name,
-            agents: agents.unwrap_or_else(|| name.default_agents()),
+            agents,
             view: 5,
             see_through_walls: false,
             max_steps: None,
-            lbf_size: 8,
-            lbf_food: 2,
+            lbf_size: lbf_default_size(agents),
+            lbf_food: agents,
             random_starts: false,
         };
         cfg.validate()?;
@@ -421,10 +430,21 @@ mod tests {
                 Err(Error::UnsupportedAgents { .. })
             ));
         }
-        for n in [EnvName::ClosedRooms, EnvName::RedBlueDoors, EnvName::Lbf] {
+        for n in [EnvName::ClosedRooms, EnvName::RedBlueDoors] {
             assert!(EnvConfig::new(n, None).is_ok());
             assert!(matches!(
                 EnvConfig::new(n, Some(3)),
+                Err(Error::UnsupportedAgents { .. })
+            ));
+        }
+        // LBF takes 2 to 16 players, its field and food scaled with the team.
+        for (players, side) in [(2, 8), (4, 11), (8, 16), (16, 23)] {
+            let c = EnvConfig::new(EnvName::Lbf, Some(players)).unwrap();
+            assert_eq!((c.lbf_size, c.lbf_food), (side, players));
+        }
+        for a in [0, 1, 17] {
+            assert!(matches!(
+                EnvConfig::new(EnvName::Lbf, Some(a)),
                 Err(Error::UnsupportedAgents { .. })
             ));
         }
