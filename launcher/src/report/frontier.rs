@@ -152,15 +152,22 @@ pub fn frontier_markdown(points: &[FrontierPoint]) -> String {
                 p.seeds
             ));
         }
-        match knee(points, env, 0.95) {
-            Some(p) => md.push_str(&format!(
-                "\nFewest bits that keep ≥ 95 % of LatentComm's success: **{} bit{}** ({}, success {}).\n",
-                p.bits,
-                if p.bits == 1.0 { "" } else { "s" },
-                method_name(&p.method),
-                fixed(p.success, 3)
-            )),
-            None => md.push_str("\nNo LatentComm runs here to measure the knee against.\n"),
+        md.push('\n');
+        for share in [0.95, 0.99] {
+            match knee(points, env, share) {
+                Some(p) => md.push_str(&format!(
+                    "Fewest bits that keep ≥ {:.0} % of LatentComm's success: **{} bit{}** ({}, success {}).\n",
+                    share * 100.0,
+                    p.bits,
+                    if p.bits == 1.0 { "" } else { "s" },
+                    method_name(&p.method),
+                    fixed(p.success, 3)
+                )),
+                None => {
+                    md.push_str("No LatentComm runs here to measure the knee against.\n");
+                    break;
+                }
+            }
         }
     }
     md
