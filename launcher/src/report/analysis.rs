@@ -138,13 +138,15 @@ pub fn read_samples(dir: &Path, agents: usize) -> Result<Samples> {
 
 /// Entropy in bits of a histogram with `n` samples.
 fn entropy<'a>(counts: impl Iterator<Item = &'a u64>, n: u64) -> f64 {
-    counts
+    let h: f64 = counts
         .filter(|&&c| c > 0)
         .map(|&c| {
             let p = c as f64 / n as f64;
             -p * p.log2()
         })
-        .sum()
+        .sum();
+    // One bin gives −0: print it as 0.
+    h.max(0.0) + 0.0
 }
 
 /// Plug-in mutual information (bits) of paired samples, and the numbers of occupied
