@@ -94,10 +94,7 @@ pub(super) fn analyze(a: AnalyzeArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         );
     }
     if analysis.agents.is_empty() {
-        println!(
-            "{} sends no messages: every mutual information is 0 bits",
-            trained.comm.paper_name()
-        );
+        println!("{}", report::no_messages(&analysis.comm));
     }
     for f in files {
         eprintln!("wrote {}", f.display());

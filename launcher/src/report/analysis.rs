@@ -384,6 +384,19 @@ fn index_table(a: &AgentSamples, var: usize, name: &str) -> String {
     md
 }
 
+/// What an analysis without discrete messages says: none were sent (NoComm, Random), or
+/// the mode sends vectors, which it does not measure.
+pub fn no_messages(comm: &str) -> String {
+    let name = method_name(comm);
+    match comm.parse::<CommMode>() {
+        Ok(m) if m.communicates() => format!(
+            "{name} sent no cluster indices at evaluation (it sends vectors, which this \
+             analysis does not measure)."
+        ),
+        _ => format!("{name} sends no messages: every mutual information is 0 bits."),
+    }
+}
+
 /// `analysis.md`: usage and entropy per agent, the mutual-information table, and the
 /// message × variable tables.
 pub fn analysis_markdown(a: &Analysis, samples: &Samples) -> String {
@@ -403,10 +416,9 @@ pub fn analysis_markdown(a: &Analysis, samples: &Samples) -> String {
         NULL_PERMUTATIONS
     );
     if a.agents.is_empty() {
-        md.push_str(&format!(
-            "\n{} sends no messages: every mutual information is 0 bits.\n",
-            method_name(&a.comm)
-        ));
+        md.push('\n');
+        md.push_str(&no_messages(&a.comm));
+        md.push('\n');
         return md;
     }
     md.push_str("\n## Usage\n\n| Agent | Messages | Distinct used | Entropy (bits) | Most frequent |\n|---:|---:|---:|---:|---|\n");
@@ -704,5 +716,21 @@ mod tests {
         assert!(md.contains("| 3.1 | 2 | 0.00 | 1.00 |"), "{md}");
         let files = write_analysis(p, &an, &s).unwrap();
         assert_eq!(files.len(), 6);
+    }
+
+    #[test]
+    fn a_team_without_indices_is_named_for_what_it_sends() {
+        assert!(no_messages("random").starts_with("Random sends no messages"));
+        assert!(no_messages("none").starts_with("NoComm sends no messages"));
+        assert!(no_messages("latent").contains("it sends vectors"));
+        let empty = analyse(
+            &Samples::default(),
+            "closedrooms",
+            CommMode::Centroid,
+            2,
+            (8, 1),
+        );
+        assert!(analysis_markdown(&empty, &Samples::default())
+            .contains("CentroidComm sent no cluster indices"));
     }
 }
