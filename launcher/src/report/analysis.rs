@@ -488,7 +488,7 @@ impl Figure for MiFigure<'_> {
             .iter()
             .map(|(_, e)| e.h_variable.max(e.miller_madow))
             .fold(0.5f64, f64::max)
-            * 1.1;
+            * 1.4; // room above the bars for the legend
         let n = bars.len().max(1);
         let mut chart = ChartBuilder::on(&root)
             .margin(24)
