@@ -534,6 +534,21 @@ pub fn json_u64(v: &serde_json::Value, ptr: &str) -> u64 {
         .unwrap_or_else(|| panic!("no unsigned integer at {ptr} in {v:#}"))
 }
 
+/// The one folder in `dir` whose name starts with `prefix` (a replay's, an analysis's);
+/// fails the test unless there is exactly one.
+pub fn only_subdir(dir: &Path, prefix: &str) -> PathBuf {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(dir)
+        .expect("list the run folder")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with(prefix))
+        })
+        .collect();
+    assert_eq!(dirs.len(), 1, "one {prefix}* folder: {dirs:?}");
+    dirs.pop().unwrap_or_default()
+}
+
 /// The array of unsigned integers at JSON pointer `ptr`.
 pub fn json_u64s(v: &serde_json::Value, ptr: &str) -> Vec<u64> {
     v.pointer(ptr)

@@ -49,16 +49,7 @@ fn analyze(scratch: &Scratch, run: &Path) -> PathBuf {
         "launcher analyze failed:\n{}",
         out.stderr
     );
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(run)
-        .expect("list the run folder")
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.file_name()
-                .is_some_and(|n| n.to_string_lossy().starts_with("analysis-"))
-        })
-        .collect();
-    assert_eq!(dirs.len(), 1, "one analysis folder: {dirs:?}");
-    dirs.pop().unwrap_or_default()
+    only_subdir(run, "analysis-")
 }
 
 #[test]

@@ -2,23 +2,10 @@
 //! from read-only checkpoints, and the GIF, the PNG frames, the recorded frames and the
 //! recorded messages agree with each other and with the run.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
 use e2e::*;
-
-fn replay_dir(run: &Path) -> PathBuf {
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(run)
-        .expect("list the run folder")
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.file_name()
-                .is_some_and(|n| n.to_string_lossy().starts_with("replay-"))
-        })
-        .collect();
-    assert_eq!(dirs.len(), 1, "one replay folder: {dirs:?}");
-    dirs.pop().unwrap_or_default()
-}
 
 /// Frames of an animated GIF, decoded.
 fn gif_frames(path: &Path) -> (usize, (u16, u16)) {
@@ -90,7 +77,7 @@ fn a_replay_draws_every_step_of_the_episodes_with_the_indices_sent() {
     );
     assert!(out.stdout.contains("of 2 episodes"), "{}", out.stdout);
 
-    let dir = replay_dir(&run);
+    let dir = only_subdir(&run, "replay-");
     let frames: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("frames.jsonl"))
         .expect("frames.jsonl")
         .lines()

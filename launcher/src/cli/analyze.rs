@@ -36,13 +36,7 @@ pub(super) fn analyze(a: AnalyzeArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         prefix: "analysis",
         copies: None,
     };
-    let trained = run.trained(&a.run_dir)?;
-    let dir = run.folder(&a.run_dir)?;
-    run.env_args = vec![format!(
-        "--record-truth={}",
-        dir.join("truth.csv").display()
-    )];
-    run.agent_args = vec![format!("--record-messages={}", dir.display())];
+    let (trained, dir) = run.recording(&a.run_dir, "--record-truth", "truth.csv")?;
     let s = run.run_in(&trained, &dir, cancel)?;
     let samples = report::read_samples(&dir, trained.agents)?;
     let env = trained.env.to_config()?.spec();

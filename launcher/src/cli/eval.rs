@@ -76,6 +76,22 @@ impl EvalRun {
         Ok(dir)
     }
 
+    /// Prepares an evaluation that records: reads the trained run, makes the folder, and
+    /// sets the env server's `env_flag` to `<folder>/<env_file>` and the agents'
+    /// `--record-messages` to the folder. Returns the trained run and the folder.
+    pub(super) fn recording(
+        &mut self,
+        run_dir: &Path,
+        env_flag: &str,
+        env_file: &str,
+    ) -> Result<(RunConfig, PathBuf)> {
+        let trained = self.trained(run_dir)?;
+        let dir = self.folder(run_dir)?;
+        self.env_args = vec![format!("{env_flag}={}", dir.join(env_file).display())];
+        self.agent_args = vec![format!("--record-messages={}", dir.display())];
+        Ok((trained, dir))
+    }
+
     /// Runs it into a new folder; returns the folder and its summary.
     pub(super) fn run(
         &self,

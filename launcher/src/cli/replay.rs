@@ -38,11 +38,8 @@ pub(super) fn replay(a: ReplayArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         // One copy: copy 0, the one recorded, plays every episode.
         copies: Some(1),
     };
-    let trained = run.trained(&a.run_dir)?;
-    let dir = run.folder(&a.run_dir)?;
+    let (trained, dir) = run.recording(&a.run_dir, "--record-frames", "frames.jsonl")?;
     let frames_file = dir.join("frames.jsonl");
-    run.env_args = vec![format!("--record-frames={}", frames_file.display())];
-    run.agent_args = vec![format!("--record-messages={}", dir.display())];
     let s = run.run_in(&trained, &dir, cancel)?;
     let frames = replay::read_frames(&frames_file)?;
     let sent = SentIndices::read(&dir, trained.agents)?;
