@@ -290,8 +290,8 @@ fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
 /// whole vector.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ProductCodebook {
-    /// One codebook per part, each over `dim / M` entries.
-    pub parts: Vec<Codebook>,
+    /// One codebook per part, each over `dim / M` entries; never empty.
+    parts: Vec<Codebook>,
 }
 
 impl ProductCodebook {
@@ -309,6 +309,16 @@ impl ProductCodebook {
         let first = parts.first()?;
         let same = parts.iter().all(|p| p.k == first.k && p.dim == first.dim);
         same.then_some(Self { parts })
+    }
+
+    /// The codebooks, part 0 first.
+    pub fn parts(&self) -> &[Codebook] {
+        &self.parts
+    }
+
+    /// The codebooks, to change their update settings.
+    pub fn parts_mut(&mut self) -> &mut [Codebook] {
+        &mut self.parts
     }
 
     /// Indices per message M.

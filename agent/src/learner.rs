@@ -411,7 +411,7 @@ impl Learner {
                 let mut pc = ProductCodebook::new(cfg.k, hidden, m).ok_or_else(|| {
                     Error::Config(format!("--msg-indices {m} must divide --hidden {hidden}"))
                 })?;
-                for c in &mut pc.parts {
+                for c in pc.parts_mut() {
                     c.batch = cfg.base.kmeans_batch.max(1);
                     c.decay = cfg.base.kmeans_decay;
                     c.reseed = cfg.base.kmeans_reseed;
@@ -486,7 +486,7 @@ impl Learner {
     /// The codebook, if the mode has one and sends one index per message (CentroidComm's
     /// centres; `--msg-indices 1`).
     pub fn codebook(&self) -> Option<&Codebook> {
-        match self.codebook.as_ref().map(|pc| pc.parts.as_slice()) {
+        match self.codebook.as_ref().map(|pc| pc.parts()) {
             Some([one]) => Some(one),
             _ => None,
         }
@@ -803,7 +803,7 @@ impl Learner {
                 }
             }
             CommMode::Centroid => {
-                if let Some(cb) = self.codebook.as_ref().map(|pc| &pc.parts[0]) {
+                if let Some(cb) = self.codebook.as_ref().map(|pc| &pc.parts()[0]) {
                     cb.assign(z, &mut self.indices);
                     for c in 0..b {
                         let dst = &mut self.latent[c * h..(c + 1) * h];
@@ -1062,11 +1062,11 @@ impl Learner {
             episodes: self.episodes,
             adam_t: self.opt.t,
             rng: self.rng.clone(),
-            codebook: self.codebook.as_ref().map(|pc| pc.parts[0].clone()),
+            codebook: self.codebook.as_ref().map(|pc| pc.parts()[0].clone()),
             more_codebooks: self
                 .codebook
                 .as_ref()
-                .map_or_else(Vec::new, |pc| pc.parts[1..].to_vec()),
+                .map_or_else(Vec::new, |pc| pc.parts()[1..].to_vec()),
             reward_stats: self.reward_stats.clone(),
         };
         (tensors, state)
@@ -1114,7 +1114,7 @@ impl Learner {
         if let (Some(pc), Some(first)) = (&self.codebook, state.codebook) {
             let mut parts = vec![first];
             parts.extend(state.more_codebooks);
-            let cb = &pc.parts[0];
+            let cb = &pc.parts()[0];
             let saved = &parts[0];
             if cb.k != saved.k || cb.dim != saved.dim || parts.len() != pc.m() {
                 return Err(Error::Checkpoint(format!(
