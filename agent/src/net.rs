@@ -285,7 +285,9 @@ impl Policy {
     /// With [`SparseKernel::Host`] the first layer's weight gradient is computed on the
     /// host from its output's and added to the weight's.
     pub fn backward_sparse(&self, loss: &Tensor, enc: &SparseEncoding) -> Result<()> {
+        let tq = std::time::Instant::now();
         loss.f_backward()?;
+        eprintln!("TIMING2 autograd {}", tq.elapsed().as_micros());
         let Some((product, obs, rows)) = &enc.host else {
             return Ok(());
         };
@@ -300,17 +302,27 @@ impl Policy {
         scatter_grad(obs, rows, &g, h as usize, &mut dwt);
         // In libtorch's layout, [h, cols].
         let (cols, h) = (cols as usize, h as usize);
+        let ws = &self.obs_enc.l1.ws;
+        let mut grad = ws.grad();
+        // SAFETY: the weight's gradient alone is borrowed, while nothing else runs on it.
+        if let Some(acc) = unsafe { crate::adam::host_f32(&grad) } {
+            // On the host: added where it lies, as `grad += dW` would.
+            for (i, row) in dwt.chunks_exact(h).enumerate() {
+                for (o, &v) in row.iter().enumerate() {
+                    acc[o * cols + i] += v;
+                }
+            }
+            return Ok(());
+        }
         let mut dw = vec![0.0f32; cols * h];
         for (i, row) in dwt.chunks_exact(h).enumerate() {
             for (o, &v) in row.iter().enumerate() {
                 dw[o * cols + i] = v;
             }
         }
-        let ws = &self.obs_enc.l1.ws;
         let dw = Tensor::from_slice(&dw)
             .view([h as i64, cols as i64])
             .to_device(ws.device());
-        let mut grad = ws.grad();
         if grad.defined() {
             let _ = tch::no_grad(|| grad.f_add_(&dw))?;
         } else {
