@@ -799,6 +799,7 @@ impl Core {
             p99_us: self.latencies.quantile(0.99).unwrap_or(0.0),
         };
         report.peak_rss_kb = peak_rss_kb();
+        report.cpu_seconds = runfiles::cpu_seconds().unwrap_or(0.0);
         bus.counters(&encode(&self.counters));
         let reason = if report.interrupted {
             "interrupted"

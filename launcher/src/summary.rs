@@ -67,6 +67,36 @@ pub struct Summary {
     /// The build of each process, from `env-stats.json` and each agent's `counters.json`.
     #[serde(default)]
     pub binaries: Option<Binaries>,
+    /// What the env server process cost (absent in run folders written before it was
+    /// recorded); the agents' costs are in `bandwidth`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub env_server: Option<ProcessCost>,
+}
+
+/// One process's CPU time and memory over a run.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
+pub struct ProcessCost {
+    /// Lock-steps of the run (training and evaluation).
+    pub lock_steps: u64,
+    /// CPU time (user + system, every thread), seconds.
+    pub cpu_seconds: f64,
+    /// The same per lock-step, µs.
+    pub cpu_us_per_lock_step: f64,
+    /// Peak resident memory (VmHWM), MiB.
+    pub peak_rss_mb: f64,
+}
+
+/// CPU µs per lock-step of `cpu_seconds` over `lock_steps` (`None` without lock-steps).
+fn per_lock_step(cpu_seconds: f64, lock_steps: u64) -> Option<f64> {
+    (lock_steps > 0).then(|| cpu_seconds * 1e6 / lock_steps as f64)
+}
+
+/// Fills each agent's CPU per lock-step in `bw` for a run of `lock_steps`.
+pub fn add_cpu_per_lock_step(bw: &mut Bandwidth, lock_steps: u64) {
+    for a in &mut bw.agents {
+        a.cpu_us_per_lock_step = a.cpu_seconds.and_then(|c| per_lock_step(c, lock_steps));
+    }
 }
 
 impl Summary {
@@ -185,6 +215,11 @@ pub struct AgentBandwidth {
     pub silences_received: u64,
     /// Peak resident memory of the agent process, MiB.
     pub peak_rss_mb: Option<f64>,
+    /// CPU time of the agent process (user + system, every thread) up to its last
+    /// `counters.json`, seconds.
+    pub cpu_seconds: Option<f64>,
+    /// The same per lock-step of the run (training and evaluation).
+    pub cpu_us_per_lock_step: Option<f64>,
 }
 
 /// `summary.json` "faults".
@@ -272,6 +307,8 @@ pub fn bandwidth(cfg: &RunConfig) -> Option<Bandwidth> {
             delayed: c.train.delayed + c.eval.delayed,
             silences_received: c.train.silences_received + c.eval.silences_received,
             peak_rss_mb: c.peak_rss_mb,
+            cpu_seconds: c.cpu_seconds,
+            cpu_us_per_lock_step: None,
         });
     }
     Some(Bandwidth {
@@ -346,6 +383,12 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
         faults: None,
         build: cfg.build.clone(),
         binaries: None,
+        env_server: (r.cpu_seconds > 0.0).then(|| ProcessCost {
+            lock_steps: r.steps,
+            cpu_seconds: r.cpu_seconds,
+            cpu_us_per_lock_step: per_lock_step(r.cpu_seconds, r.steps).unwrap_or(0.0),
+            peak_rss_mb: r.peak_rss_kb as f64 / 1024.0,
+        }),
     };
     let mut s = s;
     let binaries = binaries(cfg, &r);
@@ -366,6 +409,9 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
     }
     s.binaries = Some(binaries);
     s.bandwidth = bandwidth(cfg);
+    if let Some(bw) = s.bandwidth.as_mut() {
+        add_cpu_per_lock_step(bw, r.steps);
+    }
     s.faults = faults_summary(cfg, &r, s.bandwidth.as_ref());
     write_json(&cfg.run_dir.join("summary.json"), &s)?;
     Ok(s)
@@ -425,6 +471,7 @@ mod tests {
             faults: None,
             build: Default::default(),
             binaries: None,
+            env_server: None,
         };
         assert_eq!(
             table(&s),

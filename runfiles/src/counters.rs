@@ -116,6 +116,9 @@ pub struct AgentCounters {
     pub faults: InjectedFaults,
     /// Its peak resident memory (VmHWM), MiB, where the kernel says.
     pub peak_rss_mb: Option<f64>,
+    /// Its CPU time so far (user + system, every thread), seconds; `None` where unknown or
+    /// written before it was recorded.
+    pub cpu_seconds: Option<f64>,
     /// The build of the agent binary.
     pub build: BuildInfo,
 }

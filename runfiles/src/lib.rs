@@ -92,6 +92,19 @@ pub fn peak_rss_kb() -> Option<u64> {
     vm_hwm_kb("self")
 }
 
+/// CPU time this process has used so far (user + system, every thread), seconds, from
+/// `getrusage`; `None` if the call fails.
+pub fn cpu_seconds() -> Option<f64> {
+    // SAFETY: an all-zero rusage is a valid value for the call to overwrite.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: `u` is a valid rusage for the call to write into.
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
+        return None;
+    }
+    let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    Some(secs(u.ru_utime) + secs(u.ru_stime))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -130,5 +143,12 @@ mod tests {
         assert_eq!(status_kb(status, "VmHWM:"), Some(151_932));
         assert_eq!(status_kb(status, "VmRSS:"), None);
         assert!(peak_rss_kb().is_some_and(|kb| kb > 0));
+        // Some CPU time is spent between two readings that burn a little.
+        let before = cpu_seconds().expect("getrusage");
+        let mut x = 0u64;
+        while cpu_seconds().is_some_and(|t| t < before + 0.01) {
+            x = x.wrapping_add(std::hint::black_box(1));
+        }
+        assert!(x > 0 && cpu_seconds().is_some_and(|t| t >= before + 0.01));
     }
 }

@@ -68,6 +68,10 @@ pub struct ServeReport {
     /// Peak resident memory of the env-server process (`VmHWM`), KiB; 0 where unknown.
     #[serde(default)]
     pub peak_rss_kb: u64,
+    /// CPU time of the env-server process over the whole run (user + system, every
+    /// thread), seconds; 0 where unknown or written before it was recorded.
+    #[serde(default)]
+    pub cpu_seconds: f64,
     /// The build of the env server that ran (the env server's `ServeConfig::build`); unknown in reports
     /// written before builds were recorded here.
     #[serde(default)]

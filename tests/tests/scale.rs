@@ -47,6 +47,18 @@ fn sixteen_agent_processes_step_an_lbf_team() {
             "every agent acted in every lock-step: {a}"
         );
         assert_eq!(a["msg_payloads_per_step"], 1.0, "{a}");
+        // Each process's own costs are recorded for the scaling figures.
+        let cpu = a["cpu_us_per_lock_step"].as_f64().unwrap_or(0.0);
+        let rss = a["peak_rss_mb"].as_f64().unwrap_or(0.0);
+        assert!(cpu > 0.0 && rss > 10.0, "agent CPU and memory: {a}");
+    }
+    let env = &s["env_server"];
+    assert!(json_u64(&s, "/env_server/lock_steps") >= 200, "{env}");
+    for key in ["cpu_seconds", "cpu_us_per_lock_step", "peak_rss_mb"] {
+        assert!(
+            env[key].as_f64().unwrap_or(0.0) > 0.0,
+            "env server {key}: {env}"
+        );
     }
     // Sixteen processes: sixteen logs, each with its own pid in its build line.
     for k in 0..16 {

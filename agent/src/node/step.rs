@@ -604,6 +604,7 @@ impl Node {
                 drop_window: self.faults.drop_window.to_string(),
             },
             peak_rss_mb: runfiles::peak_rss_kb().map(|kb| kb as f64 / 1024.0),
+            cpu_seconds: runfiles::cpu_seconds(),
             build: bus::build_info::current(),
         }
         .write(&self.run_dir)?;
