@@ -49,7 +49,9 @@ pub struct EnvSpec {
     pub name: String,
     /// Team size.
     pub agents: usize,
-    /// Whether the env has several team sizes (then the label carries `:N`).
+    /// Whether the label carries `:N`: always for Bottleneck (the paper's three teams),
+    /// and for any other env whose team is not its default size (LBF beyond 2 players),
+    /// so that two team sizes never share a folder.
     pub sized: bool,
 }
 
@@ -69,10 +71,14 @@ impl EnvSpec {
             .to_config()
             .with_context(|| format!("--env {s:?}"))?;
         let spec = cfg.spec();
+        let default_team = EnvArgs::named(&name, None)
+            .to_config()
+            .map(|c| c.spec().agents)
+            .ok();
         Ok(Self {
             name: spec.name.as_str().to_owned(),
             agents: spec.agents,
-            sized: spec.name.as_str() == "bottleneck",
+            sized: spec.name.as_str() == "bottleneck" || default_team != Some(spec.agents),
         })
     }
 
@@ -619,6 +625,28 @@ mod tests {
         assert_eq!((cs[0].steps, cs[0].copies), (50_000, 16));
         assert_eq!((cs[4].steps, cs[4].copies), (1_500_000, 64));
         assert_eq!(cs[5].dir, dir.path().join("runs/bottleneck-3/none/seed-1"));
+    }
+
+    #[test]
+    fn every_team_size_has_its_own_folder() {
+        let label = |s: &str| {
+            let e = EnvSpec::parse(s).unwrap();
+            (e.label(), e.dir())
+        };
+        // LBF's default team keeps the folder of the paper's records; other sizes are
+        // labelled as Bottleneck's always are.
+        assert_eq!(label("lbf"), ("lbf".into(), "lbf".into()));
+        assert_eq!(label("lbf:2"), ("lbf".into(), "lbf".into()));
+        assert_eq!(label("lbf:4"), ("lbf:4".into(), "lbf-4".into()));
+        assert_eq!(label("lbf:16"), ("lbf:16".into(), "lbf-16".into()));
+        assert_eq!(
+            label("bottleneck"),
+            ("bottleneck:2".into(), "bottleneck-2".into())
+        );
+        assert_eq!(
+            label("closedrooms"),
+            ("closedrooms".into(), "closedrooms".into())
+        );
     }
 
     #[test]
