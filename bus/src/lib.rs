@@ -428,6 +428,24 @@ where
 /// another) may also take before our child binds it, which happened between parallel
 /// runs. Falls back to `bind(0)`.
 pub fn free_port() -> std::io::Result<u16> {
+    Ok(free_ports(1)?[0])
+}
+
+/// `n` distinct free TCP ports on loopback, as [`free_port`]: each is held bound until
+/// all are drawn, so no two are the same (drawn one by one and released, 17 ports for a
+/// 16-agent run collide about once in a hundred runs).
+pub fn free_ports(n: usize) -> std::io::Result<Vec<u16>> {
+    let mut held = Vec::with_capacity(n);
+    for _ in 0..n {
+        held.push(bind_free()?);
+    }
+    held.iter()
+        .map(|l| l.local_addr().map(|a| a.port()))
+        .collect()
+}
+
+/// A listener on a free loopback port (below the ephemeral range where there is room).
+fn bind_free() -> std::io::Result<std::net::TcpListener> {
     let first_ephemeral = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
         .ok()
         .and_then(|s| s.split_whitespace().next()?.parse::<u16>().ok())
@@ -442,13 +460,12 @@ pub fn free_port() -> std::io::Result<u16> {
             x ^= x >> 7;
             x ^= x << 17;
             let port = LOWEST + (x % span) as u16;
-            if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
-                return Ok(port);
+            if let Ok(l) = std::net::TcpListener::bind(("127.0.0.1", port)) {
+                return Ok(l);
             }
         }
     }
-    let l = std::net::TcpListener::bind("127.0.0.1:0")?;
-    Ok(l.local_addr()?.port())
+    std::net::TcpListener::bind("127.0.0.1:0")
 }
 
 /// A seed that differs between processes and between calls of one process.
@@ -481,6 +498,18 @@ mod tests {
             seen.insert(p);
         }
         assert!(seen.len() >= 15, "ports repeat: {seen:?}");
+    }
+
+    #[test]
+    fn ports_drawn_together_are_distinct_and_free_afterwards() {
+        for _ in 0..20 {
+            let ports = free_ports(40).expect("free ports");
+            let distinct: std::collections::BTreeSet<u16> = ports.iter().copied().collect();
+            assert_eq!(distinct.len(), 40, "{ports:?}");
+            for p in ports {
+                std::net::TcpListener::bind(("127.0.0.1", p)).expect("released");
+            }
+        }
     }
 
     #[test]

@@ -15,13 +15,6 @@ use crate::progress::Progress;
 use crate::run::{self, Outcome, RunConfig};
 use crate::summary;
 
-fn endpoint() -> Result<String> {
-    Ok(format!(
-        "tcp/127.0.0.1:{}",
-        bus::free_port().context("finding a free port")?
-    ))
-}
-
 fn run_config(ctx: &Ctx, name: &str, agents: usize, copies: usize) -> Result<RunConfig> {
     let run_dir = ctx.dir.join(name);
     let zenoh_arg = ctx
@@ -29,6 +22,7 @@ fn run_config(ctx: &Ctx, name: &str, agents: usize, copies: usize) -> Result<Run
         .as_ref()
         .map(|c| format!("--zenoh-config={}", c.display()));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let mut ports = crate::cli::endpoints(agents + 1)?;
     Ok(RunConfig {
         run_id: format!("bench-{name}-{:08x}", rand::random::<u32>()),
         env: EnvArgs::named(ENV, Some(agents)),
@@ -38,8 +32,8 @@ fn run_config(ctx: &Ctx, name: &str, agents: usize, copies: usize) -> Result<Run
         copies,
         seed: 0,
         eval_episodes: 0,
-        listen: endpoint()?,
-        agent_listen: (0..agents).map(|_| endpoint()).collect::<Result<_>>()?,
+        listen: ports.remove(0),
+        agent_listen: ports,
         run_dir,
         agent_args: zenoh_arg.clone().into_iter().collect(),
         env_args: zenoh_arg.into_iter().collect(),

@@ -150,8 +150,9 @@ impl EvalRun {
         // Faults belong to the training run, not to its evaluation; the build is this one.
         cfg.faults = Default::default();
         cfg.build = bus::build_info::current();
-        cfg.listen = endpoint()?;
-        cfg.agent_listen = (0..cfg.agents).map(|_| endpoint()).collect::<Result<_>>()?;
+        let mut ports = endpoints(cfg.agents + 1)?;
+        cfg.listen = ports.remove(0);
+        cfg.agent_listen = ports;
         cfg.bin_dir = match &self.bin_dir {
             Some(d) => d.clone(),
             None => run::default_bin_dir()?,

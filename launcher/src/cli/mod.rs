@@ -29,7 +29,8 @@ use analyze::AnalyzeArgs;
 use eval::EvalArgs;
 use grid::{CompactArgs, ExperimentArgs};
 use replay::ReplayArgs;
-use up::{endpoint, run_id, ExtraArgs, FaultArgs, UpArgs};
+pub(crate) use up::endpoints;
+use up::{run_id, ExtraArgs, FaultArgs, UpArgs};
 
 #[derive(Parser)]
 #[command(

@@ -120,11 +120,13 @@ impl FaultArgs {
     }
 }
 
-pub(super) fn endpoint() -> Result<String> {
-    Ok(format!(
-        "tcp/127.0.0.1:{}",
-        bus::free_port().context("finding a free port")?
-    ))
+/// `n` distinct loopback endpoints on free ports.
+pub(crate) fn endpoints(n: usize) -> Result<Vec<String>> {
+    Ok(bus::free_ports(n)
+        .context("finding free ports")?
+        .into_iter()
+        .map(|p| format!("tcp/127.0.0.1:{p}"))
+        .collect())
 }
 
 pub(super) fn run_id(dir: &std::path::Path) -> String {
@@ -187,6 +189,9 @@ pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let mut env = a.env.clone();
     env.agents = Some(spec.agents);
+    // The env server's (unless given) and every agent's, drawn together so that none repeats.
+    let mut ports = endpoints(spec.agents + 1)?;
+    let env_port = ports.remove(0);
     let cfg = RunConfig {
         run_id: run_id(&run_dir),
         env,
@@ -196,13 +201,8 @@ pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         copies,
         seed: a.seed,
         eval_episodes: a.eval_episodes,
-        listen: match &a.listen {
-            Some(l) => l.clone(),
-            None => endpoint()?,
-        },
-        agent_listen: (0..spec.agents)
-            .map(|_| endpoint())
-            .collect::<Result<_>>()?,
+        listen: a.listen.clone().unwrap_or(env_port),
+        agent_listen: ports,
         run_dir: run_dir.clone(),
         agent_args,
         env_args: a.extra.env_args.clone(),
