@@ -13,6 +13,10 @@
 //! The learner does no I/O; agents share no parameters — only protocol messages cross a
 //! process boundary.
 
+// A library logs through `tracing`; printing is for the binaries, and a stray debug print
+// fails clippy.
+#![cfg_attr(not(test), deny(clippy::print_stdout, clippy::print_stderr))]
+
 pub mod adam;
 pub mod checkpoint;
 pub mod comm;

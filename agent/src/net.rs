@@ -285,9 +285,7 @@ impl Policy {
     /// With [`SparseKernel::Host`] the first layer's weight gradient is computed on the
     /// host from its output's and added to the weight's.
     pub fn backward_sparse(&self, loss: &Tensor, enc: &SparseEncoding) -> Result<()> {
-        let tq = std::time::Instant::now();
         loss.f_backward()?;
-        eprintln!("TIMING2 autograd {}", tq.elapsed().as_micros());
         let Some((product, obs, rows)) = &enc.host else {
             return Ok(());
         };

@@ -9,6 +9,10 @@
 //! crate's build script). Only this crate and the binaries touch zenoh; the libraries
 //! that learn and simulate do not.
 
+// A library logs through `tracing`; printing is for the binaries, and a stray debug print
+// fails clippy.
+#![cfg_attr(not(test), deny(clippy::print_stdout, clippy::print_stderr))]
+
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;

@@ -8,6 +8,10 @@
 //! its transport as a [`server::ServerBus`] (outgoing) and [`server::Event`]s handed to
 //! [`server::Server::handle`] (incoming).
 
+// A library logs through `tracing`; printing is for the binaries, and a stray debug print
+// fails clippy.
+#![cfg_attr(not(test), deny(clippy::print_stdout, clippy::print_stderr))]
+
 pub mod cli;
 pub mod envs;
 pub mod error;

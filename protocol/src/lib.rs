@@ -12,6 +12,10 @@
 //!
 //! This crate depends on neither tokio, zenoh nor tch.
 
+// A library logs through `tracing`; printing is for the binaries, and a stray debug print
+// fails clippy.
+#![cfg_attr(not(test), deny(clippy::print_stdout, clippy::print_stderr))]
+
 pub mod build;
 mod codec;
 pub mod comm;

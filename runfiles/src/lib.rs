@@ -11,6 +11,10 @@
 //! [`counters`] each agent's `counters.json`; [`tensorboard`] writes the event files
 //! TensorBoard reads.
 
+// A library logs through `tracing`; printing is for the binaries, and a stray debug print
+// fails clippy.
+#![cfg_attr(not(test), deny(clippy::print_stdout, clippy::print_stderr))]
+
 pub mod counters;
 pub mod metrics;
 pub mod report;
