@@ -300,24 +300,24 @@ impl Policy {
         scatter_grad(obs, rows, &g, h as usize, &mut dwt);
         // In libtorch's layout, [h, cols].
         let (cols, h) = (cols as usize, h as usize);
-        let ws = &self.obs_enc.l1.ws;
-        let mut grad = ws.grad();
-        // SAFETY: the weight's gradient alone is borrowed, while nothing else runs on it.
-        if let Some(acc) = unsafe { crate::adam::host_f32(&grad) } {
-            // On the host: added where it lies, as `grad += dW` would.
+        // dW^T ([cols, h]) added into `acc` in libtorch's layout ([h, cols]).
+        let add_transposed = |acc: &mut [f32]| {
             for (i, row) in dwt.chunks_exact(h).enumerate() {
                 for (o, &v) in row.iter().enumerate() {
                     acc[o * cols + i] += v;
                 }
             }
+        };
+        let ws = &self.obs_enc.l1.ws;
+        let mut grad = ws.grad();
+        // SAFETY: the weight's gradient alone is borrowed, while nothing else runs on it.
+        if let Some(acc) = unsafe { crate::adam::host_f32(&grad) } {
+            // On the host: added where it lies, as `grad += dW` would.
+            add_transposed(acc);
             return Ok(());
         }
         let mut dw = vec![0.0f32; cols * h];
-        for (i, row) in dwt.chunks_exact(h).enumerate() {
-            for (o, &v) in row.iter().enumerate() {
-                dw[o * cols + i] = v;
-            }
-        }
+        add_transposed(&mut dw);
         let dw = Tensor::from_slice(&dw)
             .view([h as i64, cols as i64])
             .to_device(ws.device());

@@ -92,13 +92,6 @@ fn per_lock_step(cpu_seconds: f64, lock_steps: u64) -> Option<f64> {
     (lock_steps > 0).then(|| cpu_seconds * 1e6 / lock_steps as f64)
 }
 
-/// Fills each agent's CPU per lock-step in `bw` for a run of `lock_steps`.
-pub fn add_cpu_per_lock_step(bw: &mut Bandwidth, lock_steps: u64) {
-    for a in &mut bw.agents {
-        a.cpu_us_per_lock_step = a.cpu_seconds.and_then(|c| per_lock_step(c, lock_steps));
-    }
-}
-
 impl Summary {
     /// Reads `run_dir/summary.json`, the one reader of that file: fields added since a
     /// run folder was written take their defaults, so older folders and the compact
@@ -276,8 +269,9 @@ pub fn channel(cfg: &RunConfig) -> Option<Channel> {
     })
 }
 
-/// Bandwidth of a run from its agents' counters (`None` if an agent wrote none).
-pub fn bandwidth(cfg: &RunConfig) -> Option<Bandwidth> {
+/// Bandwidth of a run of `lock_steps` from its agents' counters (`None` if an agent wrote
+/// none).
+pub fn bandwidth(cfg: &RunConfig, lock_steps: u64) -> Option<Bandwidth> {
     let eval_only = cfg.steps == 0;
     let mut agents = Vec::new();
     for k in 0..cfg.agents {
@@ -308,7 +302,7 @@ pub fn bandwidth(cfg: &RunConfig) -> Option<Bandwidth> {
             silences_received: c.train.silences_received + c.eval.silences_received,
             peak_rss_mb: c.peak_rss_mb,
             cpu_seconds: c.cpu_seconds,
-            cpu_us_per_lock_step: None,
+            cpu_us_per_lock_step: c.cpu_seconds.and_then(|s| per_lock_step(s, lock_steps)),
         });
     }
     Some(Bandwidth {
@@ -408,10 +402,7 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
         s.build = b;
     }
     s.binaries = Some(binaries);
-    s.bandwidth = bandwidth(cfg);
-    if let Some(bw) = s.bandwidth.as_mut() {
-        add_cpu_per_lock_step(bw, r.steps);
-    }
+    s.bandwidth = bandwidth(cfg, r.steps);
     s.faults = faults_summary(cfg, &r, s.bandwidth.as_ref());
     write_json(&cfg.run_dir.join("summary.json"), &s)?;
     Ok(s)

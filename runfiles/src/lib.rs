@@ -96,17 +96,23 @@ pub fn peak_rss_kb() -> Option<u64> {
     vm_hwm_kb("self")
 }
 
-/// CPU time this process has used so far (user + system, every thread), seconds, from
-/// `getrusage`; `None` if the call fails.
-pub fn cpu_seconds() -> Option<f64> {
+/// CPU time this process has used so far (user + system, every thread), µs, from
+/// `getrusage`: exact to the microsecond, where /proc/<pid>/stat counts clock ticks;
+/// `None` if the call fails.
+pub fn cpu_us() -> Option<u64> {
     // SAFETY: an all-zero rusage is a valid value for the call to overwrite.
     let mut u: libc::rusage = unsafe { std::mem::zeroed() };
     // SAFETY: `u` is a valid rusage for the call to write into.
     if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
         return None;
     }
-    let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    Some(secs(u.ru_utime) + secs(u.ru_stime))
+    let us = |t: libc::timeval| t.tv_sec as u64 * 1_000_000 + t.tv_usec as u64;
+    Some(us(u.ru_utime) + us(u.ru_stime))
+}
+
+/// [`cpu_us`] in seconds.
+pub fn cpu_seconds() -> Option<f64> {
+    cpu_us().map(|us| us as f64 * 1e-6)
 }
 
 #[cfg(test)]

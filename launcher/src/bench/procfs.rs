@@ -93,18 +93,10 @@ fn clock_tick() -> f64 {
     }
 }
 
-/// CPU time (user + system, every thread) of this process so far, µs, from getrusage:
-/// exact to the microsecond, where /proc/<pid>/stat counts clock ticks; 0 if the call
-/// fails.
+/// CPU time (user + system, every thread) of this process so far, µs
+/// ([`runfiles::cpu_us`]); 0 if it cannot be read.
 pub(super) fn self_cpu_us() -> u64 {
-    // SAFETY: an all-zero rusage is a valid value of the plain C struct.
-    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
-    // SAFETY: getrusage writes only into the struct it is given.
-    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
-        return 0;
-    }
-    let us = |t: libc::timeval| t.tv_sec as u64 * 1_000_000 + t.tv_usec as u64;
-    us(u.ru_utime) + us(u.ru_stime)
+    runfiles::cpu_us().unwrap_or(0)
 }
 
 /// utime + stime (clock ticks, every thread of the process) in the text of

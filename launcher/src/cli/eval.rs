@@ -169,10 +169,8 @@ impl EvalRun {
         report_cfg.run_dir = eval_dir.to_path_buf();
         let mut s = summary::write(&report_cfg, start.elapsed().as_secs_f64())?;
         // The agents wrote their evaluation counters into their own (trained) folders.
-        if let Some(mut bw) = summary::bandwidth(&cfg) {
-            if let Some(e) = &s.env_server {
-                summary::add_cpu_per_lock_step(&mut bw, e.lock_steps);
-            }
+        let lock_steps = s.env_server.as_ref().map_or(0, |e| e.lock_steps);
+        if let Some(bw) = summary::bandwidth(&cfg, lock_steps) {
             s.bandwidth = Some(bw);
             s.channel = summary::channel(&cfg);
             summary::write_json(&eval_dir.join("summary.json"), &s)?;
