@@ -133,6 +133,12 @@ struct ServeArgs {
     /// agent with a codebook of another size refuses to join. Unchecked when absent.
     #[arg(long)]
     k: Option<u16>,
+    /// An open team of at most this many agents (lbf only): the world has room for ids
+    /// 0..MAX, the run starts once agents 0..--agents are present, and from then on agents
+    /// join and leave with their liveliness (a body enters or leaves each env copy at that
+    /// copy's next episode start). The world (grid side and food) is sized for MAX.
+    #[arg(long, value_name = "MAX")]
+    max_agents: Option<usize>,
     #[command(flatten)]
     zenoh: bus::ZenohArgs,
 }
@@ -267,7 +273,23 @@ fn serve(a: ServeArgs) -> Result<()> {
             _ => bail!("--eval-seconds must be a positive number of seconds, got {s}"),
         },
     };
-    let env = a.env.to_config()?;
+    let (env, open_team) = match a.max_agents {
+        None => (a.env.to_config()?, None),
+        Some(max) => {
+            let start = a.env.to_config()?;
+            start.name.open_team()?;
+            if max < start.agents {
+                bail!(
+                    "--max-agents {max} is below --agents {}: the capacity must hold the team \
+                     it starts with",
+                    start.agents
+                );
+            }
+            let mut world = a.env.clone();
+            world.agents = Some(max);
+            (world.to_config()?, Some(start.agents))
+        }
+    };
     let spec = env.spec();
     let keys = Keys::new(&a.run)?;
     let cfg = ServeConfig {
@@ -285,6 +307,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         record_frames: a.record_frames.clone(),
         record_truth: a.record_truth.clone(),
         build: bus::build_info::current(),
+        open_team,
     };
     let cancel = Arc::new(AtomicBool::new(false));
     {

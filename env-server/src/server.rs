@@ -24,7 +24,7 @@ use protocol::{
 use serde::Serialize;
 
 use protocol::build::BuildInfo;
-pub use runfiles::report::{EpisodeSummary, Latency, ServeReport};
+pub use runfiles::report::{EpisodeSummary, Latency, Membership, MembershipChange, ServeReport};
 
 use crate::envs::EnvConfig;
 use crate::latency::LatencyHist;
@@ -66,6 +66,12 @@ pub struct ServeConfig {
     /// Write every copy's ground truth per agent ([`crate::envs::Env::truth`]) at every
     /// evaluation lock-step to this CSV file ([`TruthWriter`]; `launcher analyze` reads it).
     pub record_truth: Option<PathBuf>,
+    /// Open team: the run starts once agents `0..n` are present (`env.agents` is then the
+    /// capacity, `--max-agents`), and from then on the members follow liveliness: an
+    /// agent that appears gets a body in each copy at that copy's next episode start, one
+    /// that leaves or vanishes loses it the same way. `None`: a fixed team, every agent
+    /// waited for at the start and kept in the world when it vanishes (it acts the no-op).
+    pub open_team: Option<usize>,
 }
 
 /// What the receive path hands to the step loop.
@@ -225,8 +231,9 @@ impl Server {
         let mut c = self.lock()?;
         let start = Instant::now();
         let mut last_log = start;
-        while c.peers.iter().any(|p| !p.present) && !self.cancel.load(Ordering::Relaxed) {
-            let missing: Vec<usize> = (0..c.n).filter(|&k| !c.peers[k].present).collect();
+        let need = c.cfg.open_team.unwrap_or(c.n);
+        while c.peers[..need].iter().any(|p| !p.present) && !self.cancel.load(Ordering::Relaxed) {
+            let missing: Vec<usize> = (0..need).filter(|&k| !c.peers[k].present).collect();
             if let Some(t) = c.cfg.join_timeout {
                 if start.elapsed() > t {
                     return Err(Error::InvalidConfig(format!(
@@ -243,7 +250,7 @@ impl Server {
         if self.cancel.load(Ordering::Relaxed) {
             c.train_start = Instant::now();
         } else {
-            tracing::info!(agents = c.n, "all agents present");
+            tracing::info!(agents = need, "all agents present");
             c.start(bus);
         }
         loop {
@@ -361,6 +368,11 @@ struct Core {
     /// Copy 0's states in evaluation (`--record-frames`).
     frames: Option<FrameWriter>,
     truth: Option<TruthWriter>,
+    /// Open teams: who has (or gets, at each copy's next episode start) a body.
+    members: Vec<bool>,
+    /// Open teams: the changes whose transition is still running, as indices into
+    /// `report.membership`'s changes, with the lock-step their transition ends at.
+    transitions: Vec<(usize, u64)>,
     /// A round closed on the receive thread failed; the step loop returns it.
     failed: Option<Error>,
     fast_rounds: u64,
@@ -377,6 +389,14 @@ impl Core {
             return Err(Error::InvalidConfig(
                 "nothing to do: both the training budget and the evaluation episodes are 0".into(),
             ));
+        }
+        if let Some(start) = cfg.open_team {
+            cfg.env.name.open_team()?;
+            if start == 0 || start > n {
+                return Err(Error::InvalidConfig(format!(
+                    "an open team starts with 1 to {n} agents (the capacity), got {start}"
+                )));
+            }
         }
         let episodes_out = EpisodeWriter::open(cfg, n)?;
         let frames = match &cfg.record_frames {
@@ -418,6 +438,10 @@ impl Core {
                 agents: n,
                 copies: b,
                 build: cfg.build.clone(),
+                membership: cfg.open_team.map(|_| Membership {
+                    capacity: n,
+                    ..Default::default()
+                }),
                 ..Default::default()
             },
             train_lock_steps,
@@ -461,6 +485,8 @@ impl Core {
             episodes_out,
             frames,
             truth,
+            members: vec![cfg.open_team.is_none(); n],
+            transitions: Vec::new(),
             failed: None,
             fast_rounds: 0,
             slow_rounds: 0,
@@ -471,6 +497,16 @@ impl Core {
     /// Everyone is present: the first observations go out.
     fn start(&mut self, bus: &dyn ServerBus) {
         self.stage = Stage::Stepping;
+        if self.cfg.open_team.is_some() {
+            for (m, p) in self.members.iter_mut().zip(&self.peers) {
+                *m = p.present && p.state != AgentState::Leaving;
+            }
+            self.venv.set_members(&self.members);
+            if let Some(ms) = &mut self.report.membership {
+                ms.start = (0..self.n).filter(|&k| self.members[k]).collect();
+                tracing::info!(members = ?ms.start, capacity = self.n, "open team");
+            }
+        }
         self.venv.reset_all();
         if self.phase == Phase::Eval {
             (self.eval_active, self.eval_started) = start_eval(self.b, self.cfg.eval_episodes);
@@ -563,7 +599,49 @@ impl Core {
                 }
                 Event::Act { .. } => {}
             },
-            Stage::Stepping => self.absorb_stepping(ev),
+            Stage::Stepping => {
+                self.absorb_stepping(ev);
+                if self.cfg.open_team.is_some() {
+                    self.sync_members();
+                }
+            }
+        }
+    }
+
+    /// Open teams: makes the members those present and not leaving; a change takes effect
+    /// in each copy at its next episode start, and is logged with its transition.
+    fn sync_members(&mut self) {
+        for k in 0..self.n {
+            let p = &self.peers[k];
+            let member = p.present && p.state != AgentState::Leaving;
+            if member == self.members[k] {
+                continue;
+            }
+            self.members[k] = member;
+            self.venv.set_members(&self.members);
+            let lock_step = self.step - self.closing_rounds;
+            tracing::info!(
+                agent = k,
+                joined = member,
+                lock_step,
+                "team membership changed"
+            );
+            if let Some(ms) = &mut self.report.membership {
+                ms.changes.push(MembershipChange {
+                    agent: k,
+                    joined: member,
+                    lock_step,
+                    env_steps: self.counters.env_steps,
+                    phase: match self.phase {
+                        Phase::Train => "train",
+                        Phase::Eval => "eval",
+                    }
+                    .to_owned(),
+                    ..Default::default()
+                });
+                let until = self.step + self.venv.spec().max_steps as u64;
+                self.transitions.push((ms.changes.len() - 1, until));
+            }
         }
     }
 
@@ -635,6 +713,9 @@ impl Core {
         if !self.anyone_updated && self.peers.iter().all(|p| p.state == AgentState::Acting) {
             self.latencies
                 .record(self.published.elapsed().as_micros().min(u32::MAX as u128) as u32);
+        }
+        if !self.transitions.is_empty() {
+            self.note_transitions();
         }
         for k in 0..n {
             self.missed[k] = false;
@@ -765,6 +846,28 @@ impl Core {
             }
         }
         Ok(true)
+    }
+
+    /// Open teams: adds the round being closed to the transitions of the membership changes
+    /// that are still under way.
+    fn note_transitions(&mut self) {
+        let stalled = (0..self.n).any(|k| {
+            let p = &self.peers[k];
+            !self.answered[k] && p.present && p.state == AgentState::Acting
+        });
+        let ms = self.published.elapsed().as_secs_f64() * 1e3;
+        let step = self.step;
+        let Some(m) = &mut self.report.membership else {
+            return;
+        };
+        self.transitions.retain(|&(i, until)| {
+            if let Some(c) = m.changes.get_mut(i) {
+                c.transition_lock_steps += 1;
+                c.stalled_lock_steps += stalled as u64;
+                c.slowest_lock_step_ms = c.slowest_lock_step_ms.max(ms);
+            }
+            step + 1 < until
+        });
     }
 
     /// The end of the run: the last episodes and counters, the shutdown, `env-stats.json`.
@@ -1251,6 +1354,7 @@ mod tests {
             eval_time_limit: None,
             record_frames: None,
             record_truth: None,
+            open_team: None,
             build: BuildInfo::default(),
         };
         let (tx, rx) = std::sync::mpsc::channel();
@@ -1317,6 +1421,170 @@ mod tests {
         assert_eq!(report.counters.missed_actions, vec![0, 1]);
         assert_eq!(report.counters.late_actions, 1);
         assert!(!report.interrupted);
+    }
+
+    /// An open team of capacity 3 that starts with agents 0 and 1: agent 2's body enters
+    /// each copy at its next episode start after it appears, agent 1's leaves the same
+    /// way after it vanishes, and both changes are in the report with their transitions.
+    #[test]
+    fn an_open_team_takes_bodies_in_and_out_at_episode_starts() {
+        use crate::envs::EnvName;
+        let mut env = EnvConfig::new(EnvName::Lbf, Some(3)).unwrap();
+        env.max_steps = Some(4);
+        let cfg = ServeConfig {
+            env,
+            copies: 2,
+            seed: 1,
+            train_steps: 2 * 20,
+            eval_episodes: 0,
+            step_deadline: Duration::from_secs(5),
+            update_timeout: Duration::from_secs(5),
+            join_timeout: Some(Duration::from_secs(10)),
+            run_dir: None,
+            counters_every: Duration::from_millis(250),
+            eval_time_limit: None,
+            record_frames: None,
+            record_truth: None,
+            open_team: Some(2),
+            build: BuildInfo::default(),
+        };
+        let (tx, rx) = std::sync::mpsc::channel();
+        let server = Arc::new(
+            Server::new(
+                &cfg,
+                Arc::new(Wire(Mutex::new(tx))),
+                Arc::new(AtomicBool::new(false)),
+            )
+            .unwrap(),
+        );
+        let looping = {
+            let s = server.clone();
+            std::thread::spawn(move || s.run())
+        };
+        // Two of three are enough to start.
+        for agent in 0..2 {
+            server.handle(Event::Presence { agent, alive: true });
+        }
+        let d = cfg.env.spec().obs_dim;
+        // One round: every agent's observation; per agent and copy, whether it has a body.
+        let round = || {
+            let mut got: Vec<(usize, Obs)> = (0..3)
+                .map(|_| {
+                    let (k, o, _) = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+                    (k, o)
+                })
+                .collect();
+            got.sort_by_key(|g| g.0);
+            let step = got[0].1.step;
+            let bodies: Vec<Vec<bool>> = got
+                .iter()
+                .map(|(_, o)| o.obs.chunks(d).map(|f| f.contains(&1)).collect())
+                .collect();
+            (step, bodies, got)
+        };
+        let act = |agent: usize, step: u64| Event::Act {
+            agent,
+            step,
+            actions: vec![0, 0],
+        };
+        let (s0, b0, _) = round();
+        assert_eq!(b0, [vec![true; 2], vec![true; 2], vec![false; 2]]);
+        // Agent 2 appears during step 0: no body until the episodes end (4 lock-steps).
+        server.handle(Event::Presence {
+            agent: 2,
+            alive: true,
+        });
+        let mut step = s0;
+        let mut seen = Vec::new();
+        for _ in 0..5 {
+            for k in 0..3 {
+                server.handle(act(k, step));
+            }
+            let (s, b, got) = round();
+            step = s;
+            seen.push(b[2].clone());
+            if s == 4 {
+                // The step that ended the episodes paid agent 2 nothing.
+                assert_eq!(got[2].1.rewards, [0.0, 0.0]);
+                assert!(got[2].1.dones.iter().all(|&x| x));
+            }
+        }
+        assert_eq!(seen[..3], [vec![false; 2], vec![false; 2], vec![false; 2]]);
+        assert_eq!(seen[3], vec![true; 2], "in at the episode start");
+        // Agent 1 vanishes: it keeps its body to the end of the running episodes.
+        server.handle(Event::Presence {
+            agent: 1,
+            alive: false,
+        });
+        let mut gone = Vec::new();
+        while step < 20 {
+            for k in [0, 2] {
+                server.handle(act(k, step));
+            }
+            let (s, b, _) = round();
+            step = s;
+            gone.push(b[1].clone());
+        }
+        assert_eq!(gone[0], vec![true; 2]);
+        assert_eq!(
+            gone[gone.len() - 1],
+            vec![false; 2],
+            "out at the next episode start"
+        );
+        for k in [0, 2] {
+            server.handle(act(k, step));
+        }
+        let report = looping.join().unwrap().unwrap();
+        let m = report
+            .membership
+            .expect("an open team reports its membership");
+        assert_eq!((m.capacity, m.start.clone()), (3, vec![0, 1]));
+        let changes: Vec<(usize, bool, u64)> = m
+            .changes
+            .iter()
+            .map(|c| (c.agent, c.joined, c.lock_step))
+            .collect();
+        assert_eq!(changes, [(2, true, 0), (1, false, 5)]);
+        for c in &m.changes {
+            assert_eq!(c.transition_lock_steps, 4, "{c:?}");
+            assert_eq!(c.stalled_lock_steps, 0, "everyone present answered");
+            assert_eq!(c.phase, "train");
+        }
+        // Absent agents are counted as such, not as missing their deadline.
+        assert_eq!(report.counters.missed_actions, [0, 0, 0]);
+        assert!(report.counters.absent_steps[1] > 0);
+    }
+
+    #[test]
+    fn a_fixed_team_env_refuses_an_open_team() {
+        use crate::envs::EnvName;
+        let env = EnvConfig::new(EnvName::Bottleneck, Some(3)).unwrap();
+        let cfg = ServeConfig {
+            env,
+            copies: 1,
+            seed: 0,
+            train_steps: 10,
+            eval_episodes: 0,
+            step_deadline: Duration::from_secs(1),
+            update_timeout: Duration::from_secs(1),
+            join_timeout: None,
+            run_dir: None,
+            counters_every: Duration::from_millis(250),
+            eval_time_limit: None,
+            record_frames: None,
+            record_truth: None,
+            open_team: Some(2),
+            build: BuildInfo::default(),
+        };
+        let (tx, _rx) = std::sync::mpsc::channel();
+        let bus = Arc::new(Wire(Mutex::new(tx)));
+        let err = Server::new(&cfg, bus, Arc::new(AtomicBool::new(false)))
+            .err()
+            .expect("refused");
+        assert!(
+            err.to_string().contains("bottleneck cannot take agents"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -183,6 +183,14 @@ impl VecEnv {
         &self.finished[..self.n_finished]
     }
 
+    /// Open teams: the agents that have a body in each copy from that copy's next episode
+    /// start on ([`Env::set_members`]); the running episodes keep theirs.
+    pub fn set_members(&mut self, members: &[bool]) {
+        for env in &mut self.envs {
+            env.set_members(members);
+        }
+    }
+
     /// Agent `agent`'s observations of every copy, `B * obs_dim` bytes, copy-major
     /// (empty for an agent that does not exist).
     pub fn obs(&self, agent: usize) -> &[u8] {

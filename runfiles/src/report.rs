@@ -76,4 +76,45 @@ pub struct ServeReport {
     /// written before builds were recorded here.
     #[serde(default)]
     pub build: BuildInfo,
+    /// Open teams (`--max-agents`): who was a member at the start and every change after;
+    /// absent for a fixed team.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub membership: Option<Membership>,
+}
+
+/// The membership of an open team over a run, as the env server saw it: an agent is a
+/// member while its liveliness token is in sight and it has not announced that it leaves.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Membership {
+    /// Places in the world (`--max-agents`): agent ids `0..capacity`.
+    pub capacity: usize,
+    /// The members when the first lock-step went out.
+    pub start: Vec<usize>,
+    /// Every join and leave after that, in order.
+    pub changes: Vec<MembershipChange>,
+}
+
+/// One agent joining or leaving a running team.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct MembershipChange {
+    /// The agent.
+    pub agent: usize,
+    /// Joined (true) or left (false).
+    pub joined: bool,
+    /// The lock-step open when the env server saw it.
+    pub lock_step: u64,
+    /// Training env steps done by then (lock-steps × copies).
+    pub env_steps: u64,
+    /// Phase then: `train` or `eval`.
+    pub phase: String,
+    /// In the transition (the episode length in lock-steps from the change on: every copy
+    /// has started an episode with the new team by its end), the lock-steps closed by a
+    /// deadline because a present agent had not answered.
+    pub stalled_lock_steps: u64,
+    /// The slowest lock-step of the transition (observations out to the last action
+    /// in, or the deadline), milliseconds.
+    pub slowest_lock_step_ms: f64,
+    /// Lock-steps the transition has lasted (the episode length, less where the run
+    /// ended first).
+    pub transition_lock_steps: u64,
 }

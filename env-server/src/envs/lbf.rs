@@ -27,6 +27,11 @@
 //! player has the same room, side round(8·√(N/2)) (8, 11, 16, 23 for 2, 4, 8, 16
 //! players), with one food per player; a food still needs two of them.
 //!
+//! Open teams (`env-server serve --max-agents`): players may join and leave while the
+//! team trains. A player's body enters or leaves a copy only when that copy starts its
+//! next episode; a player without a body is not on the field, gets reward 0 and an
+//! all-zero observation, and the food stays as many as the capacity's.
+//!
 //! Actions (lbforaging's order): none, north (y − 1), south (y + 1), west (x − 1),
 //! east (x + 1), load. Food is not walkable. Rewards, per agent and step:
 //! `−1/max_steps`, plus `1/food_count` to every agent for each food collected in the
@@ -55,6 +60,10 @@ pub struct Lbf {
     food_level: u8,
     order: Vec<usize>,
     loading: Vec<bool>,
+    /// Who has a body in this episode (open teams; all by default).
+    members: Vec<bool>,
+    /// Who gets one from the next reset on ([`Env::set_members`]).
+    next_members: Vec<bool>,
 }
 
 /// Move of an lbforaging action value.
@@ -90,6 +99,8 @@ impl Lbf {
             food_level: FOOD_LEVEL,
             order: (0..n).collect(),
             loading: vec![false; n],
+            members: vec![true; n],
+            next_members: vec![true; n],
         };
         env.reset(&mut EnvRng::new(0));
         env
@@ -144,7 +155,11 @@ impl Env for Lbf {
 
     fn reset(&mut self, rng: &mut EnvRng) {
         self.grid.fill(Tile::Floor);
+        self.members.clone_from(&self.next_members);
         for k in 0..self.spec.agents {
+            if !self.members[k] {
+                continue;
+            }
             let (x, y) = self
                 .grid
                 .random_cell(rng, |_, _, _| true)
@@ -165,6 +180,10 @@ impl Env for Lbf {
         let mut any_load = false;
         for i in 0..n {
             let k = self.order[i];
+            if !self.members[k] {
+                self.loading[k] = false;
+                continue;
+            }
             let a = action_of(actions, k, self.spec.actions);
             self.loading[k] = a == LOAD;
             any_load |= a == LOAD;
@@ -198,15 +217,19 @@ impl Env for Lbf {
         }
         self.food_left -= eaten;
         let r = -1.0 / self.spec.max_steps as f32 + eaten as f32 / self.food_count as f32;
-        for x in rewards.iter_mut().take(n) {
-            *x = r;
+        for (x, &member) in rewards.iter_mut().zip(&self.members).take(n) {
+            *x = if member { r } else { 0.0 };
         }
         let success = self.food_left == 0;
         StepResult::new(success, success, self.steps >= self.spec.max_steps)
     }
 
     fn observe(&self, agent: usize, out: &mut [u8]) {
-        self.grid.observe(agent, out);
+        if self.members[agent] {
+            self.grid.observe(agent, out);
+        } else {
+            out[..self.spec.obs_dim].fill(0);
+        }
     }
 
     fn steps(&self) -> u32 {
@@ -218,13 +241,30 @@ impl Env for Lbf {
     }
 
     fn render_view(&self, agent: usize) -> String {
-        self.grid.render_view(agent)
+        if self.members[agent] {
+            self.grid.render_view(agent)
+        } else {
+            "(no body in this episode)\n".to_owned()
+        }
+    }
+
+    fn set_members(&mut self, members: &[bool]) {
+        for (m, &x) in self.next_members.iter_mut().zip(members) {
+            *m = x;
+        }
+    }
+
+    fn bodies(&self) -> usize {
+        self.members.iter().filter(|&&m| m).count()
     }
 
     /// Where the nearest food lies from the agent (Manhattan distance, ties to the first
     /// in row-major order): `food_direction`, 3·(sign dy + 1) + (sign dx + 1) (0 up-left
     /// … 4 on it … 8 down-right), and `food_distance`; both −1 when no food is left.
     fn truth(&self, agent: usize) -> Vec<(&'static str, i64)> {
+        if !self.members[agent] {
+            return vec![("food_direction", -1), ("food_distance", -1)];
+        }
         let (ax, ay) = self.grid.agent_pos(agent);
         let mut best: Option<(i32, i32, i32)> = None;
         for y in 0..self.grid.height() {
@@ -307,6 +347,38 @@ mod tests {
             assert_eq!(e.food_left(), 2);
         }
         assert_eq!(food_cells.len(), 36, "every inner cell gets food sometimes");
+    }
+
+    #[test]
+    fn a_player_without_a_body_is_off_the_field_from_the_next_episode() {
+        let c = EnvConfig::new(EnvName::Lbf, Some(3)).unwrap();
+        let mut e = Lbf::new(&c);
+        let mut r = rng(7);
+        e.reset(&mut r);
+        e.set_members(&[true, false, true]);
+        // The running episode keeps every body.
+        assert_eq!(e.bodies(), 3);
+        assert!(obs(&e, 1).contains(&1));
+        e.reset(&mut r);
+        assert_eq!(e.bodies(), 2);
+        let on_field = |e: &Lbf, k: usize| {
+            (0..e.size).any(|y| (0..e.size).any(|x| e.grid.agent_at(x, y) == Some(k)))
+        };
+        assert!(!on_field(&e, 1), "agent 1 has no body");
+        assert!(on_field(&e, 0) && on_field(&e, 2));
+        assert!(obs(&e, 1).iter().all(|&x| x == 0), "no body, nothing seen");
+        assert!(obs(&e, 0).contains(&1));
+        assert_eq!(e.truth(1), [("food_direction", -1), ("food_distance", -1)]);
+        let before = e.grid.render();
+        let mut rew = [9.0f32; 3];
+        e.step(&[0, E, 0], &mut r, &mut rew);
+        assert_eq!(e.grid.render(), before, "its actions move nothing");
+        assert_eq!(rew, [-1.0 / 128.0, 0.0, -1.0 / 128.0]);
+        // Back at the next episode start.
+        e.set_members(&[true; 3]);
+        e.reset(&mut r);
+        assert_eq!(e.bodies(), 3);
+        assert!(on_field(&e, 1));
     }
 
     #[test]

@@ -102,6 +102,35 @@ impl EnvName {
         }
     }
 
+    /// Whether agents may join and leave a running team: an agent's body enters and leaves
+    /// a copy only at that copy's episode start ([`Env::set_members`]). Only Level-based
+    /// Foraging can: its players are interchangeable and any two of them can load a food.
+    /// The other three give each agent id a fixed role or start cell, and their success
+    /// needs every one of them (Bottleneck: every agent in the other room; ClosedRooms: the
+    /// speaker and the listener; RedBlueDoors: both doors, one agent each in the paper's
+    /// setting), so a missing body makes an episode unwinnable.
+    pub fn open_team(&self) -> Result<()> {
+        match self {
+            EnvName::Lbf => Ok(()),
+            EnvName::Bottleneck => Err(Error::InvalidConfig(
+                "bottleneck cannot take agents joining or leaving (--max-agents): each agent \
+                 id has its own start corner and the episode is won only when every agent has \
+                 crossed; use lbf"
+                    .into(),
+            )),
+            EnvName::ClosedRooms => Err(Error::InvalidConfig(
+                "closedrooms cannot take agents joining or leaving (--max-agents): agent 0 is \
+                 the speaker and agent 1 the listener, and neither can win alone; use lbf"
+                    .into(),
+            )),
+            EnvName::RedBlueDoors => Err(Error::InvalidConfig(
+                "redbluedoors cannot take agents joining or leaving (--max-agents): it has \
+                 exactly two agents, one per door; use lbf"
+                    .into(),
+            )),
+        }
+    }
+
     /// [`EnvName::supported_agents`] as text, for error messages.
     fn supported_text(&self) -> &'static str {
         match self {
@@ -347,6 +376,18 @@ pub trait Env: Send {
     /// `(name, value)` in a fixed order (what `launcher analyze` measures the mutual
     /// information against; see each environment's list in docs/ENVIRONMENTS.md).
     fn truth(&self, agent: usize) -> Vec<(&'static str, i64)>;
+    /// Open teams ([`EnvName::open_team`]): the agents that have a body from the next
+    /// [`Env::reset`] on (`members[k]`, one per agent; the current episode is unchanged).
+    /// An agent without a body is not on the map, its actions do nothing, its rewards are
+    /// 0 and its observation is all zeros (which no agent with a body ever gets: its own
+    /// cell always carries its `SELF` bit). Environments that cannot take it ignore it (the
+    /// env server refuses `--max-agents` for them first).
+    fn set_members(&mut self, _members: &[bool]) {}
+    /// How many agents have a body in the current episode (all of them unless
+    /// [`Env::set_members`] took some away).
+    fn bodies(&self) -> usize {
+        self.spec().agents
+    }
 }
 
 /// Builds one copy of the configured environment, ready to step (it is reset with a
