@@ -784,7 +784,11 @@ impl Learner {
             if train {
                 self.rollout.actions.push(act as i64);
                 self.rollout.logprobs.push(p[act].max(1e-12).ln());
-                self.rollout.chosen.push(1.0);
+                // No body in this copy (an open team's member between its arrival and the
+                // copy's next episode start): whatever it picks does nothing, so it is no
+                // sample of the policy.
+                let bodiless = self.bodiless(c);
+                self.rollout.chosen.push(if bodiless { 0.0 } else { 1.0 });
                 self.rollout.values.push(values[c]);
                 self.rollout.action_counts[act] += 1;
                 self.rollout.entropy_sum -= p
@@ -818,6 +822,13 @@ impl Learner {
             CommMode::Latent => self.latent.copy_from_slice(z),
             CommMode::None | CommMode::Random => {}
         }
+        // Without a body in a copy there is nothing to talk about there: silence.
+        let m = self.indices.len() / b.max(1);
+        for c in 0..b {
+            if self.bodiless(c) {
+                self.indices[c * m..(c + 1) * m].fill(protocol::SILENCE);
+            }
+        }
         if train {
             self.rollout.obs.push_dense(&self.frames);
             self.rollout.msg.extend_from_slice(msg);
@@ -826,6 +837,14 @@ impl Learner {
             self.chain = Chain::Awaiting;
             self.global_step += b as u64;
         }
+    }
+
+    /// Whether this agent has no body in copy `c` (open teams): its newest frame is all
+    /// zeros, which a frame of an agent with a body never is (its own cell is always seen).
+    fn bodiless(&self, c: usize) -> bool {
+        let (f, d) = (self.cfg.base.frames, self.spec.obs_dim);
+        let newest = (c * f + f - 1) * d;
+        self.frames[newest..newest + d].iter().all(|&x| x == 0.0)
     }
 
     /// The indices the probe set maps to now (None without a fitted codebook), by the
@@ -1148,6 +1167,30 @@ impl Learner {
         self.refresh_fast()
     }
 
+    /// Starts from a teammate's snapshot (`--init-from`): its weights, Adam moments, probe
+    /// set and codebooks, with this learner's own counters, randomness and reward
+    /// statistics (a newcomer has done no update of its own, and must not draw the same
+    /// actions as the teammate it copies).
+    pub fn adopt(&mut self, tensors: &[(String, Tensor)], state: LearnerState) -> Result<()> {
+        let own = LearnerState {
+            update: 0,
+            global_step: 0,
+            episodes: 0,
+            adam_t: state.adam_t,
+            rng: self.rng.clone(),
+            codebook: None,
+            more_codebooks: Vec::new(),
+            reward_stats: self.reward_stats.clone(),
+        };
+        self.restore(tensors, state)?;
+        self.update = own.update;
+        self.global_step = own.global_step;
+        self.episodes = own.episodes;
+        self.rng = own.rng;
+        self.reward_stats = own.reward_stats;
+        Ok(())
+    }
+
     /// Number of parameters (for logs).
     pub fn parameter_count(&self) -> i64 {
         self.vs.variables().values().map(|t| t.numel() as i64).sum()
@@ -1354,6 +1397,60 @@ mod tests {
             "{msg}"
         );
         assert!(!msg.contains("--kmeans-batch"), "{msg}");
+    }
+
+    /// A copy whose frame is all zeros is one where this agent has no body (an open
+    /// team's newcomer): left out of the policy loss, and silent there.
+    #[test]
+    fn a_copy_without_a_body_is_no_sample_and_stays_silent() {
+        let cfg = AgentConfig {
+            comm: CommMode::Cluster,
+            num_steps: Some(4),
+            ..AgentConfig::default()
+        };
+        let mut l = learner_with(cfg, 0, 1);
+        drive(&mut l, 5);
+        assert!(
+            l.codebook().is_some_and(|c| c.is_ready()),
+            "fitted at the update"
+        );
+        // Copy 1 has no body.
+        let mut frame = [1u8; 12];
+        frame[4..8].fill(0);
+        let msg = vec![0.0f32; 3 * l.msg_in()];
+        let o = seen(&frame, &[0.0; 3], &[false; 3], false);
+        l.step(&o, &msg, &msg, true).unwrap();
+        let n = l.rollout.chosen.len();
+        assert_eq!(&l.rollout.chosen[n - 3..], &[1.0, 0.0, 1.0]);
+        let sent = l.indices();
+        assert_eq!(sent[1], protocol::SILENCE);
+        assert!(sent[0] < 8 && sent[2] < 8, "{sent:?}");
+    }
+
+    /// `--init-from`: a newcomer takes a teammate's weights and codebook but keeps its own
+    /// counters and randomness.
+    #[test]
+    fn a_newcomer_adopts_a_teammates_weights_and_keeps_its_own_counters() {
+        let cfg = || AgentConfig {
+            comm: CommMode::Cluster,
+            num_steps: Some(4),
+            ..AgentConfig::default()
+        };
+        let mut mate = learner_with(cfg(), 0, 1);
+        drive(&mut mate, 9);
+        assert_eq!(mate.updates(), 2);
+        let (tensors, state) = mate.snapshot();
+        let mut new = learner_with(cfg(), 0, 2);
+        let rng_before = new.rng.clone();
+        new.adopt(&tensors, state.clone()).unwrap();
+        assert_eq!((new.updates(), new.global_step(), new.episodes), (0, 0, 0));
+        assert_eq!(new.rng, rng_before, "its own randomness");
+        assert_eq!(new.codebook(), mate.codebook(), "the teammate's codebook");
+        let (mine, _) = new.snapshot();
+        for ((a, x), (b, y)) in mine.iter().zip(&tensors) {
+            assert_eq!(a, b);
+            assert!(x.equal(y), "{a} is the teammate's");
+        }
     }
 
     #[test]

@@ -47,6 +47,13 @@ pub struct Args {
     /// Resume from the newest checkpoint in the run folder.
     #[arg(long)]
     pub resume: bool,
+    /// Start from a teammate's newest checkpoint in DIR (its run folder or its
+    /// checkpoints folder): its weights, Adam moments and codebook, with this agent's own
+    /// counters and randomness. For an agent that joins a running team; with --resume,
+    /// this agent's own checkpoint comes first. Without a readable checkpoint in DIR the
+    /// agent says so and starts fresh.
+    #[arg(long, value_name = "DIR")]
+    pub init_from: Option<PathBuf>,
     /// Seed of this agent's randomness (the id is added).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -129,6 +136,8 @@ pub struct NodeConfig {
     pub run_dir: PathBuf,
     /// Resume from the newest checkpoint in `run_dir`.
     pub resume: bool,
+    /// Otherwise start from a teammate's newest checkpoint in this folder.
+    pub init_from: Option<PathBuf>,
     /// Seed of this agent's randomness (the id is added).
     pub seed: u64,
     /// How long an observation waits for the others' previous messages.
@@ -162,6 +171,7 @@ impl Args {
                 .clone()
                 .unwrap_or_else(|| PathBuf::from(format!("agent-{}", self.id))),
             resume: self.resume,
+            init_from: self.init_from.clone(),
             seed: self.seed,
             msg_deadline: Duration::from_millis(self.msg_deadline_ms),
             join_timeout: Duration::from_secs(self.join_timeout_s),

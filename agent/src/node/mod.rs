@@ -178,8 +178,9 @@ fn join(cfg: &NodeConfig, info: &RunInfo) -> Result<(Learner, Expect, serde_json
         seed: cfg.seed.wrapping_mul(1000).wrapping_add(me as u64),
     };
     let mut learner = Learner::new(lc.clone(), spec.clone())?;
-    if cfg.resume {
-        resume(cfg, &mut learner, info)?;
+    let resumed = cfg.resume && resume(cfg, &mut learner, info)?;
+    if let (false, Some(dir)) = (resumed, &cfg.init_from) {
+        init_from(me, dir, &mut learner)?;
     }
     let config = serde_json::json!({
         "run": cfg.run, "id": me, "config": lc, "spec": spec, "info": {
@@ -200,16 +201,32 @@ fn join(cfg: &NodeConfig, info: &RunInfo) -> Result<(Learner, Expect, serde_json
     Ok((learner, expect, config))
 }
 
-/// Restores `learner` from the newest checkpoint in the run folder, if there is one,
-/// and drops the metrics rows written after it.
-fn resume(cfg: &NodeConfig, learner: &mut Learner, info: &RunInfo) -> Result<()> {
-    let me = cfg.id;
-    let ckpt_dir = cfg.run_dir.join(protocol::layout::CHECKPOINTS);
-    let Some((path, tensors, state)) = checkpoint::load_to_resume(&ckpt_dir, info.train_steps > 0)?
-    else {
-        tracing::info!(agent = me, dir = %ckpt_dir.display(), "no checkpoint to resume from; starting fresh");
+/// Starts `learner` from a teammate's newest checkpoint in `dir` (its run folder or its
+/// checkpoints folder); without one, says so and leaves the learner fresh.
+fn init_from(me: usize, dir: &std::path::Path, learner: &mut Learner) -> Result<()> {
+    let sub = dir.join(protocol::layout::CHECKPOINTS);
+    let ckpt_dir = if sub.is_dir() { sub } else { dir.to_owned() };
+    let Some((path, tensors, state)) = checkpoint::load(&ckpt_dir)? else {
+        tracing::warn!(agent = me, dir = %ckpt_dir.display(), "--init-from: no checkpoint there yet; starting fresh");
         return Ok(());
     };
+    check_fits(learner, &path, &state)?;
+    let from = state.spec.agent;
+    let update = state.learner.update;
+    learner
+        .adopt(&tensors, state.learner)
+        .map_err(|e| Error::Checkpoint(format!("--init-from {}: {e}", path.display())))?;
+    tracing::info!(agent = me, from, path = %path.display(), teammate_update = update, "started from a teammate's checkpoint");
+    Ok(())
+}
+
+/// Whether a checkpoint was trained for this agent's team size, observation, actions and
+/// mode.
+fn check_fits(
+    learner: &Learner,
+    path: &std::path::Path,
+    state: &checkpoint::CheckpointState,
+) -> Result<()> {
     let (spec, comm) = (learner.spec(), learner.config().base.comm);
     if state.spec.agents != spec.agents
         || state.spec.obs_dim != spec.obs_dim
@@ -228,6 +245,20 @@ fn resume(cfg: &NodeConfig, learner: &mut Learner, info: &RunInfo) -> Result<()>
             comm.as_str()
         )));
     }
+    Ok(())
+}
+
+/// Restores `learner` from the newest checkpoint in the run folder, if there is one,
+/// and drops the metrics rows written after it. Returns whether it did.
+fn resume(cfg: &NodeConfig, learner: &mut Learner, info: &RunInfo) -> Result<bool> {
+    let me = cfg.id;
+    let ckpt_dir = cfg.run_dir.join(protocol::layout::CHECKPOINTS);
+    let Some((path, tensors, state)) = checkpoint::load_to_resume(&ckpt_dir, info.train_steps > 0)?
+    else {
+        tracing::info!(agent = me, dir = %ckpt_dir.display(), "no checkpoint to resume from; starting fresh");
+        return Ok(false);
+    };
+    check_fits(learner, &path, &state)?;
     learner
         .restore(&tensors, state.learner)
         .map_err(|e| Error::Checkpoint(format!("resuming from {}: {e}", path.display())))?;
@@ -237,5 +268,5 @@ fn resume(cfg: &NodeConfig, learner: &mut Learner, info: &RunInfo) -> Result<()>
         learner.updates() as f64,
     )?;
     tracing::info!(agent = me, path = %path.display(), update = learner.updates(), dropped_metrics_rows = dropped, "resumed");
-    Ok(())
+    Ok(true)
 }
