@@ -1,5 +1,6 @@
 //! Fault injection for robustness experiments: kill, restart, pause, delay and drop
-//! agents at given training env steps, and the cost of each fault in success.
+//! agents at given training env steps; in open teams, agents that join and leave; and
+//! the cost of each in success.
 //!
 //! Times are training env steps (lock-steps × copies) as the env server counts them, with
 //! `k`/`M` suffixes. Kills, restarts and pauses are done by the launcher to the agent
@@ -57,6 +58,21 @@ pub enum Fault {
         /// Window in env steps.
         window: StepWindow,
     },
+    /// `--join AGENT@T` (open teams): the agent's process starts at env step `at`.
+    Join {
+        /// Agent id.
+        agent: usize,
+        /// Env step.
+        at: u64,
+    },
+    /// `--leave AGENT@T` (open teams): the agent is told to stop (SIGTERM: it saves its
+    /// checkpoint and leaves cleanly) at env step `at`.
+    Leave {
+        /// Agent id.
+        agent: usize,
+        /// Env step.
+        at: u64,
+    },
 }
 
 fn agent_id(s: &str, flag: &str) -> Result<usize> {
@@ -66,7 +82,8 @@ fn agent_id(s: &str, flag: &str) -> Result<usize> {
 }
 
 impl Fault {
-    /// Parses the value of `--kill`, `--restart` or `--pause` (`flag` names which).
+    /// Parses the value of `--kill`, `--restart`, `--pause`, `--join` or `--leave` (`flag`
+    /// names which).
     pub fn parse_at(flag: &str, v: &str) -> Result<Self> {
         let (a, t) = v.split_once('@').with_context(|| {
             format!("--{flag} {v:?}: expected AGENT@ENV_STEPS, e.g. 1@20k (pause: 1@20k..30k)")
@@ -78,6 +95,14 @@ impl Fault {
                 at: parse_steps(t).map_err(anyhow::Error::msg)?,
             },
             "restart" => Fault::Restart {
+                agent,
+                at: parse_steps(t).map_err(anyhow::Error::msg)?,
+            },
+            "join" => Fault::Join {
+                agent,
+                at: parse_steps(t).map_err(anyhow::Error::msg)?,
+            },
+            "leave" => Fault::Leave {
                 agent,
                 at: parse_steps(t).map_err(anyhow::Error::msg)?,
             },
@@ -132,8 +157,15 @@ impl Fault {
             | Fault::Restart { agent, .. }
             | Fault::Pause { agent, .. }
             | Fault::Delay { agent, .. }
-            | Fault::Drop { agent, .. } => agent,
+            | Fault::Drop { agent, .. }
+            | Fault::Join { agent, .. }
+            | Fault::Leave { agent, .. } => agent,
         }
+    }
+
+    /// Whether this is a change of an open team's membership (join or leave).
+    pub fn is_membership(&self) -> bool {
+        matches!(self, Fault::Join { .. } | Fault::Leave { .. })
     }
 }
 
@@ -176,6 +208,80 @@ impl FaultPlan {
         self.faults.is_empty()
     }
 
+    /// Checks the joins and leaves against the team: `start` agents (ids `0..start`) at
+    /// the start, room for `capacity` (`None`: a fixed team, which takes neither). An
+    /// agent joins at most once, and only if it was not there from the start; it leaves
+    /// only while it is in the team (from the start or since its join) and at most once.
+    pub fn check_team(&self, start: usize, capacity: Option<usize>) -> Result<()> {
+        let changes: Vec<&Fault> = self.faults.iter().filter(|f| f.is_membership()).collect();
+        let Some(capacity) = capacity else {
+            if let Some(f) = changes.first() {
+                bail!(
+                    "{f:?}: agents join and leave only an open team; give --max-agents (the \
+                     team's capacity, lbf only)"
+                );
+            }
+            return Ok(());
+        };
+        for k in 0..capacity {
+            let joins: Vec<u64> = changes
+                .iter()
+                .filter_map(|f| match **f {
+                    Fault::Join { agent, at } if agent == k => Some(at),
+                    _ => None,
+                })
+                .collect();
+            let leaves: Vec<u64> = changes
+                .iter()
+                .filter_map(|f| match **f {
+                    Fault::Leave { agent, at } if agent == k => Some(at),
+                    _ => None,
+                })
+                .collect();
+            if joins.len() > 1 || leaves.len() > 1 {
+                bail!("agent {k}: give at most one --join and one --leave per agent");
+            }
+            if k < start && !joins.is_empty() {
+                bail!(
+                    "--join {k}@{}: agent {k} is in the team from the start (ids 0..{start}); \
+                     a joining agent has an id from {start} to {}",
+                    joins[0],
+                    capacity - 1
+                );
+            }
+            if let Some(&left) = leaves.first() {
+                let since = if k < start {
+                    Some(0)
+                } else {
+                    joins.first().copied()
+                };
+                match since {
+                    None => bail!(
+                        "--leave {k}@{left}: agent {k} is not in the team (it starts with ids \
+                         0..{start}; add --join {k}@T first)"
+                    ),
+                    Some(j) if j >= left => bail!(
+                        "--leave {k}@{left}: agent {k} joins only at {j}; it must join before it \
+                         leaves"
+                    ),
+                    Some(_) => {}
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The agents whose process starts only at their `--join`.
+    pub fn joiners(&self) -> Vec<usize> {
+        self.faults
+            .iter()
+            .filter_map(|f| match *f {
+                Fault::Join { agent, .. } => Some(agent),
+                _ => None,
+            })
+            .collect()
+    }
+
     /// Extra flags for agent `k` (its delays and drops).
     pub fn agent_args(&self, k: usize) -> Vec<String> {
         let mut v = Vec::new();
@@ -210,6 +316,16 @@ impl FaultPlan {
                     agent,
                     what: ActionKind::Restart,
                 }),
+                Fault::Join { agent, at } => v.push(Action {
+                    at,
+                    agent,
+                    what: ActionKind::Join,
+                }),
+                Fault::Leave { agent, at } => v.push(Action {
+                    at,
+                    agent,
+                    what: ActionKind::Leave,
+                }),
                 Fault::Pause { agent, window } => {
                     v.push(Action {
                         at: window.from,
@@ -230,8 +346,22 @@ impl FaultPlan {
     }
 
     /// The windows of training env steps during which each fault was in effect, given the
-    /// run's end (kills last until a restart of the same agent, or the end).
-    pub fn windows(&self, end: u64) -> Vec<(String, StepWindow)> {
+    /// run's end (kills last until a restart of the same agent, or the end; a join or a
+    /// leave lasts `transition`, the episode length in env steps: by then every copy has
+    /// started an episode with the new team). `seen` holds the joins (true) and leaves
+    /// as the env server saw them, `(agent, joined, env step)`: a change starts there
+    /// rather than when the launcher acted (a process takes a moment to start or stop).
+    pub fn windows(
+        &self,
+        end: u64,
+        transition: u64,
+        seen: &[(usize, bool, u64)],
+    ) -> Vec<(String, StepWindow)> {
+        let seen_at = |agent: usize, joined: bool, at: u64| {
+            seen.iter()
+                .find(|&&(a, j, t)| a == agent && j == joined && t >= at)
+                .map_or(at, |s| s.2)
+        };
         let mut out = Vec::new();
         for f in &self.faults {
             let (name, w) = match *f {
@@ -265,6 +395,18 @@ impl FaultPlan {
                     format!("drop {p} of agent {agent}'s messages {window}"),
                     window,
                 ),
+                Fault::Join { agent, at } | Fault::Leave { agent, at } => {
+                    let joined = matches!(f, Fault::Join { .. });
+                    let from = seen_at(agent, joined, at);
+                    let what = if joined { "join" } else { "leave" };
+                    (
+                        format!("{what} agent {agent} at {at} (seen at {from})"),
+                        StepWindow {
+                            from,
+                            to: from.saturating_add(transition),
+                        },
+                    )
+                }
             };
             let w = StepWindow {
                 from: w.from.min(end),
@@ -298,6 +440,10 @@ pub enum ActionKind {
     Stop,
     /// SIGCONT.
     Cont,
+    /// Start the agent's process (it was not running).
+    Join,
+    /// SIGTERM: the agent saves its checkpoint and leaves.
+    Leave,
 }
 
 /// Success of the training episodes before, during and after one fault.
@@ -339,8 +485,14 @@ pub fn training_episodes(path: &Path, copies: usize) -> Result<Vec<(u64, bool)>>
     Ok(out)
 }
 
-/// The cost of each fault in training success.
-pub fn costs(plan: &FaultPlan, episodes: &[(u64, bool)], end: u64) -> Vec<FaultCost> {
+/// The cost of each fault in training success (`transition`: see [`FaultPlan::windows`]).
+pub fn costs(
+    plan: &FaultPlan,
+    episodes: &[(u64, bool)],
+    end: u64,
+    transition: u64,
+    seen: &[(usize, bool, u64)],
+) -> Vec<FaultCost> {
     let rate = |a: u64, b: u64| {
         let in_w: Vec<bool> = episodes
             .iter()
@@ -355,7 +507,7 @@ pub fn costs(plan: &FaultPlan, episodes: &[(u64, bool)], end: u64) -> Vec<FaultC
         };
         (n, r)
     };
-    plan.windows(end)
+    plan.windows(end, transition, seen)
         .into_iter()
         .map(|(fault, w)| {
             // A point-like fault (a restart) is judged over 5% of the run around it.
@@ -478,13 +630,62 @@ mod tests {
         .unwrap();
         // Success before 100, failure while killed, success after 200.
         let eps: Vec<(u64, bool)> = (0..300).map(|s| (s, !(100..200).contains(&s))).collect();
-        let c = costs(&p, &eps, 300);
+        let c = costs(&p, &eps, 300, 10, &[]);
         assert_eq!(c[0].fault, "kill agent 1 at 100");
         assert_eq!((c[0].from, c[0].to), (100, 200));
         assert_eq!(c[0].before, (100, 1.0));
         assert_eq!(c[0].during, (100, 0.0));
         assert_eq!(c[0].after, (100, 1.0));
         assert_eq!(c[1].during.0, 1);
+    }
+
+    #[test]
+    fn joins_and_leaves_are_checked_against_the_team() {
+        let plan = |v: &[(&str, &str)]| {
+            let f = v
+                .iter()
+                .map(|(flag, x)| Fault::parse_at(flag, x).unwrap())
+                .collect();
+            FaultPlan::new(f, 4).unwrap()
+        };
+        let ok = plan(&[("join", "2@10k"), ("leave", "1@20k"), ("leave", "2@30k")]);
+        ok.check_team(2, Some(4)).unwrap();
+        assert_eq!(ok.joiners(), [2]);
+        let kinds: Vec<(u64, usize, ActionKind)> = ok
+            .actions()
+            .iter()
+            .map(|a| (a.at, a.agent, a.what))
+            .collect();
+        assert_eq!(
+            kinds,
+            [
+                (10_000, 2, ActionKind::Join),
+                (20_000, 1, ActionKind::Leave),
+                (30_000, 2, ActionKind::Leave)
+            ]
+        );
+        for (bad, why) in [
+            (plan(&[("join", "1@10k")]), "in the team from the start"),
+            (plan(&[("leave", "3@10k")]), "is not in the team"),
+            (
+                plan(&[("join", "2@20k"), ("leave", "2@10k")]),
+                "must join before",
+            ),
+            (
+                plan(&[("join", "2@1k"), ("join", "2@2k")]),
+                "at most one --join",
+            ),
+        ] {
+            let e = bad.check_team(2, Some(4)).unwrap_err().to_string();
+            assert!(e.contains(why), "{e}");
+        }
+        let fixed = plan(&[("join", "2@10k")]).check_team(2, None).unwrap_err();
+        assert!(fixed.to_string().contains("--max-agents"), "{fixed}");
+        // A join is judged over the episode length after the env server saw it.
+        let w = ok.windows(100_000, 1_000, &[(2, true, 10_500), (1, false, 20_100)]);
+        assert_eq!(w[0].0, "join agent 2 at 10000 (seen at 10500)");
+        assert_eq!((w[0].1.from, w[0].1.to), (10_500, 11_500));
+        assert_eq!((w[1].1.from, w[2].1.from), (20_100, 30_000));
     }
 
     #[test]

@@ -60,6 +60,19 @@ pub struct RunConfig {
     /// were recorded.
     #[serde(default)]
     pub build: bus::BuildInfo,
+    /// An open team (`--max-agents`): `agents` is then its capacity, and the run starts
+    /// with the first `start` of them. `None`: a fixed team of `agents`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub open_team: Option<OpenTeam>,
+}
+
+/// How an open team starts and grows.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct OpenTeam {
+    /// Agents `0..start` run from the start; the others only from their `--join`.
+    pub start: usize,
+    /// A joining agent starts from this teammate's newest checkpoint (`None`: fresh).
+    pub init_from: Option<usize>,
 }
 
 /// A whole `config.json` of a ClosedRooms run with 2 agents, for tests of its readers.
@@ -113,10 +126,11 @@ pub struct FaultLog {
     pub pauses: Vec<u64>,
 }
 
-/// A child process with its log file.
+/// A child process with its log file (an open team's agent that has not joined yet has
+/// no process).
 struct Proc {
     name: String,
-    child: Child,
+    child: Option<Child>,
     log: PathBuf,
     status: Option<ExitStatus>,
     bin: PathBuf,
@@ -147,13 +161,39 @@ impl Proc {
             .with_context(|| format!("starting {} ({})", name, bin.display()))?;
         Ok(Self {
             name: name.to_owned(),
-            child,
+            child: Some(child),
             log: log.to_owned(),
             status: None,
             bin: bin.to_owned(),
             args: args.to_vec(),
             killed_on_purpose: false,
         })
+    }
+
+    /// A process to start later ([`Proc::start`]).
+    fn later(name: &str, bin: &Path, args: &[String], log: &Path) -> Self {
+        Self {
+            name: name.to_owned(),
+            child: None,
+            log: log.to_owned(),
+            status: None,
+            bin: bin.to_owned(),
+            args: args.to_vec(),
+            killed_on_purpose: false,
+        }
+    }
+
+    /// Starts a process made with [`Proc::later`] (a no-op if it runs).
+    fn start(&mut self) -> Result<()> {
+        if self.child.is_none() {
+            *self = Proc::spawn(&self.name, &self.bin, &self.args, &self.log)?;
+        }
+        Ok(())
+    }
+
+    /// Whether there is no process running: never started, or exited.
+    fn gone(&mut self) -> bool {
+        self.child.is_none() || self.poll().is_some()
     }
 
     /// A new process in place of this one, resuming from its checkpoint.
@@ -169,7 +209,7 @@ impl Proc {
 
     fn poll(&mut self) -> Option<ExitStatus> {
         if self.status.is_none() {
-            if let Ok(Some(s)) = self.child.try_wait() {
+            if let Some(Ok(Some(s))) = self.child.as_mut().map(|c| c.try_wait()) {
                 self.status = Some(s);
             }
         }
@@ -177,11 +217,19 @@ impl Proc {
     }
 
     fn signal(&self, sig: i32) {
-        if self.status.is_none() {
+        if let (None, Some(child)) = (self.status, &self.child) {
             // SAFETY: kill(2) on our own child's pid; at worst the pid has exited.
             unsafe {
-                libc::kill(self.child.id() as i32, sig);
+                libc::kill(child.id() as i32, sig);
             }
+        }
+    }
+
+    /// SIGKILL, and waits for it.
+    fn kill_now(&mut self) {
+        if let Some(c) = &mut self.child {
+            let _ = c.kill();
+            let _ = c.wait();
         }
     }
 }
@@ -268,8 +316,11 @@ pub fn launch(
 
     let mut env_args = vec!["serve".to_owned()];
     let mut env = cfg.env.clone();
-    env.agents = Some(cfg.agents);
+    env.agents = Some(cfg.open_team.as_ref().map_or(cfg.agents, |o| o.start));
     env_args.extend(env.to_args());
+    if cfg.open_team.is_some() {
+        env_args.extend(["--max-agents".to_owned(), cfg.agents.to_string()]);
+    }
     env_args.extend(
         [
             "--run",
@@ -340,12 +391,22 @@ pub fn launch(
         }
         a.extend(cfg.agent_args.iter().cloned());
         a.extend(cfg.faults.agent_args(k));
-        match Proc::spawn(
-            &format!("agent-{k}"),
-            &agent_bin,
-            &a,
-            &logs.join(format!("agent-{k}.log")),
-        ) {
+        let (name, log) = (format!("agent-{k}"), logs.join(format!("agent-{k}.log")));
+        if let Some(o) = cfg.open_team.as_ref().filter(|o| k >= o.start) {
+            // Started by its --join.
+            if let Some(mate) = o.init_from {
+                a.push("--init-from".into());
+                a.push(
+                    cfg.run_dir
+                        .join(format!("agent-{mate}"))
+                        .display()
+                        .to_string(),
+                );
+            }
+            procs.push(Proc::later(&name, &agent_bin, &a, &log));
+            continue;
+        }
+        match Proc::spawn(&name, &agent_bin, &a, &log) {
             Ok(p) => procs.push(p),
             Err(e) => {
                 stop_all(&mut procs);
@@ -380,11 +441,10 @@ fn inject(
                 "kill"
             }
             ActionKind::Restart => {
-                if p.poll().is_none() {
+                if !p.gone() {
                     p.killed_on_purpose = true;
                     p.signal(libc::SIGCONT);
-                    p.signal(libc::SIGKILL);
-                    let _ = p.child.wait();
+                    p.kill_now();
                     log.kills[a.agent] += 1;
                 }
                 p.respawn_resumed()?;
@@ -399,6 +459,16 @@ fn inject(
             ActionKind::Cont => {
                 p.signal(libc::SIGCONT);
                 "continue"
+            }
+            ActionKind::Join => {
+                p.start()?;
+                "join"
+            }
+            ActionKind::Leave => {
+                p.killed_on_purpose = true;
+                p.signal(libc::SIGCONT);
+                p.signal(libc::SIGTERM);
+                "leave"
             }
         };
         tracing::warn!(agent = a.agent, env_steps, what, "fault injected");
@@ -504,14 +574,14 @@ fn supervise_inner(
             }
         }
         if let Some(t) = env_done_at {
-            if procs.iter_mut().all(|p| p.poll().is_some()) {
+            if procs.iter_mut().all(Proc::gone) {
                 progress.finish("done");
                 return Ok(Outcome::Finished);
             }
             if t.elapsed() > Duration::from_secs(60) {
                 let stuck: Vec<String> = procs
                     .iter_mut()
-                    .filter_map(|p| p.poll().is_none().then(|| p.name.clone()))
+                    .filter_map(|p| (!p.gone()).then(|| p.name.clone()))
                     .collect();
                 progress.finish("failed");
                 bail!("the env server finished but {stuck:?} did not leave within 60 s");
@@ -524,7 +594,7 @@ fn supervise_inner(
 fn wait_all(procs: &mut [Proc], timeout: Duration) {
     let start = Instant::now();
     while start.elapsed() < timeout {
-        if procs.iter_mut().all(|p| p.poll().is_some()) {
+        if procs.iter_mut().all(Proc::gone) {
             return;
         }
         std::thread::sleep(Duration::from_millis(50));
@@ -538,9 +608,8 @@ fn stop_all(procs: &mut [Proc]) {
     }
     wait_all(procs, Duration::from_secs(10));
     for p in procs.iter_mut() {
-        if p.poll().is_none() {
-            let _ = p.child.kill();
-            let _ = p.child.wait();
+        if !p.gone() {
+            p.kill_now();
         }
     }
 }

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use runfiles::counters::AgentCounters;
-use runfiles::report::{EpisodeSummary, ServeReport};
+use runfiles::report::{EpisodeSummary, Membership, ServeReport};
 use serde::{Deserialize, Serialize};
 
 use crate::run::RunConfig;
@@ -71,6 +71,11 @@ pub struct Summary {
     /// recorded); the agents' costs are in `bandwidth`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub env_server: Option<ProcessCost>,
+    /// Open teams (`--max-agents`): the members at the start and every join and leave the
+    /// env server saw, with the stalled lock-steps of each; the success before, during
+    /// and after each is in `faults.cost`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub membership: Option<Membership>,
 }
 
 /// One process's CPU time and memory over a run.
@@ -342,8 +347,29 @@ fn faults_summary(
         silences_received: pick(|a| a.silences_received),
         dropped_messages: pick(|a| a.dropped),
         delayed_steps: pick(|a| a.delayed),
-        cost: crate::faults::costs(&cfg.faults, &episodes, r.train_env_steps),
+        cost: crate::faults::costs(
+            &cfg.faults,
+            &episodes,
+            r.train_env_steps,
+            transition_env_steps(cfg),
+            &r.membership.as_ref().map_or_else(Vec::new, |m| {
+                m.changes
+                    .iter()
+                    .map(|c| (c.agent, c.joined, c.env_steps))
+                    .collect()
+            }),
+        ),
     })
+}
+
+/// An episode's length in env steps (the step limit × copies): how long a join or a leave
+/// takes to reach every copy.
+fn transition_env_steps(cfg: &RunConfig) -> u64 {
+    let max_steps = cfg
+        .env
+        .to_config()
+        .map_or(0, |e| e.effective_max_steps() as u64);
+    max_steps * cfg.copies as u64
 }
 
 /// Builds `summary.json` from the env server's report and writes it.
@@ -383,6 +409,7 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
             cpu_us_per_lock_step: per_lock_step(r.cpu_seconds, r.steps).unwrap_or(0.0),
             peak_rss_mb: r.peak_rss_kb as f64 / 1024.0,
         }),
+        membership: r.membership.clone(),
     };
     let mut s = s;
     let binaries = binaries(cfg, &r);
@@ -463,6 +490,7 @@ mod tests {
             build: Default::default(),
             binaries: None,
             env_server: None,
+            membership: None,
         };
         assert_eq!(
             table(&s),

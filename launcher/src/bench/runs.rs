@@ -42,6 +42,7 @@ fn run_config(ctx: &Ctx, name: &str, agents: usize, copies: usize) -> Result<Run
         env_out: None,
         faults: Default::default(),
         build: bus::build_info::current(),
+        open_team: None,
     })
 }
 

@@ -50,6 +50,10 @@ pub(super) struct ExperimentArgs {
     extra: ExtraArgs,
     #[command(flatten)]
     faults: FaultArgs,
+    /// Extra argument for every cell's `launcher up`, e.g. --up-arg=--lbf-size=5 or
+    /// --up-arg=--max-agents=3 (repeatable; checked by `up`, which every cell runs).
+    #[arg(long = "up-arg", allow_hyphen_values = true)]
+    up_arg: Vec<String>,
     /// Folder of the env-server and agent binaries [default: the launcher's own folder].
     #[arg(long)]
     bin_dir: Option<PathBuf>,
@@ -171,9 +175,15 @@ pub(super) fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<
         (None, true) => SeedPlan::Paper,
         (None, false) => SeedPlan::Range(0..3),
     };
-    // Fault flags are checked against every env's team size before anything runs.
+    // Fault flags are checked against every env's team size before anything runs (joins
+    // and leaves name agents beyond it: `up` checks those against its --max-agents).
     for e in &envs {
-        a.faults.plan(e.agents)?;
+        let team = if a.faults.changes_team() {
+            e.agents.max(protocol::MAX_AGENTS)
+        } else {
+            e.agents
+        };
+        a.faults.plan(team)?;
     }
     check_channel_axes(&a)?;
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
@@ -185,6 +195,7 @@ pub(super) fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<
         up_args.push(format!("--env-arg={x}"));
     }
     up_args.extend(a.faults.to_args());
+    up_args.extend(a.up_arg.iter().cloned());
     let cfg = experiment::ExperimentConfig {
         envs,
         comms,

@@ -39,6 +39,17 @@ pub(super) struct UpArgs {
     /// CPU.
     #[arg(long, default_value = "cpu", value_parser = parse_device)]
     device: String,
+    /// An open team of at most MAX agents (lbf only): the run starts with agents
+    /// 0..--agents, the world (grid side, food) is sized for MAX, and agents join and leave
+    /// while it trains (--join, --leave); a body enters or leaves each env copy at that
+    /// copy's next episode start.
+    #[arg(long, value_name = "MAX")]
+    max_agents: Option<usize>,
+    /// A joining agent starts from agent AGENT's newest checkpoint (its weights, Adam
+    /// moments and codebook, with counters and randomness of its own) [default: it starts
+    /// fresh, as an independent learner would].
+    #[arg(long, value_name = "AGENT", requires = "max_agents")]
+    init_from: Option<usize>,
     #[command(flatten)]
     extra: ExtraArgs,
     #[command(flatten)]
@@ -80,6 +91,15 @@ pub(super) struct FaultArgs {
     /// Lose a share P of agent AGENT's messages, e.g. --drop 0=0.5@10k..20k.
     #[arg(long, value_name = "AGENT=P[@FROM..TO]")]
     drop: Vec<String>,
+    /// Open teams (--max-agents): start agent AGENT's process at env step T, e.g.
+    /// --join 2@100k; it joins the team at each copy's next episode start (repeatable).
+    #[arg(long, value_name = "AGENT@T")]
+    join: Vec<String>,
+    /// Open teams: agent AGENT leaves at env step T (SIGTERM: it saves its checkpoint and
+    /// exits; its body leaves each copy at that copy's next episode start), e.g.
+    /// --leave 0@200k (repeatable).
+    #[arg(long, value_name = "AGENT@T")]
+    leave: Vec<String>,
 }
 
 impl FaultArgs {
@@ -89,6 +109,8 @@ impl FaultArgs {
             ("kill", &self.kill),
             ("restart", &self.restart),
             ("pause", &self.pause),
+            ("join", &self.join),
+            ("leave", &self.leave),
         ] {
             for x in list {
                 v.push(Fault::parse_at(flag, x)?);
@@ -102,6 +124,11 @@ impl FaultArgs {
         FaultPlan::new(v, agents)
     }
 
+    /// Whether agents join or leave (`--join`, `--leave`).
+    pub(super) fn changes_team(&self) -> bool {
+        !(self.join.is_empty() && self.leave.is_empty())
+    }
+
     /// The same flags for a child `launcher up`.
     pub(super) fn to_args(&self) -> Vec<String> {
         let mut out = Vec::new();
@@ -111,6 +138,8 @@ impl FaultArgs {
             ("pause", &self.pause),
             ("delay", &self.delay),
             ("drop", &self.drop),
+            ("join", &self.join),
+            ("leave", &self.leave),
         ] {
             for x in list {
                 out.push(format!("--{flag}={x}"));
@@ -153,9 +182,36 @@ pub(super) fn run_id(dir: &std::path::Path) -> String {
 }
 
 pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
-    let env_cfg = a.env.to_config()?;
+    let start_cfg = a.env.to_config()?;
+    let start = start_cfg.agents;
+    // An open team's world is built for its capacity.
+    let env_cfg = match a.max_agents {
+        None => start_cfg,
+        Some(max) => {
+            start_cfg.name.open_team()?;
+            if max < start {
+                bail!("--max-agents {max} is below --agents {start}: the capacity must hold the team it starts with");
+            }
+            let mut world = a.env.clone();
+            world.agents = Some(max);
+            world.to_config()?
+        }
+    };
     let spec = env_cfg.spec();
+    if a.max_agents.is_none() && a.faults.changes_team() {
+        bail!("--join and --leave change an open team; give --max-agents (the team's capacity, lbf only)");
+    }
     let faults = a.faults.plan(spec.agents)?;
+    faults.check_team(start, a.max_agents)?;
+    if let Some(k) = a.init_from {
+        if k >= start {
+            bail!("--init-from {k}: name an agent of the starting team (0..{start}), whose checkpoints exist when others join");
+        }
+    }
+    let open_team = a.max_agents.map(|_| run::OpenTeam {
+        start,
+        init_from: a.init_from,
+    });
     let copies = a
         .copies
         .unwrap_or_else(|| default_copies(spec.name.as_str(), spec.agents));
@@ -214,11 +270,15 @@ pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         env_out: None,
         faults,
         build: bus::build_info::current(),
+        open_team,
     };
     summary::write_json(&run_dir.join("config.json"), &cfg)?;
+    let team = match &cfg.open_team {
+        Some(o) => format!("{} of at most {}", o.start, cfg.agents),
+        None => cfg.agents.to_string(),
+    };
     eprintln!(
-        "training {} agents on {} with comm {} for {} env steps ({} copies); run folder {}",
-        cfg.agents,
+        "training {team} agents on {} with comm {} for {} env steps ({} copies); run folder {}",
         spec.name.as_str(),
         cfg.comm,
         steps,
