@@ -1315,6 +1315,33 @@ mod tests {
             .collect()
     }
 
+    /// A training-only run of `env` in `copies` copies for `train_steps` env steps, with
+    /// deadlines of 5 s (`open_team`: see [`ServeConfig::open_team`]).
+    fn training(
+        env: EnvConfig,
+        copies: usize,
+        train_steps: u64,
+        open_team: Option<usize>,
+    ) -> ServeConfig {
+        ServeConfig {
+            env,
+            copies,
+            seed: 1,
+            train_steps,
+            eval_episodes: 0,
+            step_deadline: Duration::from_secs(5),
+            update_timeout: Duration::from_secs(5),
+            join_timeout: Some(Duration::from_secs(10)),
+            run_dir: None,
+            counters_every: Duration::from_millis(250),
+            eval_time_limit: None,
+            record_frames: None,
+            record_truth: None,
+            open_team,
+            build: BuildInfo::default(),
+        }
+    }
+
     /// Hands every observation, with the thread that published it, to the test.
     struct Wire(Mutex<std::sync::mpsc::Sender<(usize, Obs, std::thread::ThreadId)>>);
 
@@ -1340,23 +1367,10 @@ mod tests {
     #[test]
     fn the_last_action_steps_on_its_own_thread_and_deadlines_on_the_step_loop() {
         use crate::envs::EnvName;
-        let cfg = ServeConfig {
-            env: EnvConfig::new(EnvName::Bottleneck, Some(2)).unwrap(),
-            copies: 2,
-            seed: 3,
-            train_steps: 2 * 4,
-            eval_episodes: 0,
-            step_deadline: Duration::from_millis(50),
-            update_timeout: Duration::from_secs(5),
-            join_timeout: Some(Duration::from_secs(10)),
-            run_dir: None,
-            counters_every: Duration::from_millis(250),
-            eval_time_limit: None,
-            record_frames: None,
-            record_truth: None,
-            open_team: None,
-            build: BuildInfo::default(),
-        };
+        let env = EnvConfig::new(EnvName::Bottleneck, Some(2)).unwrap();
+        let mut cfg = training(env, 2, 2 * 4, None);
+        cfg.seed = 3;
+        cfg.step_deadline = Duration::from_millis(50);
         let (tx, rx) = std::sync::mpsc::channel();
         let server = Arc::new(
             Server::new(
@@ -1431,23 +1445,7 @@ mod tests {
         use crate::envs::EnvName;
         let mut env = EnvConfig::new(EnvName::Lbf, Some(3)).unwrap();
         env.max_steps = Some(4);
-        let cfg = ServeConfig {
-            env,
-            copies: 2,
-            seed: 1,
-            train_steps: 2 * 20,
-            eval_episodes: 0,
-            step_deadline: Duration::from_secs(5),
-            update_timeout: Duration::from_secs(5),
-            join_timeout: Some(Duration::from_secs(10)),
-            run_dir: None,
-            counters_every: Duration::from_millis(250),
-            eval_time_limit: None,
-            record_frames: None,
-            record_truth: None,
-            open_team: Some(2),
-            build: BuildInfo::default(),
-        };
+        let cfg = training(env, 2, 2 * 20, Some(2));
         let (tx, rx) = std::sync::mpsc::channel();
         let server = Arc::new(
             Server::new(
@@ -1559,23 +1557,7 @@ mod tests {
     fn a_fixed_team_env_refuses_an_open_team() {
         use crate::envs::EnvName;
         let env = EnvConfig::new(EnvName::Bottleneck, Some(3)).unwrap();
-        let cfg = ServeConfig {
-            env,
-            copies: 1,
-            seed: 0,
-            train_steps: 10,
-            eval_episodes: 0,
-            step_deadline: Duration::from_secs(1),
-            update_timeout: Duration::from_secs(1),
-            join_timeout: None,
-            run_dir: None,
-            counters_every: Duration::from_millis(250),
-            eval_time_limit: None,
-            record_frames: None,
-            record_truth: None,
-            open_team: Some(2),
-            build: BuildInfo::default(),
-        };
+        let cfg = training(env, 1, 10, Some(2));
         let (tx, _rx) = std::sync::mpsc::channel();
         let bus = Arc::new(Wire(Mutex::new(tx)));
         let err = Server::new(&cfg, bus, Arc::new(AtomicBool::new(false)))
