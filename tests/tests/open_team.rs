@@ -114,6 +114,21 @@ fn an_agent_joins_a_running_team_and_another_leaves() {
     assert!(metrics.lines().count() > 2, "agent 2 updated: {metrics}");
     let leaver = std::fs::read_to_string(run.join("logs/agent-1.log")).unwrap_or_default();
     assert!(leaver.contains("left"), "agent 1 left cleanly: {leaver}");
+    // The trained team is evaluated whole: all three agents from their checkpoints.
+    let out = run_cli(
+        &launcher,
+        &["eval", &run_s, "--episodes", "8", "--json", "--quiet"],
+        scratch.path(),
+        "eval-open-team",
+    );
+    assert!(out.status.success(), "{}", out.stderr);
+    let eval_dir = only_subdir(&run, "eval");
+    let es = read_json(&eval_dir.join("summary.json"));
+    assert_eq!(json_u64(&es, "/eval/episodes"), 8, "{es}");
+    assert!(
+        es.get("membership").is_none(),
+        "a fixed team at evaluation: {es}"
+    );
 }
 
 #[test]

@@ -148,7 +148,10 @@ impl EvalRun {
         cfg.agent_args.extend(self.agent_args.iter().cloned());
         cfg.env_args.extend(self.env_args.iter().cloned());
         // Faults belong to the training run, not to its evaluation; the build is this one.
+        // An open team is evaluated as the whole team it had room for, every agent from
+        // its newest checkpoint (joins and leaves are training events).
         cfg.faults = Default::default();
+        cfg.open_team = None;
         cfg.build = bus::build_info::current();
         let mut ports = endpoints(cfg.agents + 1)?;
         cfg.listen = ports.remove(0);
