@@ -22,6 +22,10 @@
 #   demo [OPTIONS]     a short ClosedRooms run: env server on h0, one agent per host on
 #                      h1 …, optionally cutting the last agent's link mid-run (see
 #                      `demo --help`); brings the hosts up and down itself if needed
+#   split [OPTIONS]    a run split over hosts behind a router: a zenoh router
+#                      (`launcher router`) and the env server on h0, the agents spread
+#                      over h1 … hH, every process a client of the router (see
+#                      `split --help`); brings the hosts up and down itself if needed
 #
 #   PREFIX: namespace prefix, [A-Za-z0-9_-]{1,32} (default: $CC_NETNS_PREFIX or "cc")
 #   SUBNET: the first three octets of a /24 inside 10.200.0.0/16 or 172.31.0.0/16
@@ -185,6 +189,29 @@ cmd_netem() {
     say "netem: $ns ⇄ bridge: $*"
 }
 
+# Brings up N hosts unless they are up, and stops what a run started (and removes the
+# hosts it brought up) on exit. Globals: the EXIT trap runs after the caller returned.
+run_hosts() {
+    DEMO_CREATED=0
+    DEMO_PIDS=()
+    if ! ns_exists "$BR"; then
+        cmd_up "$1" >/dev/null
+        DEMO_CREATED=1
+    fi
+    trap demo_cleanup EXIT
+}
+
+# Waits for the env server (pid $2) and then for the pids of DEMO_PIDS from index $3 on;
+# prints the run's env-stats.json (under $4) and returns the first failure's status.
+run_wait() {
+    local what=$1 env_pid=$2 from=$3 out=$4 rc=0 p
+    wait "$env_pid" || rc=$?
+    say "$what: env server exited with $rc; env-stats: $out/run/env-stats.json"
+    for p in "${DEMO_PIDS[@]:$from}"; do wait "$p" || rc=$?; done
+    [ -f "$out/run/env-stats.json" ] && cat "$out/run/env-stats.json"
+    return "$rc"
+}
+
 # Stops what demo started and removes the hosts it brought up.
 demo_cleanup() {
     local p
@@ -223,28 +250,12 @@ EOF
     done
     need_root
     [[ $agents =~ ^[0-9]+$ ]] && ((agents >= 1)) || die "demo: --agents N ≥ 1"
-    if [ -z "$bin_dir" ]; then
-        if [ -n "${CC_BIN_DIR:-}" ]; then
-            bin_dir=$CC_BIN_DIR
-        elif command -v env-server >/dev/null; then
-            bin_dir=$(dirname "$(command -v env-server)")
-        else
-            bin_dir=${CARGO_TARGET_DIR:-$(dirname "$0")/../target}/release
-        fi
-    fi
-    bin_dir=$(cd "$bin_dir" && pwd) || die "demo: no folder $bin_dir"
+    bin_dir=$(find_bins "$bin_dir")
     [ -x "$bin_dir/env-server" ] && [ -x "$bin_dir/agent" ] ||
         die "demo: no env-server and agent in $bin_dir (cargo build --release -p env-server -p agent, or --bin-dir)"
     out=${out:-$(mktemp -d /tmp/cc-netns-demo.XXXXXX)}
     mkdir -p "$out"
-    # Globals: the EXIT trap runs after this function has returned.
-    DEMO_CREATED=0
-    DEMO_PIDS=()
-    if ! ns_exists "$BR"; then
-        cmd_up $((agents + 1)) >/dev/null
-        DEMO_CREATED=1
-    fi
-    trap demo_cleanup EXIT
+    run_hosts $((agents + 1))
     local env_ep="tcp/$SUBNET.1:7447"
     local zcfg
     zcfg=$(cd "$(dirname "$0")" && pwd)/zenoh-multihost.json5
@@ -271,13 +282,102 @@ EOF
         sleep "$cut_for"
         cmd_restore "h$agents"
     fi
-    local rc=0
-    wait "$env_pid" || rc=$?
-    say "demo: env server exited with $rc; env-stats: $out/run/env-stats.json"
-    local p
-    for p in "${DEMO_PIDS[@]:1}"; do wait "$p" || rc=$?; done
-    [ -f "$out/run/env-stats.json" ] && cat "$out/run/env-stats.json"
-    return "$rc"
+    run_wait demo "$env_pid" 1 "$out"
+}
+
+# The folder of the binaries: the given one, else $CC_BIN_DIR, else env-server's on PATH,
+# else the cargo target folder's release/.
+find_bins() {
+    local bin_dir=$1
+    if [ -z "$bin_dir" ]; then
+        if [ -n "${CC_BIN_DIR:-}" ]; then
+            bin_dir=$CC_BIN_DIR
+        elif command -v env-server >/dev/null; then
+            bin_dir=$(dirname "$(command -v env-server)")
+        else
+            bin_dir=${CARGO_TARGET_DIR:-$(dirname "$0")/../target}/release
+        fi
+    fi
+    (cd "$bin_dir" && pwd) || die "no folder $bin_dir"
+}
+
+# split: a run across hosts behind a router, every process a client of it.
+cmd_split() {
+    local bin_dir="" out="" train=200000 eval_eps=100 agents=4 nhosts=2 run=split
+    local env=lbf copies=16 comm=cluster seed=0
+    local -a agent_args=() env_opts=()
+    while [ $# -gt 0 ]; do
+        case $1 in
+        --bin-dir) bin_dir=$2; shift 2 ;;
+        --out) out=$2; shift 2 ;;
+        --train-steps) train=$2; shift 2 ;;
+        --eval-episodes) eval_eps=$2; shift 2 ;;
+        --agents) agents=$2; shift 2 ;;
+        --hosts) nhosts=$2; shift 2 ;;
+        --env) env=$2; shift 2 ;;
+        --env-opt) env_opts+=("$2"); shift 2 ;;
+        --env-opt=*) env_opts+=("${1#--env-opt=}"); shift ;;
+        --copies) copies=$2; shift 2 ;;
+        --comm) comm=$2; shift 2 ;;
+        --seed) seed=$2; shift 2 ;;
+        --agent-arg) agent_args+=("$2"); shift 2 ;;
+        --agent-arg=*) agent_args+=("${1#--agent-arg=}"); shift ;;
+        --run) run=$2; shift 2 ;;
+        -h | --help)
+            cat >&2 <<EOF
+split [--bin-dir DIR] [--out DIR] [--agents N] [--hosts H] [--env NAME] [--env-opt OPT]...
+      [--copies B] [--train-steps N] [--eval-episodes N] [--comm MODE] [--seed S]
+      [--agent-arg ARG]... [--run ID]
+  A zenoh router (launcher router, with deploy/zenohd.json5's settings) listening on
+  tcp/$SUBNET.1:7447 and the env server on h0; agent k on h<1 + k mod H>; every process a
+  client of the router, so all traffic crosses it (and the agents' traffic the veth links).
+  Defaults: 4 agents of lbf on 2 hosts, 16 copies, 200000 training steps, comm cluster.
+  --env-opt passes an env option to the env server (e.g. --env-opt=--lbf-size=6),
+  --agent-arg one to every agent (e.g. --agent-arg=--msg-encoder=set). Logs, the run
+  folder and env-stats.json go to --out (default: a new folder under /tmp). Binaries
+  (launcher, env-server, agent): --bin-dir, else \$CC_BIN_DIR, else PATH, else
+  \${CARGO_TARGET_DIR:-target}/release.
+EOF
+            return 0 ;;
+        *) die "split: unknown option $1 (split --help)" ;;
+        esac
+    done
+    need_root
+    [[ $agents =~ ^[0-9]+$ ]] && ((agents >= 1)) || die "split: --agents N ≥ 1"
+    [[ $nhosts =~ ^[0-9]+$ ]] && ((nhosts >= 1)) || die "split: --hosts H ≥ 1"
+    bin_dir=$(find_bins "$bin_dir")
+    local b
+    for b in launcher env-server agent; do
+        [ -x "$bin_dir/$b" ] || die "split: no $b in $bin_dir (cargo build --release, or --bin-dir)"
+    done
+    out=${out:-$(mktemp -d /tmp/cc-netns-split.XXXXXX)}
+    mkdir -p "$out"
+    run_hosts $((nhosts + 1))
+    local deploy router_ep
+    deploy=$(cd "$(dirname "$0")" && pwd)
+    router_ep="tcp/$SUBNET.1:7447"
+    say "split: router and env server on $PREFIX-h0 ($router_ep), $agents agents on $nhosts hosts; logs in $out"
+    ip netns exec "$PREFIX-h0" "$bin_dir/launcher" router --zenoh-config "$deploy/zenohd.json5" \
+        --listen "$router_ep" >"$out/router.log" 2>&1 &
+    DEMO_PIDS+=("$!")
+    sleep 1
+    local client=(--zenoh-config "$deploy/zenoh-multihost.json5" --mode client --connect "$router_ep")
+    ip netns exec "$PREFIX-h0" "$bin_dir/env-server" serve --env "$env" --agents "$agents" \
+        "${env_opts[@]}" --run "$run" --copies "$copies" --seed "$seed" --comm "$comm" \
+        --train-steps "$train" --eval-episodes "$eval_eps" "${client[@]}" \
+        --run-dir "$out/run" >"$out/env-server.log" 2>&1 &
+    local env_pid=$!
+    DEMO_PIDS+=("$env_pid")
+    local k h
+    for ((k = 0; k < agents; k++)); do
+        h=$((1 + k % nhosts))
+        need_host "h$h" >/dev/null
+        ip netns exec "$PREFIX-h$h" "$bin_dir/agent" --run "$run" --id "$k" --comm "$comm" \
+            --seed "$seed" "${client[@]}" "${agent_args[@]}" \
+            --run-dir "$out/run/agent-$k" >"$out/agent-$k.log" 2>&1 &
+        DEMO_PIDS+=("$!")
+    done
+    run_wait split "$env_pid" 2 "$out"
 }
 
 cmd=${1:-}
@@ -293,6 +393,7 @@ cut) [ $# -eq 1 ] || die "cut HOST"; cmd_cut "$1" ;;
 restore) [ $# -eq 1 ] || die "restore HOST"; cmd_restore "$1" ;;
 netem) cmd_netem "$@" ;;
 demo) cmd_demo "$@" ;;
+split) cmd_split "$@" ;;
 help | -h | --help) usage ;;
 *) usage; die "unknown command $cmd" ;;
 esac

@@ -23,12 +23,14 @@ mod analyze;
 mod eval;
 mod grid;
 mod replay;
+mod router;
 mod up;
 
 use analyze::AnalyzeArgs;
 use eval::EvalArgs;
 use grid::{CompactArgs, ExperimentArgs};
 use replay::ReplayArgs;
+use router::RouterArgs;
 pub(crate) use up::endpoints;
 use up::{run_id, ExtraArgs, FaultArgs, UpArgs};
 
@@ -65,6 +67,11 @@ enum Command {
     /// binned training curve, reduced agent metrics: a few KB a run) to another folder, from
     /// which `experiment --report-only --out DEST` rebuilds the tables and curves.
     Compact(CompactArgs),
+    /// A zenoh router for runs across hosts (what `zenohd -c FILE` runs, from the same
+    /// zenoh as the binaries, for hosts without zenohd): e.g. `launcher router
+    /// --zenoh-config deploy/zenohd.json5`, then every process `--mode client --connect
+    /// tcp/<router>:7447`.
+    Router(RouterArgs),
     // --- launcher bench (launcher/src/bench.rs) ---
     /// Measure this machine: raw zenoh round trip, lock-step latency and acting throughput,
     /// training throughput, PPO update time, peak memory, against the targets.
@@ -94,6 +101,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Analyze(a) => analyze::analyze(a, &cancel),
         Command::Experiment(a) => grid::experiment(*a, &cancel),
         Command::Compact(a) => grid::compact(&a),
+        Command::Router(a) => router::router(a, &cancel),
         // --- launcher bench ---
         Command::Bench(a) => crate::bench::run(&a, &cancel),
         Command::ZenohEcho(a) => crate::bench::echo(&a, &cancel),
