@@ -377,7 +377,16 @@ EOF
             --run-dir "$out/run/agent-$k" >"$out/agent-$k.log" 2>&1 &
         DEMO_PIDS+=("$!")
     done
-    run_wait split "$env_pid" 2 "$out"
+    local rc=0
+    run_wait split "$env_pid" 2 "$out" || rc=$?
+    # The router's CPU time over the run (it has no report of its own): utime + stime.
+    local router_pid=${DEMO_PIDS[0]} ticks
+    ticks=$(getconf CLK_TCK)
+    if [ -r "/proc/$router_pid/stat" ]; then
+        awk -v t="$ticks" '{ printf "{\"router_cpu_seconds\": %.3f}\n", ($14 + $15) / t }' \
+            "/proc/$router_pid/stat" | tee "$out/router-cpu.json"
+    fi
+    return "$rc"
 }
 
 cmd=${1:-}
