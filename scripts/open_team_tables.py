@@ -1,10 +1,13 @@
 #!/usr/bin/env python3
 """Tables and a plot of open-team runs (agents joining and leaving), from their records.
 
-    python3 scripts/open_team_tables.py LABEL=RECORDS [LABEL=RECORDS ...] [--out DIR]
+    python3 scripts/open_team_tables.py LABEL=RECORDS [LABEL=RECORDS ...] [--control RECORDS] [--out DIR]
 
 Each RECORDS is a `launcher experiment` output folder (or its compact records) whose
 runs/*/*/seed-*/summary.json come from `launcher up --max-agents ... --join ... --leave ...`.
+With --control RECORDS (runs of a fixed team, same env and budget), also prints that
+team's training success in the same windows: what the curve does without the change.
+
 Prints the Markdown tables of docs/SCALING.md's open-team section: per variant and change,
 the env step the env server saw it at, its stalled lock-steps and slowest lock-step (from
 summary.json "membership"), and the training success before, during and after it
@@ -27,17 +30,42 @@ def mean(xs):
     return statistics.fmean(xs) if xs else float("nan")
 
 
-def load(root):
-    """[(summary, curve rows)] of every run under root/runs."""
+def load(root, open_team=True):
+    """[(summary, curve rows)] of every (open-team) run under root/runs."""
     runs = []
     for path in sorted((root / "runs").glob("*/*/seed-*/summary.json")):
         s = json.loads(path.read_text())
-        if not s.get("membership"):
+        if open_team and not s.get("membership"):
             continue
         runs.append((s, curve(path.parent)))
     if not runs:
-        sys.exit(f"no open-team runs (summary.json with 'membership') under {root}")
+        sys.exit(f"no {'open-team ' if open_team else ''}runs (summary.json) under {root}")
     return runs
+
+
+def control_table(variants, control):
+    """The fixed team's training success, mean over its runs, in each change's windows:
+    the mean of the curve's bins that overlap the window (a bin of width w centred on
+    its env step x covers [x − w/2, x + w/2))."""
+    def rate(a, b):
+        per_run = []
+        for _, c in control:
+            w = (c[-1][0] - c[0][0]) / max(len(c) - 1, 1)
+            per_run.append(mean([y for x, y in c if x + w / 2 > a and x - w / 2 < b]))
+        return mean(per_run)
+
+    out = ["| variant | change | fixed team's success in the same windows: before | during | after |",
+           "|---|---|---:|---:|---:|"]
+    for label, runs in variants.items():
+        if runs[0][0]["comm"] != control[0][0]["comm"]:
+            continue  # a control of another method says nothing about this one
+        for i, c in enumerate(changes(runs)):
+            ks = [s["faults"]["cost"][i] for s, _ in runs]
+            f, t = mean([k["from"] for k in ks]), mean([k["to"] for k in ks])
+            n = max(t - f, mean([s["env_steps"] for s, _ in runs]) / 20)
+            out.append(f"| {label} | {c['what']} | {fmt(rate(f - n, f))} | {fmt(rate(f, t))} "
+                       f"| {fmt(rate(t, t + n))} |")
+    return "\n".join(out)
 
 
 def curve(run):
@@ -111,8 +139,9 @@ def tables(variants):
     return "\n".join(out)
 
 
-def svg_curves(path, variants):
-    """Training success against env steps, one line per variant, changes as dashed lines."""
+def svg_curves(path, variants, control=None):
+    """Training success against env steps, one line per variant (and the fixed team's,
+    dashed, given `control`), changes as dashed lines."""
     w, h, left, right, top, bottom = 780, 400, 70, 230, 40, 50
     series = {}
     marks = []
@@ -124,6 +153,12 @@ def svg_curves(path, variants):
         series[label] = sorted((x, mean(ys)) for x, ys in bins.items())
         for c in changes(runs):
             marks.append((c["seen"], c["what"]))
+    if control:
+        bins = {}
+        for _, curve in control:
+            for x, y in curve:
+                bins.setdefault(x, []).append(y)
+        series[f"{control[0][0]['comm']}, fixed team of 2 (control)"] = sorted((x, mean(ys)) for x, ys in bins.items())
     xmax = max(x for pts in series.values() for x, _ in pts)
     tx = lambda x: left + x / xmax * (w - left - right)
     ty = lambda y: h - bottom - y * (h - top - bottom)
@@ -151,7 +186,8 @@ def svg_curves(path, variants):
     for i, (label, pts) in enumerate(series.items()):
         c = colors[i % len(colors)]
         d = " ".join(f"{tx(x):.1f},{ty(y):.1f}" for x, y in pts)
-        parts.append(f'<polyline points="{d}" fill="none" stroke="{c}" stroke-width="2"/>')
+        dash = ' stroke-dasharray="6 3"' if "control" in label else ""
+        parts.append(f'<polyline points="{d}" fill="none" stroke="{c}" stroke-width="2"{dash}/>')
         parts.append(f'<text x="{w - right + 10}" y="{top + 18 * i + 10}" fill="{c}">{label}</text>')
     parts.append("</svg>")
     path.write_text("\n".join(parts) + "\n")
@@ -161,6 +197,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("variants", nargs="+", help="LABEL=RECORDS")
     ap.add_argument("--out", type=pathlib.Path)
+    ap.add_argument("--control", type=pathlib.Path, help="records of a fixed team")
     a = ap.parse_args()
     variants = {}
     for v in a.variants:
@@ -169,9 +206,13 @@ def main():
             sys.exit(f"{v!r}: expected LABEL=RECORDS, e.g. fresh=docs/results/open-team/fresh")
         variants[label] = load(pathlib.Path(root))
     print(tables(variants))
+    control = load(a.control, open_team=False) if a.control else None
+    if control:
+        print()
+        print(control_table(variants, control))
     out = a.out or pathlib.Path(a.variants[0].partition("=")[2])
     out.mkdir(parents=True, exist_ok=True)
-    svg_curves(out / "open-team-success.svg", variants)
+    svg_curves(out / "open-team-success.svg", variants, control)
 
 
 if __name__ == "__main__":
