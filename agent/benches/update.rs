@@ -105,6 +105,7 @@ fn main() {
             noop: 0,
             total_steps: 100_000_000,
             seed: 7,
+            may_lack_body: false,
         };
         let mut l = match Learner::new(cfg, spec) {
             Ok(l) => l,

@@ -44,6 +44,7 @@ pub fn referential_game(
         noop: 0,
         total_steps: total,
         seed: seed + agent as u64,
+        may_lack_body: false,
     };
     let mut agents = [
         Learner::new(cfg.clone(), spec(0))?,

@@ -47,6 +47,13 @@ pub struct LearnerSpec {
     pub total_steps: u64,
     /// Seed of this agent's randomness.
     pub seed: u64,
+    /// The environment can leave this agent without a body in a copy (an open team's
+    /// LBF, [`protocol::defaults::takes_open_teams`]): an all-zero frame then means no
+    /// body there, and those steps are no samples of the policy and silent. False
+    /// elsewhere: frames of the other environments (and of the referential game) are
+    /// read as they are, zeros included.
+    #[serde(default)]
+    pub may_lack_body: bool,
 }
 
 /// Statistics of one PPO update, named as in CleanRL where CleanRL has a name.
@@ -839,9 +846,13 @@ impl Learner {
         }
     }
 
-    /// Whether this agent has no body in copy `c` (open teams): its newest frame is all
-    /// zeros, which a frame of an agent with a body never is (its own cell is always seen).
+    /// Whether this agent has no body in copy `c` (open teams, where
+    /// [`LearnerSpec::may_lack_body`]): its newest frame is all zeros, which a frame of an
+    /// agent with a body never is (its own cell is always seen).
     fn bodiless(&self, c: usize) -> bool {
+        if !self.spec.may_lack_body {
+            return false;
+        }
         let (f, d) = (self.cfg.base.frames, self.spec.obs_dim);
         let newest = (c * f + f - 1) * d;
         self.frames[newest..newest + d].iter().all(|&x| x == 0.0)
@@ -1226,6 +1237,7 @@ mod tests {
             noop,
             total_steps: 1000,
             seed,
+            may_lack_body: false,
         }
     }
 
@@ -1408,8 +1420,33 @@ mod tests {
             num_steps: Some(4),
             ..AgentConfig::default()
         };
-        let mut l = learner_with(cfg, 0, 1);
-        drive(&mut l, 5);
+        let make = |may_lack_body| {
+            let spec = LearnerSpec {
+                may_lack_body,
+                ..spec(0, 1)
+            };
+            let mut l = Learner::new(cfg.resolve("closedrooms", 2).unwrap(), spec).unwrap();
+            drive(&mut l, 5);
+            l
+        };
+        // Where the environment gives every agent a body always, zeros are a frame like
+        // any other.
+        let mut fixed = make(false);
+        let mut zeros = [1u8; 12];
+        zeros[4..8].fill(0);
+        let none = vec![0.0f32; 3 * fixed.msg_in()];
+        fixed
+            .step(
+                &seen(&zeros, &[0.0; 3], &[false; 3], false),
+                &none,
+                &none,
+                true,
+            )
+            .unwrap();
+        let n = fixed.rollout.chosen.len();
+        assert_eq!(&fixed.rollout.chosen[n - 3..], &[1.0; 3]);
+        assert!(fixed.indices()[1] < 8);
+        let mut l = make(true);
         assert!(
             l.codebook().is_some_and(|c| c.is_ready()),
             "fitted at the update"
@@ -1800,6 +1837,7 @@ mod tests {
             noop: 5,
             total_steps: 1,
             seed: 0,
+            may_lack_body: false,
         };
         assert!(Learner::new(cfg, spec).is_err());
     }

@@ -26,6 +26,14 @@ pub fn rollout_steps(env: &str) -> usize {
     }
 }
 
+/// Whether agents can join and leave a running team of `env` (`env-server serve
+/// --max-agents`): Level-based Foraging only. Only there can an agent be without a body
+/// in a copy, which it then sees as an all-zero frame (see `EnvName::open_team` in the
+/// env server for why the others cannot).
+pub fn takes_open_teams(env: &str) -> bool {
+    env == "lbf"
+}
+
 #[cfg(test)]
 mod tests {
     use super::{codebook_size, rollout_steps};

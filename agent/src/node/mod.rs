@@ -176,6 +176,7 @@ fn join(cfg: &NodeConfig, info: &RunInfo) -> Result<(Learner, Expect, serde_json
         noop: info.noop_action,
         total_steps: info.train_steps,
         seed: cfg.seed.wrapping_mul(1000).wrapping_add(me as u64),
+        may_lack_body: protocol::defaults::takes_open_teams(&info.env),
     };
     let mut learner = Learner::new(lc.clone(), spec.clone())?;
     let resumed = cfg.resume && resume(cfg, &mut learner, info)?;

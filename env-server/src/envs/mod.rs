@@ -110,6 +110,11 @@ impl EnvName {
     /// speaker and the listener; RedBlueDoors: both doors, one agent each in the paper's
     /// setting), so a missing body makes an episode unwinnable.
     pub fn open_team(&self) -> Result<()> {
+        debug_assert_eq!(
+            matches!(self, EnvName::Lbf),
+            protocol::defaults::takes_open_teams(self.as_str()),
+            "the agents' rule for bodiless frames follows this one"
+        );
         match self {
             EnvName::Lbf => Ok(()),
             EnvName::Bottleneck => Err(Error::InvalidConfig(
