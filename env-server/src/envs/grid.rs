@@ -312,7 +312,8 @@ impl Grid {
     /// `view` × `view` window (odd, at least 3).
     pub fn new(width: usize, height: usize, agents: usize, view: usize, see_through: bool) -> Grid {
         debug_assert!(view % 2 == 1 && view >= 3);
-        debug_assert!(agents <= 8);
+        // An agent on a cell is its index + 1 in one byte.
+        debug_assert!(agents < 255);
         let pad = (view / 2) as i32;
         let stride = width + 2 * pad as usize;
         let rows = height + 2 * pad as usize;
@@ -524,7 +525,8 @@ impl Grid {
         let (x, y) = self.agents[k];
         let base = self.idx(x, y) as isize;
         let me = k as u8 + 1;
-        let own_bit = 1u8 << k;
+        // Goal masks name agents 0..8 (the envs with goals have at most 4); no bit beyond.
+        let own_bit = 1u8.checked_shl(k as u32).unwrap_or(0);
         for (o, cell) in out.chunks_exact_mut(CHANNELS).enumerate() {
             if !self.view.see_through && !self.clear_line(base, o) {
                 continue;
