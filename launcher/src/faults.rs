@@ -249,12 +249,12 @@ impl FaultPlan {
                     capacity - 1
                 );
             }
+            let since = if k < start {
+                Some(0)
+            } else {
+                joins.first().copied()
+            };
             if let Some(&left) = leaves.first() {
-                let since = if k < start {
-                    Some(0)
-                } else {
-                    joins.first().copied()
-                };
                 match since {
                     None => bail!(
                         "--leave {k}@{left}: agent {k} is not in the team (it starts with ids \
@@ -265,6 +265,27 @@ impl FaultPlan {
                          leaves"
                     ),
                     Some(_) => {}
+                }
+            }
+            // The launcher's own process faults act on a process that is in the team.
+            let until = leaves.first().copied().unwrap_or(u64::MAX);
+            for f in self.faults.iter().filter(|f| f.agent() == k) {
+                let at = match *f {
+                    Fault::Kill { at, .. } | Fault::Restart { at, .. } => at,
+                    Fault::Pause { window, .. } => window.from,
+                    _ => continue,
+                };
+                if !since.is_some_and(|s| at >= s && at < until) {
+                    let from = since.map_or("never".to_owned(), |s| s.to_string());
+                    let to = if until == u64::MAX {
+                        "the end".to_owned()
+                    } else {
+                        until.to_string()
+                    };
+                    bail!(
+                        "{f:?}: agent {k} is not in the team then (it is from {from} to {to}); \
+                         kill, restart and pause act on an agent between its join and its leave"
+                    );
                 }
             }
         }
@@ -675,6 +696,15 @@ mod tests {
                 plan(&[("join", "2@1k"), ("join", "2@2k")]),
                 "at most one --join",
             ),
+            (
+                plan(&[("restart", "2@5k"), ("join", "2@10k")]),
+                "not in the team then",
+            ),
+            (
+                plan(&[("leave", "1@5k"), ("kill", "1@6k")]),
+                "not in the team then",
+            ),
+            (plan(&[("pause", "3@1k..2k")]), "not in the team then"),
         ] {
             let e = bad.check_team(2, Some(4)).unwrap_err().to_string();
             assert!(e.contains(why), "{e}");

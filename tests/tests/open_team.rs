@@ -165,6 +165,21 @@ fn open_teams_are_refused_where_they_cannot_work() {
             ][..],
             "agent 2 is not in the team",
         ),
+        (
+            &[
+                "--env",
+                "lbf",
+                "--agents",
+                "2",
+                "--max-agents",
+                "3",
+                "--restart",
+                "2@500",
+                "--join",
+                "2@1k",
+            ][..],
+            "agent 2 is not in the team then",
+        ),
     ] {
         let run = scratch.join(format!("r{}", args.len()));
         let run_s = run.display().to_string();

@@ -118,6 +118,20 @@ impl EvalRun {
         if self.episodes == 0 {
             bail!("--episodes must be at least 1");
         }
+        if let Some(o) = &trained.open_team {
+            let joiners = trained.faults.joiners();
+            let never: Vec<usize> = (o.start..trained.agents)
+                .filter(|k| !joiners.contains(k))
+                .collect();
+            if !never.is_empty() {
+                bail!(
+                    "agents {never:?} of this open team never joined it: `launcher eval` \
+                     evaluates the whole team it had room for ({} agents), each from its own \
+                     checkpoint",
+                    trained.agents
+                );
+            }
+        }
         check_checkpoints(&trained)?;
         Ok(trained)
     }
