@@ -360,10 +360,18 @@ EOF
     ip netns exec "$PREFIX-h0" "$bin_dir/launcher" router --zenoh-config "$deploy/zenohd.json5" \
         --listen "$router_ep" >"$out/router.log" 2>&1 &
     DEMO_PIDS+=("$!")
-    sleep 1
+    # Clients give up when nothing listens at their endpoint: wait for the router's word.
+    local i
+    for ((i = 0; i < 100; i++)); do
+        grep -q "listening on" "$out/router.log" 2>/dev/null && break
+        kill -0 "${DEMO_PIDS[0]}" 2>/dev/null ||
+            die "split: the router exited: $(tail -3 "$out/router.log")"
+        sleep 0.1
+    done
+    ((i < 100)) || die "split: the router did not start within 10 s: $(tail -3 "$out/router.log")"
     local client=(--zenoh-config "$deploy/zenoh-multihost.json5" --mode client --connect "$router_ep")
     ip netns exec "$PREFIX-h0" "$bin_dir/env-server" serve --env "$env" --agents "$agents" \
-        "${env_opts[@]}" --run "$run" --copies "$copies" --seed "$seed" --comm "$comm" \
+        ${env_opts[@]+"${env_opts[@]}"} --run "$run" --copies "$copies" --seed "$seed" --comm "$comm" \
         --train-steps "$train" --eval-episodes "$eval_eps" "${client[@]}" \
         --run-dir "$out/run" >"$out/env-server.log" 2>&1 &
     local env_pid=$!
@@ -373,7 +381,7 @@ EOF
         h=$((1 + k % nhosts))
         need_host "h$h" >/dev/null
         ip netns exec "$PREFIX-h$h" "$bin_dir/agent" --run "$run" --id "$k" --comm "$comm" \
-            --seed "$seed" "${client[@]}" "${agent_args[@]}" \
+            --seed "$seed" "${client[@]}" ${agent_args[@]+"${agent_args[@]}"} \
             --run-dir "$out/run/agent-$k" >"$out/agent-$k.log" 2>&1 &
         DEMO_PIDS+=("$!")
     done
