@@ -1342,8 +1342,23 @@ mod tests {
         }
     }
 
+    /// Everything an observation is handed to the test with: agent, payload, thread.
+    type Published = (usize, Obs, std::thread::ThreadId);
+
+    /// A server for `cfg` whose observations come out of the returned receiver.
+    fn on_wire(cfg: &ServeConfig) -> (Arc<Server>, std::sync::mpsc::Receiver<Published>) {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let server = Server::new(
+            cfg,
+            Arc::new(Wire(Mutex::new(tx))),
+            Arc::new(AtomicBool::new(false)),
+        )
+        .unwrap();
+        (Arc::new(server), rx)
+    }
+
     /// Hands every observation, with the thread that published it, to the test.
-    struct Wire(Mutex<std::sync::mpsc::Sender<(usize, Obs, std::thread::ThreadId)>>);
+    struct Wire(Mutex<std::sync::mpsc::Sender<Published>>);
 
     impl ServerBus for Wire {
         fn obs(&self, agent: usize, payload: &[u8]) {
@@ -1371,15 +1386,7 @@ mod tests {
         let mut cfg = training(env, 2, 2 * 4, None);
         cfg.seed = 3;
         cfg.step_deadline = Duration::from_millis(50);
-        let (tx, rx) = std::sync::mpsc::channel();
-        let server = Arc::new(
-            Server::new(
-                &cfg,
-                Arc::new(Wire(Mutex::new(tx))),
-                Arc::new(AtomicBool::new(false)),
-            )
-            .unwrap(),
-        );
+        let (server, rx) = on_wire(&cfg);
         let looping = {
             let s = server.clone();
             std::thread::spawn(move || (std::thread::current().id(), s.run()))
@@ -1446,15 +1453,7 @@ mod tests {
         let mut env = EnvConfig::new(EnvName::Lbf, Some(3)).unwrap();
         env.max_steps = Some(4);
         let cfg = training(env, 2, 2 * 20, Some(2));
-        let (tx, rx) = std::sync::mpsc::channel();
-        let server = Arc::new(
-            Server::new(
-                &cfg,
-                Arc::new(Wire(Mutex::new(tx))),
-                Arc::new(AtomicBool::new(false)),
-            )
-            .unwrap(),
-        );
+        let (server, rx) = on_wire(&cfg);
         let looping = {
             let s = server.clone();
             std::thread::spawn(move || s.run())
