@@ -351,6 +351,9 @@ pub struct Learner {
     codebook: Option<ProductCodebook>,
     rng: Pcg64Mcg,
     frames: Vec<f32>,
+    /// Per copy: this agent has no body there in the newest frame (all zeros; only where
+    /// [`LearnerSpec::may_lack_body`], else always false). Set as the frame is stacked.
+    bodiless: Vec<bool>,
     /// Where the rollout's bookkeeping stands between observations.
     chain: Chain,
     rollout: Rollout,
@@ -430,6 +433,7 @@ impl Learner {
         Ok(Self {
             rng: Pcg64Mcg::seed_from_u64(spec.seed),
             frames: vec![0.0; b * obs_in],
+            bodiless: vec![false; b],
             chain: Chain::Fresh,
             rollout: Rollout {
                 action_counts: vec![0; spec.actions],
@@ -712,6 +716,10 @@ impl Learner {
         for (c, &done) in dones.iter().enumerate().take(b) {
             let stack = &mut self.frames[c * f * d..(c + 1) * f * d];
             let cur = &o.frame[c * d..(c + 1) * d];
+            if self.spec.may_lack_body {
+                // A frame of an agent with a body always has its own cell's bit.
+                self.bodiless[c] = cur.iter().all(|&x| x == 0);
+            }
             if done || first {
                 for k in 0..f {
                     for (x, &y) in stack[k * d..(k + 1) * d].iter_mut().zip(cur) {
@@ -794,8 +802,8 @@ impl Learner {
                 // No body in this copy (an open team's member between its arrival and the
                 // copy's next episode start): whatever it picks does nothing, so it is no
                 // sample of the policy.
-                let bodiless = self.bodiless(c);
-                self.rollout.chosen.push(if bodiless { 0.0 } else { 1.0 });
+                let chosen = if self.bodiless[c] { 0.0 } else { 1.0 };
+                self.rollout.chosen.push(chosen);
                 self.rollout.values.push(values[c]);
                 self.rollout.action_counts[act] += 1;
                 self.rollout.entropy_sum -= p
@@ -830,9 +838,9 @@ impl Learner {
             CommMode::None | CommMode::Random => {}
         }
         // Without a body in a copy there is nothing to talk about there: silence.
-        let m = self.indices.len() / b.max(1);
-        for c in 0..b {
-            if self.bodiless(c) {
+        if self.spec.may_lack_body {
+            let m = self.indices.len() / b.max(1);
+            for (c, _) in self.bodiless.iter().enumerate().filter(|x| *x.1) {
                 self.indices[c * m..(c + 1) * m].fill(protocol::SILENCE);
             }
         }
@@ -844,18 +852,6 @@ impl Learner {
             self.chain = Chain::Awaiting;
             self.global_step += b as u64;
         }
-    }
-
-    /// Whether this agent has no body in copy `c` (open teams, where
-    /// [`LearnerSpec::may_lack_body`]): its newest frame is all zeros, which a frame of an
-    /// agent with a body never is (its own cell is always seen).
-    fn bodiless(&self, c: usize) -> bool {
-        if !self.spec.may_lack_body {
-            return false;
-        }
-        let (f, d) = (self.cfg.base.frames, self.spec.obs_dim);
-        let newest = (c * f + f - 1) * d;
-        self.frames[newest..newest + d].iter().all(|&x| x == 0.0)
     }
 
     /// The indices the probe set maps to now (None without a fitted codebook), by the
@@ -1183,22 +1179,10 @@ impl Learner {
     /// statistics (a newcomer has done no update of its own, and must not draw the same
     /// actions as the teammate it copies).
     pub fn adopt(&mut self, tensors: &[(String, Tensor)], state: LearnerState) -> Result<()> {
-        let own = LearnerState {
-            update: 0,
-            global_step: 0,
-            episodes: 0,
-            adam_t: state.adam_t,
-            rng: self.rng.clone(),
-            codebook: None,
-            more_codebooks: Vec::new(),
-            reward_stats: self.reward_stats.clone(),
-        };
+        let (rng, reward_stats) = (self.rng.clone(), self.reward_stats.clone());
         self.restore(tensors, state)?;
-        self.update = own.update;
-        self.global_step = own.global_step;
-        self.episodes = own.episodes;
-        self.rng = own.rng;
-        self.reward_stats = own.reward_stats;
+        (self.update, self.global_step, self.episodes) = (0, 0, 0);
+        (self.rng, self.reward_stats) = (rng, reward_stats);
         Ok(())
     }
 

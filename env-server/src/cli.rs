@@ -1,7 +1,7 @@
 //! Command-line flags shared by the env-server subcommands and passed on by the launcher.
 
 use crate::envs::{EnvConfig, EnvName};
-use crate::Result;
+use crate::{Error, Result};
 
 /// Which environment, and its options.
 #[derive(clap::Args, Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -63,6 +63,28 @@ impl EnvArgs {
         cfg.random_starts = self.random_starts;
         cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// The world of a team that starts with `--agents` and, given `max_agents` (an open
+    /// team, `--max-agents`), has room for that many (grid and food sized for them):
+    /// the validated configuration and the size of the starting team. Refuses an
+    /// environment that cannot take an open team, and a capacity below the start.
+    pub fn team(&self, max_agents: Option<usize>) -> Result<(EnvConfig, usize)> {
+        let start = self.to_config()?;
+        let n = start.agents;
+        let Some(max) = max_agents else {
+            return Ok((start, n));
+        };
+        start.name.open_team()?;
+        if max < n {
+            return Err(Error::InvalidConfig(format!(
+                "--max-agents {max} is below --agents {n}: the capacity must hold the team it \
+                 starts with"
+            )));
+        }
+        let mut world = self.clone();
+        world.agents = Some(max);
+        Ok((world.to_config()?, n))
     }
 
     /// These flags as arguments for a child process.

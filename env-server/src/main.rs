@@ -273,23 +273,8 @@ fn serve(a: ServeArgs) -> Result<()> {
             _ => bail!("--eval-seconds must be a positive number of seconds, got {s}"),
         },
     };
-    let (env, open_team) = match a.max_agents {
-        None => (a.env.to_config()?, None),
-        Some(max) => {
-            let start = a.env.to_config()?;
-            start.name.open_team()?;
-            if max < start.agents {
-                bail!(
-                    "--max-agents {max} is below --agents {}: the capacity must hold the team \
-                     it starts with",
-                    start.agents
-                );
-            }
-            let mut world = a.env.clone();
-            world.agents = Some(max);
-            (world.to_config()?, Some(start.agents))
-        }
-    };
+    let (env, start) = a.env.team(a.max_agents)?;
+    let open_team = a.max_agents.map(|_| start);
     let spec = env.spec();
     let keys = Keys::new(&a.run)?;
     let cfg = ServeConfig {

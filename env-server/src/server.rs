@@ -600,8 +600,7 @@ impl Core {
                 Event::Act { .. } => {}
             },
             Stage::Stepping => {
-                self.absorb_stepping(ev);
-                if self.cfg.open_team.is_some() {
+                if self.absorb_stepping(ev) && self.cfg.open_team.is_some() {
                     self.sync_members();
                 }
             }
@@ -611,6 +610,7 @@ impl Core {
     /// Open teams: makes the members those present and not leaving; a change takes effect
     /// in each copy at its next episode start, and is logged with its transition.
     fn sync_members(&mut self) {
+        let mut changed = false;
         for k in 0..self.n {
             let p = &self.peers[k];
             let member = p.present && p.state != AgentState::Leaving;
@@ -618,7 +618,7 @@ impl Core {
                 continue;
             }
             self.members[k] = member;
-            self.venv.set_members(&self.members);
+            changed = true;
             let lock_step = self.step - self.closing_rounds;
             tracing::info!(
                 agent = k,
@@ -632,20 +632,21 @@ impl Core {
                     joined: member,
                     lock_step,
                     env_steps: self.counters.env_steps,
-                    phase: match self.phase {
-                        Phase::Train => "train",
-                        Phase::Eval => "eval",
-                    }
-                    .to_owned(),
+                    phase: self.phase.as_str().to_owned(),
                     ..Default::default()
                 });
                 let until = self.step + self.venv.spec().max_steps as u64;
                 self.transitions.push((ms.changes.len() - 1, until));
             }
         }
+        if changed {
+            self.venv.set_members(&self.members);
+        }
     }
 
-    fn absorb_stepping(&mut self, ev: Event) {
+    /// Applies an event while stepping; returns whether an agent's presence or state may
+    /// have changed (the membership of an open team follows those).
+    fn absorb_stepping(&mut self, ev: Event) -> bool {
         let n = self.n;
         match ev {
             Event::Act {
@@ -655,10 +656,10 @@ impl Core {
             } => {
                 if s != self.step {
                     self.counters.late_actions += 1;
-                    return;
+                    return false;
                 }
                 if agent >= n || self.answered[agent] {
-                    return;
+                    return false;
                 }
                 for (c, &x) in a.iter().enumerate() {
                     self.actions[c * n + agent] = x;
@@ -666,11 +667,13 @@ impl Core {
                 self.answered[agent] = true;
                 // An answer proves presence, even before the liveliness token arrives.
                 let p = &mut self.peers[agent];
-                if !p.present {
-                    p.present = true;
-                    p.state = AgentState::Acting;
-                    p.since = Instant::now();
+                if p.present {
+                    return false;
                 }
+                p.present = true;
+                p.state = AgentState::Acting;
+                p.since = Instant::now();
+                true
             }
             Event::Status { agent, state } => {
                 if let Some(p) = self.peers.get_mut(agent) {
@@ -680,6 +683,7 @@ impl Core {
                     p.state = state;
                     p.since = Instant::now();
                 }
+                true
             }
             Event::Presence { agent, alive } => {
                 if let Some(p) = self.peers.get_mut(agent) {
@@ -690,6 +694,7 @@ impl Core {
                     p.state = AgentState::Acting;
                     p.since = Instant::now();
                 }
+                true
             }
         }
     }
@@ -1227,10 +1232,7 @@ impl EpisodeWriter {
         let Some(f) = &mut self.out else {
             return Ok(());
         };
-        let phase_name = match phase {
-            Phase::Train => "train",
-            Phase::Eval => "eval",
-        };
+        let phase_name = phase.as_str();
         for e in eps {
             let mean = e.returns.iter().sum::<f32>() / e.returns.len().max(1) as f32;
             let mut line = format!(

@@ -12,6 +12,7 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use bus::{parse_steps, StepWindow};
+use runfiles::report::MembershipChange;
 use serde::{Deserialize, Serialize};
 
 /// One fault, as given on the command line.
@@ -163,9 +164,14 @@ impl Fault {
         }
     }
 
-    /// Whether this is a change of an open team's membership (join or leave).
-    pub fn is_membership(&self) -> bool {
-        matches!(self, Fault::Join { .. } | Fault::Leave { .. })
+    /// A change of an open team's membership as `(agent, joined, env step)`: a join
+    /// (true) or a leave; `None` for the other faults.
+    pub fn membership(&self) -> Option<(usize, bool, u64)> {
+        match *self {
+            Fault::Join { agent, at } => Some((agent, true, at)),
+            Fault::Leave { agent, at } => Some((agent, false, at)),
+            _ => None,
+        }
     }
 }
 
@@ -213,9 +219,10 @@ impl FaultPlan {
     /// agent joins at most once, and only if it was not there from the start; it leaves
     /// only while it is in the team (from the start or since its join) and at most once.
     pub fn check_team(&self, start: usize, capacity: Option<usize>) -> Result<()> {
-        let changes: Vec<&Fault> = self.faults.iter().filter(|f| f.is_membership()).collect();
+        let changes: Vec<(usize, bool, u64)> =
+            self.faults.iter().filter_map(Fault::membership).collect();
         let Some(capacity) = capacity else {
-            if let Some(f) = changes.first() {
+            if let Some(f) = self.faults.iter().find(|f| f.membership().is_some()) {
                 bail!(
                     "{f:?}: agents join and leave only an open team; give --max-agents (the \
                      team's capacity, lbf only)"
@@ -224,20 +231,14 @@ impl FaultPlan {
             return Ok(());
         };
         for k in 0..capacity {
-            let joins: Vec<u64> = changes
-                .iter()
-                .filter_map(|f| match **f {
-                    Fault::Join { agent, at } if agent == k => Some(at),
-                    _ => None,
-                })
-                .collect();
-            let leaves: Vec<u64> = changes
-                .iter()
-                .filter_map(|f| match **f {
-                    Fault::Leave { agent, at } if agent == k => Some(at),
-                    _ => None,
-                })
-                .collect();
+            let times = |join: bool| -> Vec<u64> {
+                changes
+                    .iter()
+                    .filter(|c| c.0 == k && c.1 == join)
+                    .map(|c| c.2)
+                    .collect()
+            };
+            let (joins, leaves) = (times(true), times(false));
             if joins.len() > 1 || leaves.len() > 1 {
                 bail!("agent {k}: give at most one --join and one --leave per agent");
             }
@@ -296,10 +297,8 @@ impl FaultPlan {
     pub fn joiners(&self) -> Vec<usize> {
         self.faults
             .iter()
-            .filter_map(|f| match *f {
-                Fault::Join { agent, .. } => Some(agent),
-                _ => None,
-            })
+            .filter_map(Fault::membership)
+            .filter_map(|(agent, joined, _)| joined.then_some(agent))
             .collect()
     }
 
@@ -326,38 +325,21 @@ impl FaultPlan {
     pub fn actions(&self) -> Vec<Action> {
         let mut v = Vec::new();
         for f in &self.faults {
+            let mut act = |at, what| {
+                v.push(Action {
+                    at,
+                    agent: f.agent(),
+                    what,
+                })
+            };
             match *f {
-                Fault::Kill { agent, at } => v.push(Action {
-                    at,
-                    agent,
-                    what: ActionKind::Kill,
-                }),
-                Fault::Restart { agent, at } => v.push(Action {
-                    at,
-                    agent,
-                    what: ActionKind::Restart,
-                }),
-                Fault::Join { agent, at } => v.push(Action {
-                    at,
-                    agent,
-                    what: ActionKind::Join,
-                }),
-                Fault::Leave { agent, at } => v.push(Action {
-                    at,
-                    agent,
-                    what: ActionKind::Leave,
-                }),
-                Fault::Pause { agent, window } => {
-                    v.push(Action {
-                        at: window.from,
-                        agent,
-                        what: ActionKind::Stop,
-                    });
-                    v.push(Action {
-                        at: window.to,
-                        agent,
-                        what: ActionKind::Cont,
-                    });
+                Fault::Kill { at, .. } => act(at, ActionKind::Kill),
+                Fault::Restart { at, .. } => act(at, ActionKind::Restart),
+                Fault::Join { at, .. } => act(at, ActionKind::Join),
+                Fault::Leave { at, .. } => act(at, ActionKind::Leave),
+                Fault::Pause { window, .. } => {
+                    act(window.from, ActionKind::Stop);
+                    act(window.to, ActionKind::Cont);
                 }
                 Fault::Delay { .. } | Fault::Drop { .. } => {}
             }
@@ -369,19 +351,19 @@ impl FaultPlan {
     /// The windows of training env steps during which each fault was in effect, given the
     /// run's end (kills last until a restart of the same agent, or the end; a join or a
     /// leave lasts `transition`, the episode length in env steps: by then every copy has
-    /// started an episode with the new team). `seen` holds the joins (true) and leaves
-    /// as the env server saw them, `(agent, joined, env step)`: a change starts there
-    /// rather than when the launcher acted (a process takes a moment to start or stop).
+    /// started an episode with the new team). `seen` holds the joins and leaves as the
+    /// env server saw them (`summary.json` "membership"): a change starts there rather
+    /// than when the launcher acted (a process takes a moment to start or stop).
     pub fn windows(
         &self,
         end: u64,
         transition: u64,
-        seen: &[(usize, bool, u64)],
+        seen: &[MembershipChange],
     ) -> Vec<(String, StepWindow)> {
         let seen_at = |agent: usize, joined: bool, at: u64| {
             seen.iter()
-                .find(|&&(a, j, t)| a == agent && j == joined && t >= at)
-                .map_or(at, |s| s.2)
+                .find(|c| c.agent == agent && c.joined == joined && c.env_steps >= at)
+                .map_or(at, |c| c.env_steps)
         };
         let mut out = Vec::new();
         for f in &self.faults {
@@ -417,7 +399,7 @@ impl FaultPlan {
                     window,
                 ),
                 Fault::Join { agent, at } | Fault::Leave { agent, at } => {
-                    let joined = matches!(f, Fault::Join { .. });
+                    let joined = f.membership().is_some_and(|m| m.1);
                     let from = seen_at(agent, joined, at);
                     let what = if joined { "join" } else { "leave" };
                     (
@@ -512,7 +494,7 @@ pub fn costs(
     episodes: &[(u64, bool)],
     end: u64,
     transition: u64,
-    seen: &[(usize, bool, u64)],
+    seen: &[MembershipChange],
 ) -> Vec<FaultCost> {
     let rate = |a: u64, b: u64| {
         let in_w: Vec<bool> = episodes
@@ -712,7 +694,17 @@ mod tests {
         let fixed = plan(&[("join", "2@10k")]).check_team(2, None).unwrap_err();
         assert!(fixed.to_string().contains("--max-agents"), "{fixed}");
         // A join is judged over the episode length after the env server saw it.
-        let w = ok.windows(100_000, 1_000, &[(2, true, 10_500), (1, false, 20_100)]);
+        let seen = |agent, joined, env_steps| MembershipChange {
+            agent,
+            joined,
+            env_steps,
+            ..Default::default()
+        };
+        let w = ok.windows(
+            100_000,
+            1_000,
+            &[seen(2, true, 10_500), seen(1, false, 20_100)],
+        );
         assert_eq!(w[0].0, "join agent 2 at 10000 (seen at 10500)");
         assert_eq!((w[0].1.from, w[0].1.to), (10_500, 11_500));
         assert_eq!((w[1].1.from, w[2].1.from), (20_100, 30_000));

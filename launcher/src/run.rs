@@ -140,34 +140,11 @@ struct Proc {
 }
 
 impl Proc {
+    /// Starts `bin args` now, its output appended to `log`.
     fn spawn(name: &str, bin: &Path, args: &[String], log: &Path) -> Result<Self> {
-        let out = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(log)
-            .with_context(|| format!("creating {}", log.display()))?;
-        let err = out.try_clone()?;
-        let child = Command::new(bin)
-            .args(args)
-            .stdin(Stdio::null())
-            .stdout(out)
-            .stderr(err)
-            .env(
-                "RUST_LOG",
-                std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()),
-            )
-            .env("NO_COLOR", "1")
-            .spawn()
-            .with_context(|| format!("starting {} ({})", name, bin.display()))?;
-        Ok(Self {
-            name: name.to_owned(),
-            child: Some(child),
-            log: log.to_owned(),
-            status: None,
-            bin: bin.to_owned(),
-            args: args.to_vec(),
-            killed_on_purpose: false,
-        })
+        let mut p = Proc::later(name, bin, args, log);
+        p.start()?;
+        Ok(p)
     }
 
     /// A process to start later ([`Proc::start`]).
@@ -183,11 +160,33 @@ impl Proc {
         }
     }
 
-    /// Starts a process made with [`Proc::later`] (a no-op if it runs).
+    /// Starts the process if none runs yet (made with [`Proc::later`], or after
+    /// [`Proc::respawn_resumed`] took the old one away).
     fn start(&mut self) -> Result<()> {
-        if self.child.is_none() {
-            *self = Proc::spawn(&self.name, &self.bin, &self.args, &self.log)?;
+        if self.child.is_some() {
+            return Ok(());
         }
+        let out = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&self.log)
+            .with_context(|| format!("creating {}", self.log.display()))?;
+        let err = out.try_clone()?;
+        let child = Command::new(&self.bin)
+            .args(&self.args)
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            .env(
+                "RUST_LOG",
+                std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()),
+            )
+            .env("NO_COLOR", "1")
+            .spawn()
+            .with_context(|| format!("starting {} ({})", self.name, self.bin.display()))?;
+        self.child = Some(child);
+        self.status = None;
+        self.killed_on_purpose = false;
         Ok(())
     }
 
@@ -196,15 +195,14 @@ impl Proc {
         self.child.is_none() || self.poll().is_some()
     }
 
-    /// A new process in place of this one, resuming from its checkpoint.
+    /// A new process in place of this one (which has exited), resuming from its
+    /// checkpoint.
     fn respawn_resumed(&mut self) -> Result<()> {
-        let mut args = self.args.clone();
-        if !args.iter().any(|a| a == "--resume") {
-            args.push("--resume".into());
+        if !self.args.iter().any(|a| a == "--resume") {
+            self.args.push("--resume".into());
         }
-        let next = Proc::spawn(&self.name, &self.bin, &args, &self.log)?;
-        *self = next;
-        Ok(())
+        self.child = None;
+        self.start()
     }
 
     fn poll(&mut self) -> Option<ExitStatus> {

@@ -352,12 +352,7 @@ fn faults_summary(
             &episodes,
             r.train_env_steps,
             transition_env_steps(cfg),
-            &r.membership.as_ref().map_or_else(Vec::new, |m| {
-                m.changes
-                    .iter()
-                    .map(|c| (c.agent, c.joined, c.env_steps))
-                    .collect()
-            }),
+            r.membership.as_ref().map_or(&[], |m| &m.changes[..]),
         ),
     })
 }

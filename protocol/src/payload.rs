@@ -14,6 +14,16 @@ pub enum Phase {
     Eval,
 }
 
+impl Phase {
+    /// The phase's name in the run folder's files: `train` or `eval`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Phase::Train => "train",
+            Phase::Eval => "eval",
+        }
+    }
+}
+
 /// `cc/<run>/obs/<k>`: agent k's observations of step `step` for all B copies, with its
 /// rewards and the done flags of the previous step.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

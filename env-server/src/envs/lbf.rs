@@ -106,6 +106,12 @@ impl Lbf {
         env
     }
 
+    /// How many players have a body in the current episode.
+    #[cfg(test)]
+    fn bodies(&self) -> usize {
+        self.members.iter().filter(|&&m| m).count()
+    }
+
     /// Food items not yet collected.
     pub fn food_left(&self) -> usize {
         self.food_left
@@ -252,10 +258,6 @@ impl Env for Lbf {
         for (m, &x) in self.next_members.iter_mut().zip(members) {
             *m = x;
         }
-    }
-
-    fn bodies(&self) -> usize {
-        self.members.iter().filter(|&&m| m).count()
     }
 
     /// Where the nearest food lies from the agent (Manhattan distance, ties to the first

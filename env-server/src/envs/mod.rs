@@ -388,11 +388,6 @@ pub trait Env: Send {
     /// cell always carries its `SELF` bit). Environments that cannot take it ignore it (the
     /// env server refuses `--max-agents` for them first).
     fn set_members(&mut self, _members: &[bool]) {}
-    /// How many agents have a body in the current episode (all of them unless
-    /// [`Env::set_members`] took some away).
-    fn bodies(&self) -> usize {
-        self.spec().agents
-    }
 }
 
 /// Builds one copy of the configured environment, ready to step (it is reset with a

@@ -179,7 +179,7 @@ pub(super) fn experiment(a: ExperimentArgs, cancel: &Arc<AtomicBool>) -> Result<
     // and leaves name agents beyond it: `up` checks those against its --max-agents).
     for e in &envs {
         let team = if a.faults.changes_team() {
-            e.agents.max(protocol::MAX_AGENTS)
+            protocol::MAX_AGENTS
         } else {
             e.agents
         };

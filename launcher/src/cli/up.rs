@@ -182,21 +182,8 @@ pub(super) fn run_id(dir: &std::path::Path) -> String {
 }
 
 pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
-    let start_cfg = a.env.to_config()?;
-    let start = start_cfg.agents;
     // An open team's world is built for its capacity.
-    let env_cfg = match a.max_agents {
-        None => start_cfg,
-        Some(max) => {
-            start_cfg.name.open_team()?;
-            if max < start {
-                bail!("--max-agents {max} is below --agents {start}: the capacity must hold the team it starts with");
-            }
-            let mut world = a.env.clone();
-            world.agents = Some(max);
-            world.to_config()?
-        }
-    };
+    let (env_cfg, start) = a.env.team(a.max_agents)?;
     let spec = env_cfg.spec();
     if a.max_agents.is_none() && a.faults.changes_team() {
         bail!("--join and --leave change an open team; give --max-agents (the team's capacity, lbf only)");
