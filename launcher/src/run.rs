@@ -469,15 +469,18 @@ fn inject(
                 "leave"
             }
         };
-        tracing::warn!(agent = a.agent, env_steps, what, "fault injected");
-        progress_note(&p.name, what, env_steps);
+        // A join or a leave is a change of an open team, not a fault.
+        let kind = match a.what {
+            ActionKind::Join | ActionKind::Leave => "team",
+            _ => {
+                tracing::warn!(agent = a.agent, env_steps, what, "fault injected");
+                "fault"
+            }
+        };
+        eprintln!("{kind}: {what} {} at {env_steps} env steps", p.name);
         log.events.push((env_steps, a.agent, what.to_owned()));
     }
     Ok(())
-}
-
-fn progress_note(name: &str, what: &str, env_steps: u64) {
-    eprintln!("fault: {what} {name} at {env_steps} env steps");
 }
 
 fn supervise(
