@@ -551,7 +551,7 @@ fn start(cfg: &ExperimentConfig, cell: &Cell) -> Result<Child> {
     }
     let log = std::fs::File::create(cell.dir.join("up.log"))?;
     let err = log.try_clone()?;
-    Command::new(&cfg.launcher)
+    crate::child::die_with_launcher(&mut Command::new(&cfg.launcher))
         .args(&args)
         .stdin(Stdio::null())
         .stdout(log)

@@ -172,7 +172,7 @@ impl Proc {
             .open(&self.log)
             .with_context(|| format!("creating {}", self.log.display()))?;
         let err = out.try_clone()?;
-        let child = Command::new(&self.bin)
+        let child = crate::child::die_with_launcher(&mut Command::new(&self.bin))
             .args(&self.args)
             .stdin(Stdio::null())
             .stdout(out)

@@ -241,6 +241,7 @@ impl Baseline {
             dir.display()
         );
         let mut cmd = Command::new(&self.launcher);
+        crate::child::die_with_launcher(&mut cmd);
         cmd.args(&self.args)
             .arg("--dir")
             .arg(dir)

@@ -176,6 +176,7 @@ fn ping_echo(
         let out =
             std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
         let mut cmd = Command::new(&exe);
+        crate::child::die_with_launcher(&mut cmd);
         cmd.args([
             "zenoh-echo",
             "--run",
