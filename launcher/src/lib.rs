@@ -11,6 +11,7 @@ pub mod child;
 pub mod cli;
 pub mod experiment;
 pub mod faults;
+pub mod folder;
 pub mod paper;
 pub mod progress;
 pub mod records;

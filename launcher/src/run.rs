@@ -88,16 +88,54 @@ pub(crate) fn test_config_json(copies: usize, steps: u64, seed: u64) -> serde_js
 
 impl RunConfig {
     /// Reads `run_dir/config.json`, the one reader of that file (fields added since a
-    /// run folder was written take their defaults).
+    /// run folder was written take their defaults). Its paths are resolved against
+    /// `run_dir`, where the folder is now: a copied or moved folder reads its own files,
+    /// never those of the folder it was copied from. In folders written before paths
+    /// were stored relative, the absolute `run_dir` is that of the first writer and is
+    /// replaced the same way (an evaluation's folder lies inside its run's).
     pub fn read(run_dir: &Path) -> Result<RunConfig> {
-        read_json(
+        let mut cfg: RunConfig = read_json(
             &run_dir.join("config.json"),
             &format!(
                 "every `launcher up` run folder has one; is {} a run folder?",
                 run_dir.display()
             ),
             "expected the launcher's run configuration",
-        )
+        )?;
+        cfg.locate(run_dir);
+        Ok(cfg)
+    }
+
+    /// The paths of a configuration read from `folder`, resolved there.
+    fn locate(&mut self, folder: &Path) {
+        let legacy = self.run_dir.is_absolute();
+        self.env_out = match &self.env_out {
+            Some(e) if e.is_relative() => Some(crate::folder::resolve(e, folder)),
+            Some(_) => Some(folder.to_path_buf()),
+            None => None,
+        };
+        self.run_dir = match (legacy, &self.env_out) {
+            (false, _) => crate::folder::resolve(&self.run_dir, folder),
+            (true, None) => folder.to_path_buf(),
+            (true, Some(_)) => crate::folder::resolve(Path::new(".."), folder),
+        };
+    }
+
+    /// Writes `folder/config.json` atomically, every path under the folder's parent
+    /// run folder stored relative to `folder` (`run_dir` is `.` in a run folder and `..`
+    /// in an evaluation's), flag values naming a file in the folder included; `bin_dir`,
+    /// the binaries that ran, stays as it is.
+    pub fn write(&self, folder: &Path) -> Result<()> {
+        let mut c = self.clone();
+        c.run_dir = crate::folder::relative(&self.run_dir, folder);
+        c.env_out = self
+            .env_out
+            .as_ref()
+            .map(|e| crate::folder::relative(e, folder));
+        for a in c.agent_args.iter_mut().chain(c.env_args.iter_mut()) {
+            *a = crate::folder::relative_arg(a, folder);
+        }
+        crate::summary::write_json(&folder.join("config.json"), &c)
     }
 }
 
@@ -617,7 +655,45 @@ fn stop_all(procs: &mut [Proc]) {
 
 #[cfg(test)]
 mod tests {
-    use super::last_lines;
+    use super::{last_lines, test_config_json, RunConfig};
+
+    #[test]
+    fn a_moved_run_folder_reads_its_own_paths() {
+        let root = tempfile::tempdir().unwrap();
+        let run = root.path().join("run");
+        let eval = run.join("eval-1");
+        std::fs::create_dir_all(&eval).unwrap();
+        let mut cfg: RunConfig = serde_json::from_value(test_config_json(16, 512, 0)).unwrap();
+        cfg.run_dir = run.clone();
+        cfg.write(&run).unwrap();
+        let mut e = cfg.clone();
+        e.env_out = Some(eval.clone());
+        e.agent_args = vec![
+            format!("--record-messages={}", eval.display()),
+            "--k=8".into(),
+        ];
+        e.write(&eval).unwrap();
+        let text = std::fs::read_to_string(eval.join("config.json")).unwrap();
+        assert!(!text.contains(&root.path().display().to_string()), "{text}");
+        let moved = root.path().join("elsewhere/copy");
+        std::fs::create_dir_all(moved.parent().unwrap()).unwrap();
+        std::fs::rename(&run, &moved).unwrap();
+        assert_eq!(RunConfig::read(&moved).unwrap().run_dir, moved);
+        let e = RunConfig::read(&moved.join("eval-1")).unwrap();
+        assert_eq!(e.run_dir, moved);
+        assert_eq!(e.env_out, Some(moved.join("eval-1")));
+        assert_eq!(e.agent_args, ["--record-messages=.", "--k=8"]);
+        // A folder written with absolute paths (before they were relative) is read where
+        // it is, not where its first writer put it.
+        let legacy = root.path().join("legacy");
+        std::fs::create_dir_all(&legacy).unwrap();
+        std::fs::write(
+            legacy.join("config.json"),
+            test_config_json(16, 512, 0).to_string(),
+        )
+        .unwrap();
+        assert_eq!(RunConfig::read(&legacy).unwrap().run_dir, legacy);
+    }
 
     #[test]
     fn a_childs_error_is_shown_without_its_backtrace() {

@@ -1,5 +1,6 @@
 //! The run folder and the launcher's own death, as a user meets them: the children of a
-//! `launcher up` die with it.
+//! `launcher up` die with it; a copied or moved run folder is evaluated from its own
+//! files.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -27,6 +28,139 @@ fn start_up(scratch: &Scratch, run_dir: &Path, steps: &str, name: &str) -> Child
     .arg("--quiet")
     .env("RUST_BACKTRACE", "0");
     Child::spawn(cmd, scratch.path(), name)
+}
+
+/// Runs the launcher to completion (at most `timeout`) and returns its output.
+fn launcher(args: &[&str], dir: &Path, name: &str, timeout: Duration) -> CliOutput {
+    let mut cmd = command(&launcher_bin());
+    cmd.args(args).env("RUST_BACKTRACE", "0");
+    let mut child = Child::spawn(cmd, dir, name);
+    let Some(status) = child.wait_timeout(timeout) else {
+        panic!(
+            "`launcher {}` did not finish within {timeout:?}\n{}",
+            args.join(" "),
+            child.log_tail(30)
+        );
+    };
+    CliOutput {
+        status,
+        stdout: child.stdout(),
+        stderr: child.stderr(),
+    }
+}
+
+/// Trains a tiny ClosedRooms run into `run_dir` and waits for it.
+fn train(scratch: &Scratch, run_dir: &Path, name: &str) {
+    let mut up = start_up(scratch, run_dir, "1024", name);
+    up.expect_success(RUN_TIMEOUT);
+}
+
+/// `cp -a from to`.
+fn copy_tree(from: &Path, to: &Path) {
+    let status = std::process::Command::new("cp")
+        .arg("-a")
+        .arg(from)
+        .arg(to)
+        .status()
+        .expect("cp");
+    assert!(
+        status.success(),
+        "cp -a {} {}",
+        from.display(),
+        to.display()
+    );
+}
+
+/// The folders in `dir` whose name starts with `prefix`.
+fn subdirs(dir: &Path, prefix: &str) -> Vec<PathBuf> {
+    std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.flatten()
+                .map(|e| e.path())
+                .filter(|p| {
+                    p.is_dir()
+                        && p.file_name()
+                            .and_then(|n| n.to_str())
+                            .is_some_and(|n| n.starts_with(prefix))
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Overwrites every checkpoint file of every agent of the run in `run_dir` with garbage.
+fn damage_checkpoints(run_dir: &Path) {
+    let mut n = 0;
+    for agent in subdirs(run_dir, "agent-") {
+        for ckpt in subdirs(&agent.join("checkpoints"), "ckpt-") {
+            for f in ["tensors.safetensors", "state.json"] {
+                std::fs::write(ckpt.join(f), b"garbage").expect("damaging a checkpoint");
+                n += 1;
+            }
+        }
+    }
+    assert!(
+        n >= 4,
+        "expected two agents' checkpoints in {}",
+        run_dir.display()
+    );
+}
+
+#[test]
+fn a_copied_or_moved_run_is_evaluated_from_its_own_files() {
+    let _heavy = heavy_lock();
+    let scratch = Scratch::new("run-copy");
+    let original = scratch.join("original");
+    train(&scratch, &original, "up");
+    let config = std::fs::read_to_string(original.join("config.json")).expect("config.json");
+    assert!(
+        !config.contains(&scratch.path().display().to_string()),
+        "config.json names an absolute path inside the scratch folder:\n{config}"
+    );
+    let copy = scratch.join("copy");
+    copy_tree(&original, &copy);
+    // The original's checkpoints are garbage: an evaluation of the copy that read them
+    // would fail.
+    damage_checkpoints(&original);
+    let copy_s = copy.display().to_string();
+    let args = ["eval", &copy_s, "--episodes", "20", "--json"];
+    let r = launcher(&args, scratch.path(), "eval-copy", RUN_TIMEOUT);
+    assert!(r.status.success(), "eval of the copy failed\n{}", r.stderr);
+    assert_eq!(
+        subdirs(&copy, "eval-").len(),
+        1,
+        "the copy holds its evaluation"
+    );
+    assert!(
+        subdirs(&original, "eval-").is_empty(),
+        "the original was written to"
+    );
+    // Moved, under another name: its checkpoints are found where it now is.
+    let moved = scratch.join("elsewhere/moved");
+    std::fs::create_dir_all(moved.parent().expect("a parent")).expect("a folder");
+    std::fs::rename(&copy, &moved).expect("moving the copy");
+    let moved_s = moved.display().to_string();
+    let args = ["eval", &moved_s, "--episodes", "20", "--json"];
+    let r = launcher(&args, scratch.path(), "eval-moved", RUN_TIMEOUT);
+    assert!(
+        r.status.success(),
+        "eval of the moved run failed\n{}",
+        r.stderr
+    );
+    assert_eq!(subdirs(&moved, "eval-").len(), 2);
+    // And the damaged original is not evaluated from anything else either.
+    let orig_s = original.display().to_string();
+    let r = launcher(
+        &["eval", &orig_s, "--episodes", "20"],
+        scratch.path(),
+        "eval-damaged",
+        RUN_TIMEOUT,
+    );
+    assert!(
+        !r.status.success(),
+        "the damaged original evaluated\n{}",
+        r.stderr
+    );
 }
 
 /// The pids of the processes whose command line holds `needle` (this test's own

@@ -62,7 +62,7 @@ struct Launched {
 /// sampling the memory and CPU time of the children; their CPU time is measured over the
 /// last `phase(report)` seconds before the env server wrote its report.
 fn launch(ctx: &Ctx, cfg: &RunConfig, phase: fn(&ServeReport) -> f64) -> Result<Launched> {
-    summary::write_json(&cfg.run_dir.join("config.json"), cfg)?;
+    cfg.write(&cfg.run_dir)?;
     let keys = Keys::new(&cfg.run_id)?;
     let session = bus::open(&bus::ZenohArgs {
         connect: vec![cfg.listen.clone()],

@@ -176,7 +176,7 @@ impl EvalRun {
         };
         // The env server writes its files into the eval folder; agents keep their own folders.
         cfg.env_out = Some(eval_dir.to_path_buf());
-        summary::write_json(&eval_dir.join("config.json"), &cfg)?;
+        cfg.write(eval_dir)?;
         let start = Instant::now();
         let outcome = run_with_progress(&cfg, cancel, self.quiet)?;
         if outcome == Outcome::Interrupted {

@@ -259,7 +259,7 @@ pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         build: bus::build_info::current(),
         open_team,
     };
-    summary::write_json(&run_dir.join("config.json"), &cfg)?;
+    cfg.write(&run_dir)?;
     let team = match &cfg.open_team {
         Some(o) => format!("{} of at most {}", o.start, cfg.agents),
         None => cfg.agents.to_string(),
