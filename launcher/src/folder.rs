@@ -1,7 +1,124 @@
 //! The run folder as a whole: paths inside it are stored relative to it, so that a
-//! folder copied or moved elsewhere is read from where it now is and nowhere else.
+//! folder copied or moved elsewhere is read from where it now is and nowhere else; one
+//! launcher at a time writes it ([`Lock`], [`claim`]).
 
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::os::fd::AsRawFd;
 use std::path::{Component, Path, PathBuf};
+use std::sync::Mutex;
+
+use anyhow::{bail, Context, Result};
+
+/// The lock file of a run folder: `flock`ed by the launcher that writes the folder and
+/// holding its pid and command, for the message of the one refused.
+pub const LOCK_FILE: &str = ".lock";
+
+/// A run folder held by this process: an exclusive `flock` on its [`LOCK_FILE`], which
+/// the kernel releases when the process exits, however it dies (children do not inherit
+/// it: the descriptor is close-on-exec).
+#[derive(Debug)]
+pub struct Lock {
+    _file: File,
+}
+
+/// Takes `folder`'s lock for `command` (e.g. `launcher up`), or says who holds it.
+pub fn lock(folder: &Path, command: &str) -> Result<Lock> {
+    let path = folder.join(LOCK_FILE);
+    let mut file = OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    // SAFETY: flock(2) on a descriptor this function owns.
+    if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+        let e = std::io::Error::last_os_error();
+        if e.raw_os_error() == Some(libc::EWOULDBLOCK) {
+            let holder = std::fs::read_to_string(&path).unwrap_or_default();
+            let holder = match holder.trim() {
+                "" => "another launcher",
+                h => h,
+            };
+            bail!(
+                "{} is in use: {holder} writes it. Wait for it to end (or stop it), or give \
+                 another folder",
+                folder.display()
+            );
+        }
+        return Err(e).with_context(|| format!("locking {}", path.display()));
+    }
+    file.set_len(0)
+        .and_then(|()| write!(file, "`{command}` (pid {})", std::process::id()))
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(Lock { _file: file })
+}
+
+/// Keeps `lock` until this process exits: the folder of a command stays its own to the
+/// end, through every path out of it.
+pub fn hold_until_exit(lock: Lock) {
+    static HELD: Mutex<Vec<Lock>> = Mutex::new(Vec::new());
+    HELD.lock().unwrap_or_else(|e| e.into_inner()).push(lock);
+}
+
+/// Whether `folder` holds a run: a configuration, a summary, episodes or an agent's
+/// folder (an experiment's cell folder holding only its `up.log` does not).
+pub fn holds_run(folder: &Path) -> bool {
+    ["config.json", "summary.json", "episodes.csv"]
+        .iter()
+        .any(|f| folder.join(f).exists())
+        || std::fs::read_dir(folder)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .any(|e| e.file_name().to_string_lossy().starts_with("agent-") && e.path().is_dir())
+}
+
+/// Makes `folder` this `launcher up`'s and locks it. A folder that already holds a run
+/// is refused, unless `overwrite`: then that run is moved aside to
+/// `<folder>.old-<time>` first (and the new path is printed). A folder another launcher
+/// writes is refused either way.
+pub fn claim(folder: &Path, overwrite: bool) -> Result<Lock> {
+    if holds_run(folder) {
+        let old = lock(folder, "launcher up --overwrite")?;
+        let aside = aside_name(folder);
+        if !overwrite {
+            bail!(
+                "{} already holds a run; give another --run-dir, or --overwrite to move that \
+                 run aside to {} first",
+                folder.display(),
+                aside.display()
+            );
+        }
+        std::fs::rename(folder, &aside)
+            .with_context(|| format!("moving {} aside to {}", folder.display(), aside.display()))?;
+        drop(old);
+        eprintln!(
+            "moved the run that was in {} to {}",
+            folder.display(),
+            aside.display()
+        );
+    }
+    std::fs::create_dir_all(folder).with_context(|| format!("creating {}", folder.display()))?;
+    lock(folder, "launcher up")
+}
+
+/// A free name beside `folder` for the run that was in it.
+fn aside_name(folder: &Path) -> PathBuf {
+    let name = folder
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "run".into());
+    let base = format!("{name}.old-{}", crate::cli::chrono_like_now());
+    let mut p = folder.with_file_name(&base);
+    let mut n = 2;
+    while p.exists() {
+        p = folder.with_file_name(format!("{base}-{n}"));
+        n += 1;
+    }
+    p
+}
 
 /// `path` relative to the folder `base` (`.` for `base` itself, `..` for its parent),
 /// lexically, after making both absolute against the working directory; `path` as it is
@@ -99,6 +216,53 @@ mod tests {
         assert_eq!(resolve(&p("/abs"), &p("copy")), p("/abs"));
         assert_eq!(resolve(&p(".."), &p("run")), p("."));
         assert_eq!(resolve(&p("../.."), &p("run")), p(".."));
+    }
+
+    #[test]
+    fn a_locked_folder_is_refused_with_its_holder_and_freed_on_drop() {
+        let dir = tempfile::tempdir().unwrap();
+        let held = lock(dir.path(), "launcher up").unwrap();
+        // flock locks belong to the open file, so a second open in this process is
+        // refused as another process would be.
+        let msg = lock(dir.path(), "launcher eval").unwrap_err().to_string();
+        assert!(msg.contains("is in use"), "{msg}");
+        assert!(
+            msg.contains(&format!("`launcher up` (pid {})", std::process::id())),
+            "{msg}"
+        );
+        drop(held);
+        lock(dir.path(), "launcher eval").expect("free again");
+    }
+
+    #[test]
+    fn a_folder_holding_a_run_is_refused_or_moved_aside() {
+        let root = tempfile::tempdir().unwrap();
+        let run = root.path().join("run");
+        // New, or holding only an experiment's up.log: taken.
+        drop(claim(&run, false).unwrap());
+        std::fs::write(run.join("up.log"), "x").unwrap();
+        drop(claim(&run, false).unwrap());
+        std::fs::write(run.join("config.json"), "{}").unwrap();
+        let msg = claim(&run, false).unwrap_err().to_string();
+        assert!(
+            msg.contains("already holds a run") && msg.contains("--overwrite"),
+            "{msg}"
+        );
+        assert!(run.join("config.json").exists(), "a refusal moves nothing");
+        let _held = claim(&run, true).unwrap();
+        assert!(!run.join("config.json").exists(), "the new folder is empty");
+        let aside: Vec<_> = std::fs::read_dir(root.path())
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with("run.old-"))
+            .collect();
+        assert_eq!(aside.len(), 1, "{aside:?}");
+        assert!(root.path().join(&aside[0]).join("config.json").exists());
+        // A folder in use is refused even with --overwrite.
+        std::fs::write(run.join("config.json"), "{}").unwrap();
+        let msg = claim(&run, true).unwrap_err().to_string();
+        assert!(msg.contains("is in use"), "{msg}");
     }
 
     #[test]

@@ -106,6 +106,16 @@ impl RunConfig {
         Ok(cfg)
     }
 
+    /// Checks what can be checked before anything is made or started: the binaries, the
+    /// environment and the agents' K (a run refused here leaves no folder behind).
+    pub fn check(&self) -> Result<()> {
+        check_bin(&self.bin_dir, "env-server")?;
+        check_bin(&self.bin_dir, "agent")?;
+        let env_name = self.env.to_config()?.spec().name;
+        crate::settings::codebook_size(env_name.as_str(), &self.agent_args)?;
+        Ok(())
+    }
+
     /// The paths of a configuration read from `folder`, resolved there.
     fn locate(&mut self, folder: &Path) {
         let legacy = self.run_dir.is_absolute();

@@ -1,6 +1,6 @@
 //! The run folder and the launcher's own death, as a user meets them: the children of a
 //! `launcher up` die with it; a copied or moved run folder is evaluated from its own
-//! files.
+//! files; a folder has one writer, and a trained run is not overwritten by accident.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -161,6 +161,92 @@ fn a_copied_or_moved_run_is_evaluated_from_its_own_files() {
         "the damaged original evaluated\n{}",
         r.stderr
     );
+}
+
+/// The number of lines of a file (0 when it cannot be read).
+fn lines(path: &Path) -> usize {
+    std::fs::read_to_string(path).map_or(0, |s| s.lines().count())
+}
+
+#[test]
+fn a_folder_has_one_writer_and_a_trained_run_is_not_overwritten() {
+    let _heavy = heavy_lock();
+    let scratch = Scratch::new("one-writer");
+    let run = scratch.join("run");
+    let run_s = run.display().to_string();
+    // A configuration error is found before the folder is made.
+    let args = [
+        "up",
+        "--env",
+        "closedrooms",
+        "--agent-arg=--k=1",
+        "--run-dir",
+        &run_s,
+    ];
+    let r = launcher(&args, scratch.path(), "bad-k", CLI_TIMEOUT);
+    assert!(!r.status.success(), "--k 1 was accepted");
+    assert!(r.stderr.contains("--k"), "{}", r.stderr);
+    assert!(!run.exists(), "a refused run left its folder behind");
+    // A second launcher on a folder that one is writing is refused, whatever its flags.
+    let mut first = start_up(&scratch, &run, "1024", "first");
+    assert!(
+        wait_until(START_TIMEOUT, || run.join("config.json").exists()),
+        "the first launcher wrote no config.json\n{}",
+        first.log_tail(30)
+    );
+    let up_args = |extra: &'static str| {
+        let mut v = vec!["up", "--env", "closedrooms", "--steps", "1024", "--quiet"];
+        v.extend(["--eval-episodes", "20", "--run-dir", &run_s]);
+        if !extra.is_empty() {
+            v.push(extra);
+        }
+        v
+    };
+    for extra in ["", "--overwrite"] {
+        let r = launcher(&up_args(extra), scratch.path(), "second", CLI_TIMEOUT);
+        assert!(!r.status.success(), "a second launcher {extra} was let in");
+        assert!(r.stderr.contains("is in use"), "{}", r.stderr);
+        assert!(
+            r.stderr.contains(&format!("pid {}", first.pid())),
+            "{}",
+            r.stderr
+        );
+    }
+    first.expect_success(RUN_TIMEOUT);
+    let episodes = lines(&run.join("episodes.csv"));
+    let metrics = lines(&run.join("agent-0/metrics.csv"));
+    assert!(episodes > 1 && metrics > 1, "the first run wrote rows");
+    // A trained run is refused, and left as it was.
+    let r = launcher(&up_args(""), scratch.path(), "again", CLI_TIMEOUT);
+    assert!(!r.status.success(), "a trained run's folder was reused");
+    assert!(
+        r.stderr.contains("already holds a run") && r.stderr.contains("--overwrite"),
+        "{}",
+        r.stderr
+    );
+    assert_eq!(lines(&run.join("episodes.csv")), episodes);
+    assert_eq!(lines(&run.join("agent-0/metrics.csv")), metrics);
+    // --overwrite moves it aside first, whole.
+    let r = launcher(
+        &up_args("--overwrite"),
+        scratch.path(),
+        "overwrite",
+        RUN_TIMEOUT,
+    );
+    assert!(r.status.success(), "--overwrite failed\n{}", r.stderr);
+    let aside = subdirs(scratch.path(), "run.old-");
+    assert_eq!(aside.len(), 1, "{aside:?}");
+    assert_eq!(lines(&aside[0].join("episodes.csv")), episodes);
+    assert_eq!(lines(&aside[0].join("agent-0/metrics.csv")), metrics);
+    assert!(
+        r.stderr.contains(&aside[0].display().to_string()),
+        "{}",
+        r.stderr
+    );
+    // The new run's metrics start again at update 1.
+    let m = MetricsCsv::read(&run.join("agent-0/metrics.csv")).expect("metrics.csv");
+    assert_eq!(m.column("update").first().copied().flatten(), Some(1.0));
+    assert_eq!(lines(&run.join("agent-0/metrics.csv")), metrics);
 }
 
 /// The pids of the processes whose command line holds `needle` (this test's own

@@ -133,6 +133,16 @@ impl EvalRun {
             }
         }
         check_checkpoints(&trained)?;
+        // The agents write their evaluation counters into the run's agent folders: no
+        // other launcher may write the run meanwhile.
+        crate::folder::hold_until_exit(crate::folder::lock(
+            &trained.run_dir,
+            match self.prefix {
+                "analysis" => "launcher analyze",
+                "replay" => "launcher replay",
+                _ => "launcher eval",
+            },
+        )?);
         Ok(trained)
     }
 

@@ -21,9 +21,15 @@ pub(super) struct UpArgs {
     /// Seed of the environments and of the agents.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Run folder [default: runs/<env>-<agents>a-<comm>-s<seed>-<time>].
+    /// Run folder [default: runs/<env>-<agents>a-<comm>-s<seed>-<time>]. A folder that
+    /// already holds a run is refused (see --overwrite), and so is one another launcher
+    /// writes.
     #[arg(long)]
     run_dir: Option<PathBuf>,
+    /// Where --run-dir already holds a run, move that run aside to
+    /// <run-dir>.old-<time> and start a new one in its place.
+    #[arg(long)]
+    overwrite: bool,
     /// Evaluation episodes after training.
     #[arg(long, default_value_t = 1000)]
     eval_episodes: u64,
@@ -229,7 +235,6 @@ pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
             a.seed
         ))
     });
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let mut env = a.env.clone();
     env.agents = Some(spec.agents);
     // The env server's (unless given) and every agent's, drawn together so that none repeats.
@@ -259,6 +264,10 @@ pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         build: bus::build_info::current(),
         open_team,
     };
+    // A configuration error is found before the folder is made; then the folder is
+    // this launcher's alone until it exits.
+    cfg.check()?;
+    let _lock = crate::folder::claim(&run_dir, a.overwrite)?;
     cfg.write(&run_dir)?;
     let team = match &cfg.open_team {
         Some(o) => format!("{} of at most {}", o.start, cfg.agents),
