@@ -33,33 +33,54 @@ pub struct CheckpointState {
 
 use runfiles::{fsync_dir, write_synced as write_file};
 
-/// Writes a checkpoint into `dir` atomically and returns its folder.
+/// Writes a checkpoint into `dir` atomically and returns its folder. An error names the
+/// file or folder that failed; the temporary folder of a failed write is removed (one
+/// left by a writer that was killed goes at the next save, or when the launcher starts
+/// the run again).
 pub fn save(
     dir: &Path,
     update: u64,
     tensors: &[(String, Tensor)],
     state: &CheckpointState,
 ) -> Result<PathBuf> {
-    fs::create_dir_all(dir)?;
+    fs::create_dir_all(dir).map_err(|e| Error::at(dir, e))?;
     let name = format!("{CHECKPOINT_PREFIX}{update:08}");
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp)?;
+    if let Err(e) = write_folder(&tmp, tensors, state) {
+        let _ = fs::remove_dir_all(&tmp);
+        return Err(e);
     }
-    fs::create_dir_all(&tmp)?;
-    Tensor::write_safetensors(tensors, tmp.join(TENSORS))?;
-    fs::File::open(tmp.join(TENSORS))?.sync_all()?;
-    write_file(&tmp.join(STATE), &serde_json::to_vec_pretty(state)?)?;
-    fsync_dir(&tmp);
     let dst = dir.join(&name);
     if dst.exists() {
-        fs::remove_dir_all(&dst)?;
+        fs::remove_dir_all(&dst).map_err(|e| Error::at(&dst, e))?;
     }
-    fs::rename(&tmp, &dst)?;
+    if let Err(e) = fs::rename(&tmp, &dst) {
+        let _ = fs::remove_dir_all(&tmp);
+        return Err(Error::at(&dst, e));
+    }
     fsync_dir(dir);
-    runfiles::write_atomic(&dir.join(LATEST), name.as_bytes())?;
+    let latest = dir.join(LATEST);
+    runfiles::write_atomic(&latest, name.as_bytes()).map_err(|e| Error::at(&latest, e))?;
     prune(dir, 2);
     Ok(dst)
+}
+
+/// The two files of a checkpoint in the new folder `tmp`, synced.
+fn write_folder(tmp: &Path, tensors: &[(String, Tensor)], state: &CheckpointState) -> Result<()> {
+    if tmp.exists() {
+        fs::remove_dir_all(tmp).map_err(|e| Error::at(tmp, e))?;
+    }
+    fs::create_dir_all(tmp).map_err(|e| Error::at(tmp, e))?;
+    let t = tmp.join(TENSORS);
+    Tensor::write_safetensors(tensors, &t)
+        .map_err(|e| Error::Checkpoint(format!("writing {}: {e}", t.display())))?;
+    fs::File::open(&t)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| Error::at(&t, e))?;
+    let s = tmp.join(STATE);
+    write_file(&s, &serde_json::to_vec_pretty(state)?).map_err(|e| Error::at(&s, e))?;
+    fsync_dir(tmp);
+    Ok(())
 }
 
 fn prune(dir: &Path, keep: usize) {
@@ -83,8 +104,13 @@ fn prune(dir: &Path, keep: usize) {
 }
 
 fn read_one(path: &Path) -> Result<(Vec<(String, Tensor)>, CheckpointState)> {
-    let state: CheckpointState = serde_json::from_slice(&fs::read(path.join(STATE))?)?;
-    let tensors = Tensor::read_safetensors(path.join(TENSORS))?;
+    let s = path.join(STATE);
+    let bytes = fs::read(&s).map_err(|e| Error::at(&s, e))?;
+    let state: CheckpointState = serde_json::from_slice(&bytes)
+        .map_err(|e| Error::Checkpoint(format!("{}: {e}", s.display())))?;
+    let t = path.join(TENSORS);
+    let tensors = Tensor::read_safetensors(&t)
+        .map_err(|e| Error::Checkpoint(format!("{}: {e}", t.display())))?;
     Ok((tensors, state))
 }
 
@@ -142,5 +168,19 @@ mod tests {
         let msg = err.to_string();
         assert!(msg.contains(&ckpt.display().to_string()), "{msg}");
         assert!(msg.contains("train"), "{msg}");
+    }
+
+    #[test]
+    fn an_unreadable_checkpoint_is_named_by_its_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let ckpt = dir.path().join("ckpt-00000003");
+        fs::create_dir_all(&ckpt).unwrap();
+        fs::write(ckpt.join(STATE), b"garbage").unwrap();
+        fs::write(ckpt.join(TENSORS), b"garbage").unwrap();
+        let msg = load(dir.path()).unwrap_err().to_string();
+        assert!(
+            msg.contains(&ckpt.join(STATE).display().to_string()),
+            "{msg}"
+        );
     }
 }

@@ -104,6 +104,47 @@ pub fn claim(folder: &Path, overwrite: bool) -> Result<Lock> {
     lock(folder, "launcher up")
 }
 
+/// Removes what a writer killed in the middle of a write left in the run folder `run_dir`
+/// and its agents' folders: checkpoint folders `.ckpt-*.tmp-<pid>` and files
+/// `.<name>.tmp-<pid>`. Only for a folder no one writes (held with [`lock`]). Returns
+/// what it removed.
+pub fn clean_temporary(run_dir: &Path, agents: usize) -> Vec<PathBuf> {
+    let mut removed = Vec::new();
+    let agent = |k: usize| run_dir.join(format!("agent-{k}"));
+    let folders = std::iter::once(run_dir.to_path_buf())
+        .chain((0..agents).map(agent))
+        .chain((0..agents).map(|k| agent(k).join(protocol::layout::CHECKPOINTS)));
+    for dir in folders {
+        for e in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+            let name = e.file_name();
+            if !is_temporary(&name.to_string_lossy()) {
+                continue;
+            }
+            let p = e.path();
+            let gone = if p.is_dir() {
+                std::fs::remove_dir_all(&p)
+            } else {
+                std::fs::remove_file(&p)
+            };
+            match gone {
+                Ok(()) => removed.push(p),
+                Err(err) => {
+                    tracing::warn!(path = %p.display(), error = %err, "cannot remove a temporary file")
+                }
+            }
+        }
+    }
+    removed
+}
+
+/// Whether `name` is a temporary name of an atomic write: `.<name>.tmp-<pid>`.
+fn is_temporary(name: &str) -> bool {
+    name.starts_with('.')
+        && name
+            .rsplit_once(".tmp-")
+            .is_some_and(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
+}
+
 /// A free name beside `folder` for the run that was in it.
 fn aside_name(folder: &Path) -> PathBuf {
     let name = folder
@@ -263,6 +304,42 @@ mod tests {
         std::fs::write(run.join("config.json"), "{}").unwrap();
         let msg = claim(&run, true).unwrap_err().to_string();
         assert!(msg.contains("is in use"), "{msg}");
+    }
+
+    #[test]
+    fn temporary_files_of_a_killed_writer_are_removed_and_nothing_else() {
+        let run = tempfile::tempdir().unwrap();
+        let ckpts = run.path().join("agent-1/checkpoints");
+        std::fs::create_dir_all(ckpts.join(".ckpt-00000004.tmp-123")).unwrap();
+        std::fs::create_dir_all(ckpts.join("ckpt-00000003")).unwrap();
+        for f in [".LATEST.tmp-9", "LATEST"] {
+            std::fs::write(ckpts.join(f), "x").unwrap();
+        }
+        for f in [".counters.json.tmp-77", ".lock", ".x.tmp-", "metrics.csv"] {
+            std::fs::write(run.path().join(f), "x").unwrap();
+        }
+        let mut removed: Vec<String> = clean_temporary(run.path(), 2)
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+            .collect();
+        removed.sort();
+        assert_eq!(
+            removed,
+            [
+                ".LATEST.tmp-9",
+                ".ckpt-00000004.tmp-123",
+                ".counters.json.tmp-77"
+            ]
+        );
+        for kept in [
+            "agent-1/checkpoints/ckpt-00000003",
+            "agent-1/checkpoints/LATEST",
+            ".lock",
+            ".x.tmp-",
+            "metrics.csv",
+        ] {
+            assert!(run.path().join(kept).exists(), "{kept}");
+        }
     }
 
     #[test]

@@ -2,6 +2,6 @@
 
 use clap::Parser;
 
-fn main() -> anyhow::Result<()> {
-    launcher::cli::run(launcher::cli::Cli::parse())
+fn main() -> std::process::ExitCode {
+    launcher::cli::main(launcher::cli::Cli::parse())
 }

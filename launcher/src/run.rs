@@ -219,7 +219,9 @@ impl Proc {
             .append(true)
             .open(&self.log)
             .with_context(|| format!("creating {}", self.log.display()))?;
-        let err = out.try_clone()?;
+        let err = out
+            .try_clone()
+            .with_context(|| format!("opening {}", self.log.display()))?;
         let child = crate::child::die_with_launcher(&mut Command::new(&self.bin))
             .args(&self.args)
             .stdin(Stdio::null())
@@ -358,7 +360,11 @@ pub fn launch(
     let env_bin = check_bin(&cfg.bin_dir, "env-server")?;
     let agent_bin = check_bin(&cfg.bin_dir, "agent")?;
     let logs = cfg.env_out.as_ref().unwrap_or(&cfg.run_dir).join("logs");
-    std::fs::create_dir_all(&logs)?;
+    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    // What a writer killed mid-write left (no one writes the folder now: it is ours).
+    for p in crate::folder::clean_temporary(&cfg.run_dir, cfg.agents) {
+        tracing::info!(path = %p.display(), "removed a temporary file of an earlier writer");
+    }
 
     let mut env_args = vec!["serve".to_owned()];
     let mut env = cfg.env.clone();
@@ -406,7 +412,8 @@ pub fn launch(
     for name in std::iter::once("env-server".to_owned())
         .chain((0..cfg.agents).map(|k| format!("agent-{k}")))
     {
-        File::create(logs.join(format!("{name}.log")))?;
+        let log = logs.join(format!("{name}.log"));
+        File::create(&log).with_context(|| format!("creating {}", log.display()))?;
     }
     let mut procs = Vec::new();
     procs.push(Proc::spawn(

@@ -1,6 +1,7 @@
 //! The run folder and the launcher's own death, as a user meets them: the children of a
 //! `launcher up` die with it; a copied or moved run folder is evaluated from its own
-//! files; a folder has one writer, and a trained run is not overwritten by accident.
+//! files; a folder has one writer, and a trained run is not overwritten by accident; a
+//! user error is one message, and what a killed writer left is cleaned up.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -247,6 +248,74 @@ fn a_folder_has_one_writer_and_a_trained_run_is_not_overwritten() {
     let m = MetricsCsv::read(&run.join("agent-0/metrics.csv")).expect("metrics.csv");
     assert_eq!(m.column("update").first().copied().flatten(), Some(1.0));
     assert_eq!(lines(&run.join("agent-0/metrics.csv")), metrics);
+}
+
+#[test]
+fn a_user_error_is_one_message_whatever_rust_backtrace_says() {
+    let scratch = Scratch::new("user-error");
+    let run_s = scratch.join("run").display().to_string();
+    let args = [
+        "up",
+        "--env",
+        "closedrooms",
+        "--agent-arg=--k=1",
+        "--run-dir",
+        &run_s,
+    ];
+    let run = |env: &[(&str, &str)], extra: &[&str], name: &str| {
+        let mut cmd = command(&launcher_bin());
+        cmd.args(args).args(extra).env_remove("CLUSTERCOMM_DEBUG");
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        let mut child = Child::spawn(cmd, scratch.path(), name);
+        let status = child.wait_timeout(CLI_TIMEOUT).expect("the launcher ends");
+        assert!(!status.success(), "--k 1 was accepted");
+        child.stderr()
+    };
+    for backtrace in ["1", "full"] {
+        let err = run(&[("RUST_BACKTRACE", backtrace)], &[], "plain");
+        assert_eq!(
+            err.trim(),
+            "error: --agent-arg=--k must be between 2 and 255, got 1",
+            "RUST_BACKTRACE={backtrace}"
+        );
+    }
+    // Asked for, the details are there.
+    for (env, extra) in [
+        (
+            &[("RUST_BACKTRACE", "0"), ("CLUSTERCOMM_DEBUG", "1")][..],
+            &[][..],
+        ),
+        (&[("RUST_BACKTRACE", "0")][..], &["--verbose"][..]),
+    ] {
+        let err = run(env, extra, "debug");
+        assert!(err.contains("Stack backtrace"), "{env:?} {extra:?}: {err}");
+    }
+}
+
+#[test]
+fn temporary_checkpoint_folders_of_a_killed_writer_go_at_the_next_start() {
+    let _heavy = heavy_lock();
+    let scratch = Scratch::new("tmp-clean");
+    let run = scratch.join("run");
+    train(&scratch, &run, "up");
+    // What an agent killed in the middle of a checkpoint (or a full disk) leaves.
+    let tmp = run.join("agent-0/checkpoints/.ckpt-00000099.tmp-4242");
+    std::fs::create_dir_all(&tmp).expect("a temporary folder");
+    std::fs::write(tmp.join("tensors.safetensors"), b"half").expect("a half file");
+    let latest_tmp = run.join("agent-1/checkpoints/.LATEST.tmp-4242");
+    std::fs::write(&latest_tmp, b"ckpt-").expect("a temporary file");
+    let run_s = run.display().to_string();
+    let args = ["eval", &run_s, "--episodes", "20", "--json"];
+    let r = launcher(&args, scratch.path(), "eval", RUN_TIMEOUT);
+    assert!(r.status.success(), "eval failed\n{}", r.stderr);
+    assert!(!tmp.exists(), "{} is still there", tmp.display());
+    assert!(
+        !latest_tmp.exists(),
+        "{} is still there",
+        latest_tmp.display()
+    );
 }
 
 /// The pids of the processes whose command line holds `needle` (this test's own

@@ -43,6 +43,11 @@ use up::{run_id, ExtraArgs, FaultArgs, UpArgs};
 pub struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// On an error, print its causes one per line and where it came from (a backtrace);
+    /// also CLUSTERCOMM_DEBUG=1. Without it an error is one message, whatever
+    /// RUST_BACKTRACE says.
+    #[arg(long, global = true)]
+    verbose: bool,
 }
 
 #[derive(Subcommand)]
@@ -80,6 +85,40 @@ enum Command {
     #[command(hide = true)]
     ZenohEcho(crate::bench::EchoArgs),
     // --- end launcher bench ---
+}
+
+/// Whether errors are shown with their details: `--verbose` or `CLUSTERCOMM_DEBUG` set
+/// (to anything but `0` or nothing).
+fn debug_errors(verbose: bool) -> bool {
+    verbose || std::env::var_os("CLUSTERCOMM_DEBUG").is_some_and(|v| !v.is_empty() && v != "0")
+}
+
+/// An error as the user reads it: `error: ` and the message with its causes on one line
+/// (the messages carry their hints); with `debug`, anyhow's report: the causes one per
+/// line and the backtrace.
+pub fn error_report(e: &anyhow::Error, debug: bool) -> String {
+    if debug {
+        format!("Error: {e:?}")
+    } else {
+        format!("error: {e:#}")
+    }
+}
+
+/// The binary's `main`: runs `cli` and prints an error as [`error_report`] does, exit
+/// status 1.
+pub fn main(cli: Cli) -> std::process::ExitCode {
+    let debug = debug_errors(cli.verbose);
+    if debug && std::env::var_os("RUST_LIB_BACKTRACE").is_none() {
+        // Before any thread starts: anyhow captures backtraces from here on.
+        std::env::set_var("RUST_LIB_BACKTRACE", "1");
+    }
+    match run(cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("{}", error_report(&e, debug));
+            std::process::ExitCode::FAILURE
+        }
+    }
 }
 
 /// Runs the command line `cli`: installs the zenoh thread layout, logging and signal
@@ -238,6 +277,21 @@ mod tests {
             );
             assert!(err.contains("cluster-spherical"), "{args:?}: {err}");
         }
+    }
+
+    #[test]
+    fn a_user_error_is_one_message_without_a_backtrace() {
+        let e = anyhow::anyhow!("No space left on device")
+            .context("writing /r/agent-0/metrics.csv")
+            .context("the run failed");
+        let plain = super::error_report(&e, false);
+        assert_eq!(
+            plain,
+            "error: the run failed: writing /r/agent-0/metrics.csv: No space left on device"
+        );
+        let debug = super::error_report(&e, true);
+        assert!(debug.contains("Caused by:"), "{debug}");
+        assert!(debug.lines().count() > 3, "{debug}");
     }
 
     #[test]
