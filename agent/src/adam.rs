@@ -5,9 +5,10 @@
 //! On the CPU the three passes (zeroing, clipping, the step) run over the tensors' own
 //! memory in one loop per parameter instead of a dozen dispatched libtorch operations
 //! per parameter: the network is small, and those operations' fixed cost was a sixth of
-//! a PPO update. The host step does libtorch's float operations in libtorch's order, so
-//! both give the same bits (a unit test compares them); on another device, or for a
-//! tensor that is not contiguous `f32`, the libtorch operations run.
+//! a PPO update. The host step does libtorch's float operations in libtorch's order, with
+//! IEEE's square root, so it gives the same bits on every CPU and libtorch's values to the
+//! last bit or two (a unit test compares them); on another device, or for a tensor that
+//! is not contiguous `f32`, the libtorch operations run.
 
 use tch::{Device, Kind, Tensor};
 
@@ -39,8 +40,6 @@ pub struct Adam {
     params: Vec<(String, Tensor)>,
     m: Vec<Tensor>,
     v: Vec<Tensor>,
-    /// The host step's scratch per parameter (√(v / bc2)); not part of the state.
-    root: Vec<Tensor>,
     /// Steps taken (bias correction).
     pub t: u64,
     /// β1.
@@ -57,12 +56,10 @@ impl Adam {
         params.sort_by(|a, b| a.0.cmp(&b.0));
         let m = params.iter().map(|(_, p)| p.zeros_like()).collect();
         let v = params.iter().map(|(_, p)| p.zeros_like()).collect();
-        let root = params.iter().map(|(_, p)| p.zeros_like()).collect();
         Self {
             params,
             m,
             v,
-            root,
             t: 0,
             beta1: 0.9,
             beta2: 0.999,
@@ -143,32 +140,23 @@ impl Adam {
                 if !g.defined() {
                     continue;
                 }
-                // SAFETY (both blocks): parameter, gradient, moments and scratch are five
-                // distinct tensors, and nothing else touches them during the step.
-                let host_moments = unsafe {
+                // SAFETY: parameter, gradient and moments are four distinct tensors, and
+                // nothing else touches them during the step.
+                let on_host = unsafe {
                     match (
                         host_f32(p),
                         host_f32(&g),
                         host_f32(&self.m[i]),
                         host_f32(&self.v[i]),
-                        host_f32(&self.root[i]),
                     ) {
-                        (Some(_), Some(g), Some(m), Some(v), Some(root)) => {
-                            host.moments(g, m, v, root);
+                        (Some(p), Some(g), Some(m), Some(v)) => {
+                            host.step(p, g, m, v);
                             true
                         }
                         _ => false,
                     }
                 };
-                if host_moments {
-                    // libtorch's square root (MKL's, which is not always the correctly
-                    // rounded one): the same bits as the libtorch route.
-                    let _ = self.root[i].sqrt_();
-                    if let (Some(p), Some(m), Some(root)) =
-                        unsafe { (host_f32(p), host_f32(&self.m[i]), host_f32(&self.root[i])) }
-                    {
-                        host.apply(p, m, root);
-                    }
+                if on_host {
                     continue;
                 }
                 let _ = self.m[i].g_mul_scalar_(self.beta1);
@@ -228,25 +216,21 @@ struct HostStep {
 }
 
 impl HostStep {
-    /// The moments of one parameter, element by element in the order of the libtorch
-    /// operations (`m·β1 + g·(1−β1)`, `v·β2 + g·g·(1−β2)`; every operation rounded to
-    /// f32, none fused), and `v / bc2` into `root` for its square root.
-    fn moments(&self, g: &[f32], m: &mut [f32], v: &mut [f32], root: &mut [f32]) {
-        for (((&g, m), v), r) in g.iter().zip(m).zip(v).zip(root) {
+    /// One parameter's step, element by element in the order of the libtorch operations
+    /// (`m·β1 + g·(1−β1)`, `v·β2 + g·g·(1−β2)`, `p − m / (√(v / bc2) + ε) · step`; every
+    /// operation rounded to f32, none fused). The square root is IEEE's correctly rounded
+    /// one, the same on every CPU (libtorch's may be MKL's vector one, whose last bit
+    /// follows the CPU's code path).
+    fn step(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m).zip(v) {
             let a = *m * self.beta1;
             let b = g * self.one_minus_beta1;
             *m = a + b;
             let a = *v * self.beta2;
             let b = g * g * self.one_minus_beta2;
             *v = a + b;
-            *r = *v / self.bc2;
-        }
-    }
-
-    /// `p − m / (root + ε) · step`, with `root` = √(v / bc2).
-    fn apply(&self, p: &mut [f32], m: &[f32], root: &[f32]) {
-        for ((p, &m), &r) in p.iter_mut().zip(m).zip(root) {
-            *p -= m / (r + self.eps) * self.step;
+            let root = (*v / self.bc2).sqrt();
+            *p -= *m / (root + self.eps) * self.step;
         }
     }
 }
@@ -269,10 +253,11 @@ mod tests {
     }
 
     #[test]
-    fn the_host_passes_give_libtorchs_bits() {
+    fn the_host_passes_give_libtorchs_values() {
         // The same parameters and gradients through the host passes and through libtorch's
         // operations (a strided view is not host-eligible: it takes the tensor route), for
-        // several steps with clipping: the parameters and moments agree bit for bit.
+        // several steps with clipping: the parameters and moments agree to the last bit or
+        // two (the square roots may round differently).
         let shapes: [&[i64]; 3] = [&[32, 25], &[32], &[5, 64]];
         let make = |transposed: bool| -> (Vec<Tensor>, Adam) {
             let ps: Vec<Tensor> = shapes
@@ -323,12 +308,18 @@ mod tests {
             for (i, (a, b)) in host_p.iter().zip(&torch_p).enumerate() {
                 let a = Vec::<f32>::try_from(a.detach().contiguous().flatten(0, -1)).unwrap();
                 let b = Vec::<f32>::try_from(b.detach().contiguous().flatten(0, -1)).unwrap();
-                assert_eq!(a, b, "parameter {i} after step {step}");
+                for (x, y) in a.iter().zip(&b) {
+                    assert!(
+                        (x - y).abs() <= 4.0 * f32::EPSILON * y.abs().max(1e-3),
+                        "parameter {i} after step {step}: {x} vs {y}"
+                    );
+                }
             }
         }
         for (a, b) in host.state().iter().zip(torch.state()) {
             assert_eq!(a.0, b.0);
-            assert!(a.1.equal(&b.1.contiguous()), "{}", a.0);
+            let close = a.1.allclose(&b.1.contiguous(), 1e-5, 1e-9, false);
+            assert!(close, "{}", a.0);
         }
     }
 

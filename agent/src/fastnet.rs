@@ -9,9 +9,10 @@
 //! The observation and the discrete message input are mostly zeros (one-hot grid
 //! channels, one-hot indices), so each dense layer runs as a sum of the weight rows of the
 //! non-zero inputs, with the weights stored input-major. The results equal libtorch's up to
-//! the order of float additions and the fused multiply-adds of the AVX2 build (≈1e-6
-//! relative; checked in the tests below), so the log-probabilities stored in the rollout
-//! agree with the ones the PPO update recomputes.
+//! the order of float additions (≈1e-6 relative; checked in the tests below), so the
+//! log-probabilities stored in the rollout agree with the ones the PPO update recomputes.
+//! They do not depend on the CPU: the AVX2 build and the portable one give the same bits
+//! (no fused multiply-add, no reassociation, tanh by our own polynomial, `exp` in f64).
 
 use std::collections::HashMap;
 
@@ -53,16 +54,12 @@ pub fn tanh_approx(x: f32) -> f32 {
     p / q
 }
 
-/// `a + x · w`: one fused multiply-add (one rounding) in the AVX2 build, which is compiled
-/// with FMA; a multiply and an add in the portable build (where `mul_add` would be a call
-/// to libm's software `fmaf`).
+/// `a + x · w`: a multiply and an add, two roundings, in both builds. A fused
+/// multiply-add would save an instruction in the AVX2 build but round once, so the two
+/// builds (and machines with and without FMA) would give other bits.
 #[inline(always)]
-fn madd<const FMA: bool>(a: f32, x: f32, w: f32) -> f32 {
-    if FMA {
-        x.mul_add(w, a)
-    } else {
-        a + x * w
-    }
+fn madd(a: f32, x: f32, w: f32) -> f32 {
+    a + x * w
 }
 
 /// Bit `j` of the result is set iff `ch[j] != 0.0` (so also for NaN), for 16 entries.
@@ -182,39 +179,34 @@ impl Dense {
     /// non-zero inputs are listed first ([`nonzeros`]), then only their weight rows are
     /// added.
     #[inline(always)]
-    fn forward<const FMA: bool>(&self, x: &[f32], nz: &mut [u32], out: &mut [f32]) {
+    fn forward(&self, x: &[f32], nz: &mut [u32], out: &mut [f32]) {
         debug_assert_eq!(x.len(), self.n_in);
         debug_assert_eq!(out.len(), self.n_out);
         let n = nonzeros(x, nz);
-        self.sum_rows::<FMA>(&nz[..n], |_, i| x[i], out);
+        self.sum_rows(&nz[..n], |_, i| x[i], out);
     }
 
     /// `out = W x + b` for one row given by its non-zero inputs: positions `rows` and
     /// their values `vals` (all 1 when `None`). The same sums as [`Dense::forward`] of the
     /// dense row, in the same order.
     #[inline(always)]
-    fn forward_sparse<const FMA: bool>(&self, rows: &[u32], vals: Option<&[f32]>, out: &mut [f32]) {
+    fn forward_sparse(&self, rows: &[u32], vals: Option<&[f32]>, out: &mut [f32]) {
         debug_assert_eq!(out.len(), self.n_out);
         match vals {
-            Some(v) => self.sum_rows::<FMA>(rows, |k, _| v[k], out),
-            None => self.sum_rows::<FMA>(rows, |_, _| 1.0, out),
+            Some(v) => self.sum_rows(rows, |k, _| v[k], out),
+            None => self.sum_rows(rows, |_, _| 1.0, out),
         }
     }
 
     /// `out = b + Σ x_i · W[i]` over the inputs `rows`, `value(k, i)` giving the value of
     /// the `k`-th of them, input `i`.
     #[inline(always)]
-    fn sum_rows<const FMA: bool>(
-        &self,
-        rows: &[u32],
-        value: impl Fn(usize, usize) -> f32,
-        out: &mut [f32],
-    ) {
+    fn sum_rows(&self, rows: &[u32], value: impl Fn(usize, usize) -> f32, out: &mut [f32]) {
         // The usual widths get a fixed-size accumulator, which stays in registers instead
         // of being loaded and stored for every input row (2–3× on this loop).
         match self.n_out {
-            32 => self.rows_fixed::<32, FMA>(rows, value, out),
-            64 => self.rows_fixed::<64, FMA>(rows, value, out),
+            32 => self.rows_fixed::<32>(rows, value, out),
+            64 => self.rows_fixed::<64>(rows, value, out),
             _ => {
                 out.copy_from_slice(&self.bias);
                 for (k, &i) in rows.iter().enumerate() {
@@ -222,7 +214,7 @@ impl Dense {
                     let xi = value(k, i);
                     let w = &self.wt[i * self.n_out..(i + 1) * self.n_out];
                     for (o, &wo) in out.iter_mut().zip(w) {
-                        *o = madd::<FMA>(*o, xi, wo);
+                        *o = madd(*o, xi, wo);
                     }
                 }
             }
@@ -232,7 +224,7 @@ impl Dense {
     /// [`Dense::sum_rows`] for `n_out == N`. The weights as rows of `N`: one bounds
     /// check per input row, none per weight.
     #[inline(always)]
-    fn rows_fixed<const N: usize, const FMA: bool>(
+    fn rows_fixed<const N: usize>(
         &self,
         rows: &[u32],
         value: impl Fn(usize, usize) -> f32,
@@ -246,7 +238,7 @@ impl Dense {
             let xi = value(k, i);
             let w = &wt[i];
             for o in 0..N {
-                acc[o] = madd::<FMA>(acc[o], xi, w[o]);
+                acc[o] = madd(acc[o], xi, w[o]);
             }
         }
         out[..N].copy_from_slice(&acc);
@@ -279,14 +271,14 @@ impl Head {
 
     /// `out = W x + b`.
     #[inline(always)]
-    fn forward<const FMA: bool>(&self, x: &[f32], out: &mut [f32]) {
+    fn forward(&self, x: &[f32], out: &mut [f32]) {
         debug_assert_eq!(x.len(), self.n_in);
         for ((o, row), &b) in out
             .iter_mut()
             .zip(self.w.chunks_exact(self.n_in))
             .zip(&self.bias)
         {
-            *o = b + dot::<FMA>(row, x);
+            *o = b + dot(row, x);
         }
     }
 }
@@ -294,18 +286,18 @@ impl Head {
 /// Dot product in eight independent lanes (so the compiler vectorises it without
 /// reassociating floats itself).
 #[inline(always)]
-fn dot<const FMA: bool>(a: &[f32], b: &[f32]) -> f32 {
+fn dot(a: &[f32], b: &[f32]) -> f32 {
     const L: usize = 8;
     let mut acc = [0.0f32; L];
     let ((ca, ra), (cb, rb)) = (a.as_chunks::<L>(), b.as_chunks::<L>());
     for (x, y) in ca.iter().zip(cb) {
         for j in 0..L {
-            acc[j] = madd::<FMA>(acc[j], x[j], y[j]);
+            acc[j] = madd(acc[j], x[j], y[j]);
         }
     }
     let mut s: f32 = acc.iter().sum();
     for (x, y) in ra.iter().zip(rb) {
-        s = madd::<FMA>(s, *x, *y);
+        s = madd(s, *x, *y);
     }
     s
 }
@@ -333,20 +325,14 @@ impl Mlp {
     /// `out = tanh(W2 tanh(W1 x + b1) + b2)`; `tmp` holds the first layer's output, `nz`
     /// is [`Dense::forward`]'s scratch.
     #[inline(always)]
-    fn forward<const FMA: bool>(
-        &self,
-        x: &[f32],
-        nz: &mut [u32],
-        tmp: &mut [f32],
-        out: &mut [f32],
-    ) {
-        self.l1.forward::<FMA>(x, nz, tmp);
-        self.finish::<FMA>(nz, tmp, out);
+    fn forward(&self, x: &[f32], nz: &mut [u32], tmp: &mut [f32], out: &mut [f32]) {
+        self.l1.forward(x, nz, tmp);
+        self.finish(nz, tmp, out);
     }
 
     /// [`Mlp::forward`] of a row given by its non-zero inputs (see [`Dense::forward_sparse`]).
     #[inline(always)]
-    fn forward_sparse<const FMA: bool>(
+    fn forward_sparse(
         &self,
         rows: &[u32],
         vals: Option<&[f32]>,
@@ -354,15 +340,15 @@ impl Mlp {
         tmp: &mut [f32],
         out: &mut [f32],
     ) {
-        self.l1.forward_sparse::<FMA>(rows, vals, tmp);
-        self.finish::<FMA>(nz, tmp, out);
+        self.l1.forward_sparse(rows, vals, tmp);
+        self.finish(nz, tmp, out);
     }
 
     /// The rest of the encoder after the first layer's sum in `tmp`.
     #[inline(always)]
-    fn finish<const FMA: bool>(&self, nz: &mut [u32], tmp: &mut [f32], out: &mut [f32]) {
+    fn finish(&self, nz: &mut [u32], tmp: &mut [f32], out: &mut [f32]) {
         tmp.iter_mut().for_each(|v| *v = tanh_approx(*v));
-        self.l2.forward::<FMA>(tmp, nz, out);
+        self.l2.forward(tmp, nz, out);
         out.iter_mut().for_each(|v| *v = tanh_approx(*v));
     }
 }
@@ -383,15 +369,9 @@ enum MsgEnc {
 
 impl MsgEnc {
     #[inline(always)]
-    fn forward<const FMA: bool>(
-        &mut self,
-        msg: &[f32],
-        nz: &mut [u32],
-        tmp: &mut [f32],
-        out: &mut [f32],
-    ) {
+    fn forward(&mut self, msg: &[f32], nz: &mut [u32], tmp: &mut [f32], out: &mut [f32]) {
         match self {
-            MsgEnc::Concat(mlp) => mlp.forward::<FMA>(msg, nz, tmp, out),
+            MsgEnc::Concat(mlp) => mlp.forward(msg, nz, tmp, out),
             MsgEnc::Set {
                 embed,
                 mlp,
@@ -407,7 +387,7 @@ impl MsgEnc {
                     if x.chunks_exact(group).all(|g| g[group - 1] > 0.5) {
                         continue;
                     }
-                    embed.forward::<FMA>(x, nz, e);
+                    embed.forward(x, nz, e);
                     for (p, &v) in pooled.iter_mut().zip(e.iter()) {
                         *p += tanh_approx(v);
                     }
@@ -415,8 +395,8 @@ impl MsgEnc {
                 }
                 let n = heard.max(1) as f32;
                 pooled[..h].iter_mut().for_each(|v| *v /= n);
-                pooled[h] = (1.0 + heard as f32).ln();
-                mlp.forward::<FMA>(pooled, nz, tmp, out);
+                pooled[h] = (1.0 + heard as f64).ln() as f32;
+                mlp.forward(pooled, nz, tmp, out);
             }
         }
     }
@@ -437,19 +417,19 @@ pub struct ActNet {
     joint: Vec<f32>,
     logits: Vec<f32>,
     value: Vec<f32>,
-    /// Run the passes compiled for AVX2 and FMA (8 floats per instruction instead of
-    /// SSE2's 4, a fused multiply-add instead of a multiply and an add): set when the CPU
-    /// has both. Both builds compile the same code and keep the order of every sum (no
-    /// float is reassociated); they differ only in the rounding of the fused
-    /// multiply-adds (≈1e-7 relative; tested).
+    /// Run the passes compiled for AVX2 (8 floats per instruction instead of SSE2's 4):
+    /// set when the CPU has it. Both builds compile the same code and keep the order and
+    /// the rounding of every operation (no float is reassociated or fused), so they give
+    /// the same bits (tested); `CLUSTERCOMM_SIMD=off` forces the portable one.
     wide: bool,
 }
 
-/// Whether this CPU runs the AVX2 + FMA build of the passes.
-fn has_avx2_fma() -> bool {
+/// Whether this CPU runs the AVX2 build of the passes (it has AVX2, and
+/// `CLUSTERCOMM_SIMD` is not `off`).
+pub(crate) fn has_avx2() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        std::arch::is_x86_feature_detected!("avx2") && crate::numerics::simd_allowed()
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -503,20 +483,19 @@ impl ActNet {
             joint: vec![0.0; joint],
             logits: vec![0.0; a],
             value: vec![0.0; 1],
-            wide: has_avx2_fma(),
+            wide: has_avx2(),
         })
     }
 
-    /// Whether the passes run in their AVX2 + FMA build (the CPU has both and it is
-    /// allowed).
+    /// Whether the passes run in their AVX2 build (the CPU has it and it is allowed).
     pub fn wide(&self) -> bool {
         self.wide
     }
 
-    /// Allows (the default, where the CPU has them) or forbids the AVX2 + FMA build of the
+    /// Allows (the default, where the CPU has it) or forbids the AVX2 build of the
     /// passes; for benchmarks and tests. It cannot be switched on where the CPU lacks it.
     pub fn set_wide(&mut self, allowed: bool) {
-        self.wide = allowed && has_avx2_fma();
+        self.wide = allowed && has_avx2();
     }
 
     /// The shape it was built for.
@@ -530,10 +509,10 @@ impl ActNet {
     pub fn encode(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         if self.wide {
-            // SAFETY: `wide` is only ever true where the CPU has AVX2 and FMA (`has_avx2_fma`).
+            // SAFETY: `wide` is only ever true where the CPU has AVX2 (`has_avx2`).
             return unsafe { self.encode_wide(obs, rows, z) };
         }
-        self.encode_rows::<false>(obs, rows, z)
+        self.encode_rows(obs, rows, z)
     }
 
     /// [`ActNet::encode`] of rows stored by their non-zero inputs (`obs.cols()` must be
@@ -542,21 +521,21 @@ impl ActNet {
     pub fn encode_sparse(&mut self, obs: &SparseRows, z: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         if self.wide {
-            // SAFETY: `wide` is only ever true where the CPU has AVX2 and FMA (`has_avx2_fma`).
+            // SAFETY: `wide` is only ever true where the CPU has AVX2 (`has_avx2`).
             return unsafe { self.encode_sparse_wide(obs, z) };
         }
-        self.encode_sparse_rows::<false>(obs, z)
+        self.encode_sparse_rows(obs, z)
     }
 
-    /// [`ActNet::encode_sparse`] compiled for AVX2 and FMA, like [`ActNet::encode_wide`].
+    /// [`ActNet::encode_sparse`] compiled for AVX2, like [`ActNet::encode_wide`].
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     fn encode_sparse_wide(&mut self, obs: &SparseRows, z: &mut [f32]) {
-        self.encode_sparse_rows::<true>(obs, z)
+        self.encode_sparse_rows(obs, z)
     }
 
     #[inline(always)]
-    fn encode_sparse_rows<const FMA: bool>(&mut self, obs: &SparseRows, z: &mut [f32]) {
+    fn encode_sparse_rows(&mut self, obs: &SparseRows, z: &mut [f32]) {
         let h = self.shape.hidden as usize;
         debug_assert_eq!(obs.cols(), self.shape.obs_in as usize);
         debug_assert_eq!(z.len(), obs.rows() * h);
@@ -565,34 +544,30 @@ impl ActNet {
                 break;
             };
             self.obs_enc
-                .forward_sparse::<FMA>(rows, vals, &mut self.nz, &mut self.tmp, zc);
+                .forward_sparse(rows, vals, &mut self.nz, &mut self.tmp, zc);
             if let Some(r) = self.radius {
                 scale_row(zc, r);
             }
         }
     }
 
-    /// [`ActNet::encode`] compiled for AVX2 and FMA (its callees are all
+    /// [`ActNet::encode`] compiled for AVX2 (its callees are all
     /// `#[inline(always)]`), with fused multiply-adds.
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     fn encode_wide(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
-        self.encode_rows::<true>(obs, rows, z)
+        self.encode_rows(obs, rows, z)
     }
 
     #[inline(always)]
-    fn encode_rows<const FMA: bool>(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
+    fn encode_rows(&mut self, obs: &[f32], rows: usize, z: &mut [f32]) {
         let h = self.shape.hidden as usize;
         let oi = self.shape.obs_in as usize;
         debug_assert_eq!(obs.len(), rows * oi);
         for c in 0..rows {
             let zc = &mut z[c * h..(c + 1) * h];
-            self.obs_enc.forward::<FMA>(
-                &obs[c * oi..(c + 1) * oi],
-                &mut self.nz,
-                &mut self.tmp,
-                zc,
-            );
+            self.obs_enc
+                .forward(&obs[c * oi..(c + 1) * oi], &mut self.nz, &mut self.tmp, zc);
             if let Some(r) = self.radius {
                 scale_row(zc, r);
             }
@@ -614,15 +589,15 @@ impl ActNet {
     ) {
         #[cfg(target_arch = "x86_64")]
         if self.wide {
-            // SAFETY: `wide` is only ever true where the CPU has AVX2 and FMA (`has_avx2_fma`).
+            // SAFETY: `wide` is only ever true where the CPU has AVX2 (`has_avx2`).
             return unsafe { self.forward_wide(obs, msg, copies, z, probs, values) };
         }
-        self.forward_rows::<false>(obs, msg, copies, z, probs, values)
+        self.forward_rows(obs, msg, copies, z, probs, values)
     }
 
-    /// [`ActNet::forward`] compiled for AVX2 and FMA, like [`ActNet::encode_wide`].
+    /// [`ActNet::forward`] compiled for AVX2, like [`ActNet::encode_wide`].
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     fn forward_wide(
         &mut self,
         obs: &[f32],
@@ -632,11 +607,11 @@ impl ActNet {
         probs: &mut [f32],
         values: &mut [f32],
     ) {
-        self.forward_rows::<true>(obs, msg, copies, z, probs, values)
+        self.forward_rows(obs, msg, copies, z, probs, values)
     }
 
     #[inline(always)]
-    fn forward_rows<const FMA: bool>(
+    fn forward_rows(
         &mut self,
         obs: &[f32],
         msg: &[f32],
@@ -651,20 +626,20 @@ impl ActNet {
         let mi = self.shape.msg_in as usize;
         debug_assert_eq!(obs.len(), copies * oi);
         debug_assert_eq!(msg.len(), copies * mi);
-        self.encode_rows::<FMA>(obs, copies, z);
+        self.encode_rows(obs, copies, z);
         for c in 0..copies {
             self.joint[..h].copy_from_slice(&z[c * h..(c + 1) * h]);
             if let Some(enc) = &mut self.msg_enc {
                 let (_, m_out) = self.joint.split_at_mut(h);
-                enc.forward::<FMA>(
+                enc.forward(
                     &msg[c * mi..(c + 1) * mi],
                     &mut self.nz,
                     &mut self.tmp,
                     m_out,
                 );
             }
-            self.actor.forward::<FMA>(&self.joint, &mut self.logits);
-            self.critic.forward::<FMA>(&self.joint, &mut self.value);
+            self.actor.forward(&self.joint, &mut self.logits);
+            self.critic.forward(&self.joint, &mut self.value);
             values[c] = self.value[0];
             let max = self
                 .logits
@@ -674,7 +649,9 @@ impl ActNet {
             let pc = &mut probs[c * a..(c + 1) * a];
             let mut sum = 0.0;
             for (p, &l) in pc.iter_mut().zip(&self.logits) {
-                *p = (l - max).exp();
+                // In f64: libm's `expf` has other code paths on other CPUs and libm
+                // versions; the f32 rounding of the double `exp` is the same everywhere.
+                *p = ((l - max) as f64).exp() as f32;
                 sum += *p;
             }
             pc.iter_mut().for_each(|p| *p /= sum);
@@ -756,18 +733,16 @@ mod tests {
             z_sparse, z,
             "encode_sparse and encode give the same representation"
         );
-        // The AVX2 + FMA and the SSE2 builds agree up to the rounding of the fused
-        // multiply-adds (where this CPU has both; else both calls take the same path).
+        // The AVX2 and the SSE2 builds give the same bits (where this CPU has AVX2; else
+        // both calls take the same path).
         let wide = net.wide();
         net.set_wide(false);
         let (mut z2, mut p2, mut v2) = (vec![0.0; b * h], vec![0.0; b * a], vec![0.0; b]);
         net.forward(&obs_v, &msg_v, b, &mut z2, &mut p2, &mut v2);
-        close(&z2, &z, "narrow vs wide z");
-        close(&p2, &p, "narrow vs wide probs");
-        close(&v2, &v, "narrow vs wide values");
-        if !wide {
-            assert_eq!((&z2, &p2, &v2), (&z, &p, &v), "one build, one result");
-        }
+        let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&z2), bits(&z), "narrow vs wide z");
+        assert_eq!(bits(&p2), bits(&p), "narrow vs wide probs");
+        assert_eq!(bits(&v2), bits(&v), "narrow vs wide values");
         net.set_wide(true);
         assert_eq!(net.wide(), wide, "set_wide(true) restores what the CPU has");
         close(&p, &want_p, "probs");

@@ -22,8 +22,10 @@ use crate::comm::{msg_in_dim, set_shape};
 use crate::config::{CommMode, Resolved, RewardNorm};
 use crate::fastnet::ActNet;
 use crate::kmeans::{churn, Codebook, ProductCodebook};
-use crate::net::{logprob_entropy, with_torch_rng, NetShape, Policy};
-use crate::ppo::{explained_variance, gae, ppo_losses, LossCoefs, Minibatch, Transitions};
+use crate::net::{with_torch_rng, NetShape, Policy};
+use crate::ppo::{
+    explained_variance, gae, host_losses, HostLosses, HostMinibatch, LossCoefs, Transitions,
+};
 use crate::sparse::SparseRows;
 use crate::{Error, Result};
 
@@ -192,6 +194,51 @@ impl RewardStats {
                 ((reward as f64 - self.mean * weight) / self.std()) as f32
             }
         }
+    }
+}
+
+/// One minibatch's rows of a rollout on the host, and the gradients of its losses with
+/// respect to the logits and the values; reused over an update's minibatches.
+#[derive(Debug, Default)]
+struct MinibatchBuf {
+    action: Vec<i64>,
+    old_logprob: Vec<f32>,
+    advantages: Vec<f32>,
+    old_value: Vec<f32>,
+    returns: Vec<f32>,
+    chosen: Vec<f32>,
+    logits: Vec<f32>,
+    new_value: Vec<f32>,
+    d_logits: Vec<f32>,
+    d_value: Vec<f32>,
+}
+
+impl MinibatchBuf {
+    /// Copies the rows `mb` of the rollout (and of its advantages and returns) and sizes
+    /// the gradients for `actions` logits a row.
+    fn gather(
+        &mut self,
+        r: &Rollout,
+        adv: &[f32],
+        ret: &[f32],
+        mb: &[i64],
+        actions: usize,
+        chosen: bool,
+    ) {
+        fn pick<T: Copy>(dst: &mut Vec<T>, src: &[T], mb: &[i64]) {
+            dst.clear();
+            dst.extend(mb.iter().map(|&i| src[i as usize]));
+        }
+        pick(&mut self.action, &r.actions, mb);
+        pick(&mut self.old_logprob, &r.logprobs, mb);
+        pick(&mut self.advantages, adv, mb);
+        pick(&mut self.old_value, &r.values, mb);
+        pick(&mut self.returns, ret, mb);
+        if chosen {
+            pick(&mut self.chosen, &r.chosen, mb);
+        }
+        self.d_logits.resize(mb.len() * actions, 0.0);
+        self.d_value.resize(mb.len(), 0.0);
     }
 }
 
@@ -472,6 +519,11 @@ impl Learner {
     fn refresh_fast(&mut self) -> Result<()> {
         self.fast = ActNet::from_vars(&self.vs.variables(), self.fast.shape())?;
         Ok(())
+    }
+
+    /// Whether the acting copy runs its AVX2 build (the same bits as the portable one).
+    pub fn simd(&self) -> bool {
+        self.fast.wide()
     }
 
     /// Length of the message input [`Learner::step`] expects per copy.
@@ -798,7 +850,9 @@ impl Learner {
             self.actions[c] = act as u8;
             if train {
                 self.rollout.actions.push(act as i64);
-                self.rollout.logprobs.push(p[act].max(1e-12).ln());
+                self.rollout
+                    .logprobs
+                    .push((p[act].max(1e-12) as f64).ln() as f32);
                 // No body in this copy (an open team's member between its arrival and the
                 // copy's next episode start): whatever it picks does nothing, so it is no
                 // sample of the policy.
@@ -923,17 +977,8 @@ impl Learner {
         // On the update's device (`to_device` is a no-op on the CPU).
         let dev = self.device;
         let b_msg = (self.msg_in > 0).then(|| matrix(&self.rollout.msg, n, self.msg_in, dev));
-        let b_actions = Tensor::from_slice(&self.rollout.actions).to_device(dev);
-        let b_logprobs = Tensor::from_slice(&self.rollout.logprobs).to_device(dev);
-        let b_adv = Tensor::from_slice(&adv).to_device(dev);
-        let b_ret = Tensor::from_slice(&ret).to_device(dev);
-        let b_values = Tensor::from_slice(&self.rollout.values).to_device(dev);
         // Only where some action was replaced by the no-op is there anything to mask.
-        let b_chosen = self
-            .rollout
-            .chosen
-            .contains(&0.0)
-            .then(|| Tensor::from_slice(&self.rollout.chosen).to_device(dev));
+        let any_missed = self.rollout.chosen.contains(&0.0);
         if self.probe.is_none() && self.codebook.is_some() {
             self.probe = Some(self.rollout.obs.head(c.base.churn_probe.max(1)));
         }
@@ -948,37 +993,54 @@ impl Learner {
             norm_adv: c.base.norm_adv,
         };
         let mb_size = (n / c.base.num_minibatches).max(1);
+        let actions = self.spec.actions;
         let mut clipfracs = Vec::new();
-        let mut last = None;
+        let mut last: Option<HostLosses> = None;
         let mut order: Vec<i64> = (0..n as i64).collect();
+        // The minibatch's rows of the rollout, and the loss's gradients, on the host.
+        let mut mbuf = MinibatchBuf::default();
         'epochs: for _ in 0..c.base.update_epochs {
             for i in (1..n).rev() {
                 order.swap(i, self.rng.random_range(0..=i));
             }
             for mb in order.chunks(mb_size) {
-                let idx = Tensor::from_slice(mb).to_device(dev);
                 // φ_o's first layer as a sum of the weight rows of the non-zero cells.
                 let enc = self.net.encode_obs_sparse(&self.rollout.obs, mb)?;
-                let mb_msg = b_msg.as_ref().map(|m| m.index_select(0, &idx));
+                let mb_msg = match &b_msg {
+                    Some(m) => Some(m.index_select(0, &Tensor::from_slice(mb).to_device(dev))),
+                    None => None,
+                };
                 let (logits, new_value) = self.net.heads(&enc.z, mb_msg.as_ref());
-                let (new_logprob, entropy) =
-                    logprob_entropy(&logits, &b_actions.index_select(0, &idx));
-                let mb_chosen = b_chosen.as_ref().map(|w| w.index_select(0, &idx));
-                let l = ppo_losses(
-                    Minibatch {
-                        new_logprob: &new_logprob,
-                        old_logprob: &b_logprobs.index_select(0, &idx),
-                        entropy: &entropy,
-                        advantages: &b_adv.index_select(0, &idx),
-                        new_value: &new_value,
-                        old_value: &b_values.index_select(0, &idx),
-                        returns: &b_ret.index_select(0, &idx),
-                        chosen: mb_chosen.as_ref(),
+                mbuf.gather(&self.rollout, &adv, &ret, mb, actions, any_missed);
+                mbuf.logits.resize(mb.len() * actions, 0.0);
+                mbuf.new_value.resize(mb.len(), 0.0);
+                logits.f_copy_data(&mut mbuf.logits, mb.len() * actions)?;
+                new_value.f_copy_data(&mut mbuf.new_value, mb.len())?;
+                let l = host_losses(
+                    &HostMinibatch {
+                        logits: &mbuf.logits,
+                        actions,
+                        action: &mbuf.action,
+                        old_logprob: &mbuf.old_logprob,
+                        advantages: &mbuf.advantages,
+                        new_value: &mbuf.new_value,
+                        old_value: &mbuf.old_value,
+                        returns: &mbuf.returns,
+                        chosen: any_missed.then_some(mbuf.chosen.as_slice()),
                     },
                     coefs,
+                    &mut mbuf.d_logits,
+                    &mut mbuf.d_value,
                 );
+                // Backpropagate the host's gradients: ∂/∂θ Σ logits ∘ G + Σ values ∘ g.
+                let g_logits = Tensor::from_slice(&mbuf.d_logits)
+                    .view([mb.len() as i64, actions as i64])
+                    .to_device(dev);
+                let g_value = Tensor::from_slice(&mbuf.d_value).to_device(dev);
+                let seed = (&logits * g_logits).sum(tch::Kind::Float)
+                    + (&new_value * g_value).sum(tch::Kind::Float);
                 self.opt.zero_grad();
-                self.net.backward_sparse(&l.loss, &enc)?;
+                self.net.backward_sparse(&seed, &enc)?;
                 self.opt.clip_grad_norm(c.base.max_grad_norm);
                 self.opt.step(lr);
                 clipfracs.push(l.clipfrac);

@@ -27,6 +27,7 @@ pub mod kmeans;
 pub mod learner;
 pub mod net;
 pub mod node;
+pub mod numerics;
 pub mod ppo;
 pub mod sparse;
 

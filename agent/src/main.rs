@@ -10,6 +10,9 @@ use clap::parser::ValueSource;
 use clap::{CommandFactory, FromArgMatches};
 
 fn main() -> Result<()> {
+    // Before anything else (threads, libtorch): the numerics are pinned by the
+    // environment the libraries read when they start, so this may restart the process.
+    agent::numerics::pin_or_reexec().context("restarting with pinned numerics")?;
     bus::init_tracing("info,zenoh=warn");
     let matches = Args::command().get_matches();
     let args = Args::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
@@ -19,6 +22,7 @@ fn main() -> Result<()> {
         _ => Origin::Default,
     };
     bus::build_info::log_start("agent");
+    agent::numerics::log_start();
     let cancel = Cancel::new();
     let on_signal = cancel.clone();
     bus::on_signals(move || on_signal.cancel()).context("installing signal handlers")?;

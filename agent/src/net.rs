@@ -13,6 +13,7 @@
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
+use crate::fastnet::tanh_approx;
 use crate::sparse::{gather_sum, scatter_grad, SparseRows};
 use crate::{Error, Result};
 
@@ -104,16 +105,24 @@ impl Mlp {
 
     /// The encoder from the first layer's output `W1 x + b1` on.
     fn after_l1(&self, pre: &Tensor) -> Tensor {
-        self.l2.forward(&pre.tanh()).tanh()
+        self.after_tanh1(&pre.tanh())
+    }
+
+    /// The encoder from the first layer's activation `tanh(W1 x + b1)` on.
+    fn after_tanh1(&self, act: &Tensor) -> Tensor {
+        self.l2.forward(act).tanh()
     }
 }
 
 /// How [`Policy::encode_obs_sparse_with`] computes φ_o's first layer over sparse rows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum SparseKernel {
-    /// The weight rows summed on the host ([`crate::sparse::gather_sum`]) and the weight
-    /// gradient added by [`Policy::backward_sparse`] ([`crate::sparse::scatter_grad`]):
-    /// the CPU's way (libtorch's sparse operators are slower there than the dense matmul).
+    /// The whole first layer on the host: the weight rows summed
+    /// ([`crate::sparse::gather_sum`]), the bias added and the activation taken
+    /// ([`crate::fastnet::tanh_approx`], as the acting copy does), and its weight and bias
+    /// gradients added by [`Policy::backward_sparse`] ([`crate::sparse::scatter_grad`]):
+    /// the CPU's way (libtorch's sparse operators are slower there than the dense matmul,
+    /// and its `tanh` is MKL's vector one, whose bits follow the CPU's code path).
     Host,
     /// libtorch's `embedding_bag` (sum mode) on the transposed weight, on the parameters'
     /// device, differentiated by libtorch.
@@ -126,9 +135,20 @@ pub enum SparseKernel {
 pub struct SparseEncoding<'a> {
     /// φ_o of the rows ([rows, hidden]).
     pub z: Tensor,
-    /// With [`SparseKernel::Host`]: the first layer's product (a leaf that collects its
-    /// gradient), the rows and which of them.
-    host: Option<(Tensor, &'a SparseRows, Vec<usize>)>,
+    /// With [`SparseKernel::Host`]: the first layer's activation on the host.
+    host: Option<HostLayer<'a>>,
+}
+
+/// φ_o's first layer computed on the host ([`SparseKernel::Host`]).
+#[derive(Debug)]
+struct HostLayer<'a> {
+    /// `tanh(W1 x + b1)` as a leaf tensor that collects its gradient.
+    leaf: Tensor,
+    /// The same activations on the host ([rows × hidden]).
+    act: Vec<f32>,
+    /// The rows and which of them.
+    obs: &'a SparseRows,
+    rows: Vec<usize>,
 }
 
 /// The network of one agent.
@@ -247,16 +267,31 @@ impl Policy {
             .ok_or_else(|| Error::Config("obs_enc.l1 has no bias".into()))?;
         let h = self.shape.hidden;
         let device = l1.ws.device();
-        let (product, host) = match kernel {
+        match kernel {
             SparseKernel::Host => {
                 let wt = Vec::<f32>::try_from(l1.ws.detach().tr().contiguous().flatten(0, -1))?;
-                let mut out = vec![0.0f32; rows.len() * h as usize];
-                gather_sum(obs, &rows, &wt, h as usize, &mut out);
-                let product = Tensor::from_slice(&out)
+                let b = Vec::<f32>::try_from(bias.detach())?;
+                let mut act = vec![0.0f32; rows.len() * h as usize];
+                gather_sum(obs, &rows, &wt, h as usize, &mut act);
+                for row in act.chunks_exact_mut(h as usize) {
+                    for (x, &bj) in row.iter_mut().zip(&b) {
+                        *x = tanh_approx(*x + bj);
+                    }
+                }
+                let leaf = Tensor::from_slice(&act)
                     .view([rows.len() as i64, h])
                     .to_device(device)
                     .set_requires_grad(true);
-                (product.shallow_clone(), Some((product, obs, rows)))
+                let z = self.normalise(self.obs_enc.after_tanh1(&leaf));
+                Ok(SparseEncoding {
+                    z,
+                    host: Some(HostLayer {
+                        leaf,
+                        act,
+                        obs,
+                        rows,
+                    }),
+                })
             }
             SparseKernel::EmbeddingBag => {
                 let (idx, offsets, vals) = obs.bags(&rows);
@@ -273,11 +308,10 @@ impl Policy {
                     vals.as_ref(),
                     false,
                 )?;
-                (sum, None)
+                let z = self.normalise(self.obs_enc.after_l1(&(sum + bias)));
+                Ok(SparseEncoding { z, host: None })
             }
-        };
-        let z = self.normalise(self.obs_enc.after_l1(&(product + bias)));
-        Ok(SparseEncoding { z, host })
+        }
     }
 
     /// Differentiates `loss` (built on `enc.z`): the gradients of every parameter, φ_o's
@@ -286,48 +320,44 @@ impl Policy {
     /// host from its output's and added to the weight's.
     pub fn backward_sparse(&self, loss: &Tensor, enc: &SparseEncoding) -> Result<()> {
         loss.f_backward()?;
-        let Some((product, obs, rows)) = &enc.host else {
+        let Some(host) = &enc.host else {
             return Ok(());
         };
-        let g = product.grad();
+        let g = host.leaf.grad();
         if !g.defined() {
             // The loss does not depend on the observation.
             return Ok(());
         }
-        let g = Vec::<f32>::try_from(g.contiguous().flatten(0, -1))?;
-        let (cols, h) = (self.shape.obs_in, self.shape.hidden);
-        let mut dwt = vec![0.0f32; (cols * h) as usize];
-        scatter_grad(obs, rows, &g, h as usize, &mut dwt);
-        // In libtorch's layout, [h, cols].
-        let (cols, h) = (cols as usize, h as usize);
-        // dW^T ([cols, h]) added into `acc` in libtorch's layout ([h, cols]).
-        let add_transposed = |acc: &mut [f32]| {
-            for (i, row) in dwt.chunks_exact(h).enumerate() {
-                for (o, &v) in row.iter().enumerate() {
-                    acc[o * cols + i] += v;
-                }
+        let mut d_pre = Vec::<f32>::try_from(g.contiguous().flatten(0, -1))?;
+        // Through the activation: ∂/∂pre = ∂/∂act · (1 − act²), as libtorch's
+        // `tanh_backward` computes it.
+        for (d, &y) in d_pre.iter_mut().zip(&host.act) {
+            *d *= 1.0 - y * y;
+        }
+        let (cols, h) = (self.shape.obs_in as usize, self.shape.hidden as usize);
+        // The bias: the rows' sum, in row order.
+        let mut db = vec![0.0f32; h];
+        for row in d_pre.chunks_exact(h) {
+            for (a, &d) in db.iter_mut().zip(row) {
+                *a += d;
             }
-        };
-        let ws = &self.obs_enc.l1.ws;
-        let mut grad = ws.grad();
-        // SAFETY: the weight's gradient alone is borrowed, while nothing else runs on it.
-        if let Some(acc) = unsafe { crate::adam::host_f32(&grad) } {
-            // On the host: added where it lies, as `grad += dW` would.
-            add_transposed(acc);
-            return Ok(());
         }
+        let mut dwt = vec![0.0f32; cols * h];
+        scatter_grad(host.obs, &host.rows, &d_pre, h, &mut dwt);
+        // dW^T ([cols, h]) in libtorch's layout ([h, cols]).
         let mut dw = vec![0.0f32; cols * h];
-        add_transposed(&mut dw);
-        let dw = Tensor::from_slice(&dw)
-            .view([h as i64, cols as i64])
-            .to_device(ws.device());
-        if grad.defined() {
-            let _ = tch::no_grad(|| grad.f_add_(&dw))?;
-        } else {
-            // The weight's first gradient: d/dW Σ W ∘ dW = dW, exactly, and libtorch
-            // creates the gradient tensor as for any other parameter.
-            (ws * dw).sum(Kind::Float).f_backward()?;
+        for (i, row) in dwt.chunks_exact(h).enumerate() {
+            for (o, &v) in row.iter().enumerate() {
+                dw[o * cols + i] = v;
+            }
         }
+        let l1 = &self.obs_enc.l1;
+        let bias = l1
+            .bs
+            .as_ref()
+            .ok_or_else(|| Error::Config("obs_enc.l1 has no bias".into()))?;
+        add_grad(&l1.ws, &dw)?;
+        add_grad(bias, &db)?;
         Ok(())
     }
 
@@ -341,6 +371,30 @@ impl Policy {
         let value = self.critic.forward(&joint).squeeze_dim(1);
         (logits, value)
     }
+}
+
+/// Adds `values` (in the parameter's layout) to the gradient of `param`, as a backward
+/// pass through it would: in place on the host where the gradient is a host tensor;
+/// through libtorch where it is on another device or does not exist yet (then libtorch
+/// creates it as for any other parameter: d/dθ Σ θ ∘ v = v, exactly).
+fn add_grad(param: &Tensor, values: &[f32]) -> Result<()> {
+    let mut grad = param.grad();
+    // SAFETY: the parameter's gradient alone is borrowed, while nothing else runs on it.
+    if let Some(acc) = unsafe { crate::adam::host_f32(&grad) } {
+        for (a, &v) in acc.iter_mut().zip(values) {
+            *a += v;
+        }
+        return Ok(());
+    }
+    let v = Tensor::from_slice(values)
+        .view(param.size().as_slice())
+        .to_device(param.device());
+    if grad.defined() {
+        let _ = tch::no_grad(|| grad.f_add_(&v))?;
+    } else {
+        (param * v).sum(Kind::Float).f_backward()?;
+    }
+    Ok(())
 }
 
 /// libtorch's random generator is one per process: seeding it and drawing from it (a
@@ -364,7 +418,9 @@ pub fn scale_norm(x: &Tensor, r: &Tensor) -> Tensor {
     x / norm * r
 }
 
-/// log π(a|s) and the entropy per row from logits.
+/// log π(a|s) and the entropy per row from logits, in libtorch operators: with
+/// [`crate::ppo::ppo_losses`] the autograd reference of the update's host losses.
+#[cfg(test)]
 pub fn logprob_entropy(logits: &Tensor, actions: &Tensor) -> (Tensor, Tensor) {
     let logp = logits.log_softmax(-1, Kind::Float);
     let lp = logp.gather(1, &actions.unsqueeze(1), false).squeeze_dim(1);

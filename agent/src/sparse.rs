@@ -195,6 +195,24 @@ impl SparseRows {
 /// `wt` the weights input-major (`cols × h`: the transpose of `nn::Linear`'s `[h, cols]`)
 /// and `out` `select.len() × h`. Rows must be in range ([`SparseRows::check_rows`]).
 pub fn gather_sum(x: &SparseRows, select: &[usize], wt: &[f32], h: usize, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::fastnet::has_avx2() {
+        // SAFETY: the CPU has AVX2 (`has_avx2`).
+        return unsafe { gather_sum_avx2(x, select, wt, h, out) };
+    }
+    gather_sum_rows(x, select, wt, h, out)
+}
+
+/// [`gather_sum`] compiled for AVX2: the same operations in the same order (no fused
+/// multiply-add), so the same bits, 8 floats an instruction.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn gather_sum_avx2(x: &SparseRows, select: &[usize], wt: &[f32], h: usize, out: &mut [f32]) {
+    gather_sum_rows(x, select, wt, h, out)
+}
+
+#[inline(always)]
+fn gather_sum_rows(x: &SparseRows, select: &[usize], wt: &[f32], h: usize, out: &mut [f32]) {
     debug_assert_eq!(wt.len(), x.cols * h);
     debug_assert_eq!(out.len(), select.len() * h);
     match h {
@@ -236,6 +254,23 @@ fn gather_fixed<const N: usize>(x: &SparseRows, select: &[usize], wt: &[f32], ou
 /// output (`select.len() × h`) and `dwt` input-major (`cols × h`, as `wt` in
 /// [`gather_sum`]). Rows must be in range ([`SparseRows::check_rows`]).
 pub fn scatter_grad(x: &SparseRows, select: &[usize], g: &[f32], h: usize, dwt: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::fastnet::has_avx2() {
+        // SAFETY: the CPU has AVX2 (`has_avx2`).
+        return unsafe { scatter_grad_avx2(x, select, g, h, dwt) };
+    }
+    scatter_grad_rows(x, select, g, h, dwt)
+}
+
+/// [`scatter_grad`] compiled for AVX2, with the same bits (as [`gather_sum_avx2`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn scatter_grad_avx2(x: &SparseRows, select: &[usize], g: &[f32], h: usize, dwt: &mut [f32]) {
+    scatter_grad_rows(x, select, g, h, dwt)
+}
+
+#[inline(always)]
+fn scatter_grad_rows(x: &SparseRows, select: &[usize], g: &[f32], h: usize, dwt: &mut [f32]) {
     debug_assert_eq!(dwt.len(), x.cols * h);
     debug_assert_eq!(g.len(), select.len() * h);
     match h {
@@ -272,6 +307,40 @@ fn scatter_fixed<const N: usize>(x: &SparseRows, select: &[usize], g: &[f32], dw
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_avx2_and_portable_builds_give_the_same_bits() {
+        // Rows of a dozen entries out of 50, some valued (not one-hot), over h = 32 and 7.
+        let cols = 50;
+        let mut dense = vec![0.0f32; 9 * cols];
+        for (i, x) in dense.iter_mut().enumerate() {
+            if (i * 7919) % 4 == 0 {
+                *x = ((i % 5) as f32 - 1.5) * 0.37;
+            }
+        }
+        let x = SparseRows::from_dense(&dense, cols).unwrap();
+        let select = [0usize, 3, 8, 3];
+        for h in [32usize, 7] {
+            let wt: Vec<f32> = (0..cols * h)
+                .map(|i| ((i * 31 % 97) as f32 - 48.0) / 41.0)
+                .collect();
+            let (mut a, mut b) = (vec![0.0; select.len() * h], vec![0.0; select.len() * h]);
+            gather_sum(&x, &select, &wt, h, &mut a);
+            gather_sum_rows(&x, &select, &wt, h, &mut b);
+            assert_eq!(
+                a.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                b.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            );
+            let (mut da, mut db) = (vec![0.0; cols * h], vec![0.0; cols * h]);
+            scatter_grad(&x, &select, &a, h, &mut da);
+            scatter_grad_rows(&x, &select, &a, h, &mut db);
+            assert_eq!(
+                da.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                db.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            );
+            assert!(da.iter().any(|&v| v != 0.0));
+        }
+    }
 
     #[test]
     fn rows_round_trip_and_keep_values_only_when_needed() {

@@ -122,6 +122,11 @@ pub struct Binaries {
     pub env_server: bus::BuildInfo,
     /// Each agent, in id order (`unknown` where it did not record it).
     pub agents: Vec<bus::BuildInfo>,
+    /// How each agent computed its floats, in id order: its pinned settings, MKL's
+    /// branch and version, libtorch's version and the CPU (`None` where it did not
+    /// record them).
+    #[serde(default)]
+    pub numerics: Vec<Option<protocol::build::Numerics>>,
 }
 
 impl Binaries {
@@ -251,15 +256,19 @@ pub struct FaultsSummary {
 /// The builds the env server and each agent recorded (unknown where one did not).
 fn binaries(cfg: &RunConfig, r: &ServeReport) -> Binaries {
     let eval_only = cfg.steps == 0;
+    let counters: Vec<Option<AgentCounters>> = (0..cfg.agents)
+        .map(|k| AgentCounters::read(&cfg.run_dir.join(format!("agent-{k}")), eval_only))
+        .collect();
     Binaries {
         launcher: cfg.build.clone(),
         env_server: r.build.clone(),
-        agents: (0..cfg.agents)
-            .map(|k| {
-                AgentCounters::read(&cfg.run_dir.join(format!("agent-{k}")), eval_only)
-                    .map(|c| c.build)
-                    .unwrap_or_default()
-            })
+        agents: counters
+            .iter()
+            .map(|c| c.as_ref().map(|c| c.build.clone()).unwrap_or_default())
+            .collect(),
+        numerics: counters
+            .into_iter()
+            .map(|c| c.and_then(|c| c.numerics))
             .collect(),
     }
 }
@@ -505,6 +514,7 @@ mod tests {
             launcher: b("l", Some(false)),
             env_server: b("a", Some(false)),
             agents: vec![b("a", Some(false)), b("a", Some(true))],
+            ..Default::default()
         };
         // One commit: that one, dirty if any process was; the launcher's does not count.
         assert_eq!(x.common(), Some(b("a", Some(true))));

@@ -50,3 +50,34 @@ impl BuildInfo {
 pub fn short(commit: &str) -> &str {
     commit.get(..SHORT).unwrap_or(commit)
 }
+
+/// How a process computed its floats: the settings that pin the code paths libtorch and
+/// MKL would otherwise pick by CPU, and what it ran on. Written by each agent into its
+/// `counters.json`, gathered into `summary.json`.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Numerics {
+    /// `pinned` (the default), `native` (`CLUSTERCOMM_NUMERICS=native`: the machine's
+    /// choices) or `unpinned` (the library in a process that did not pin).
+    pub mode: String,
+    /// Each pinning variable that was set in the process, with its value.
+    pub settings: std::collections::BTreeMap<String, String>,
+    /// MKL's reproducibility branch as MKL reports it (e.g. `AVX2,STRICT`).
+    pub mkl_cbwr: Option<String>,
+    /// MKL's version string.
+    pub mkl_version: Option<String>,
+    /// The libtorch version the binary was built against.
+    pub libtorch_version: Option<String>,
+    /// Whether our own acting passes ran their AVX2 build (the same bits either way).
+    pub simd: Option<bool>,
+    /// The CPU ([`cpu_model`]).
+    pub cpu_model: Option<String>,
+}
+
+/// The CPU's model name, from `/proc/cpuinfo` (`None` where there is none).
+pub fn cpu_model() -> Option<String> {
+    let text = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    text.lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.split_once(':'))
+        .map(|(_, v)| v.trim().to_owned())
+}

@@ -121,6 +121,8 @@ pub struct AgentCounters {
     pub cpu_seconds: Option<f64>,
     /// The build of the agent binary.
     pub build: BuildInfo,
+    /// How it computed its floats (absent in files written before it was recorded).
+    pub numerics: Option<protocol::build::Numerics>,
 }
 
 impl AgentCounters {

@@ -7,12 +7,13 @@
 //!   result and every agent's first and last `metrics.csv` rows (all columns but
 //!   wall-clock timings).
 //!
-//! The values live in `tests/golden/`. A run is deterministic on one machine and one
-//! libtorch (lock-step, seeded environments and learners, one intra-op thread); a change
-//! of libtorch or of the CPU's vector unit may move the floats, and a change that alters
-//! learning on purpose changes them. Then, and only then, record them again with
-//! `CLUSTERCOMM_GOLDEN_RECORD=1 cargo test --release -p e2e --test golden` and say why in
-//! the commit.
+//! The values live in `tests/golden/`. A run is deterministic (lock-step, seeded
+//! environments and learners, one intra-op thread), and with the agents' pinned numerics
+//! the same on every x86-64 CPU with AVX2: a test forces the code paths other CPUs would
+//! take and requires the recorded bits under each. A change of libtorch may move the
+//! floats, and a change that alters learning on purpose changes them. Then, and only
+//! then, record them again with `CLUSTERCOMM_GOLDEN_RECORD=1 cargo test --release -p e2e
+//! --test golden` and say why in the commit.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -284,10 +285,13 @@ fn compare_rows(
     );
 }
 
-#[test]
-fn a_fixed_seed_closedrooms_run_gives_the_recorded_result() {
+/// Runs the golden configuration with `env` added to the launcher's environment (which
+/// its agents inherit) and returns what is recorded of it, after checking that it had no
+/// timing-dependent event and that every agent pinned its numerics (unless `env` turns the
+/// pinning off).
+fn golden_run(tag: &str, env: &[(&str, &str)]) -> serde_json::Value {
     let _heavy = heavy_lock();
-    let scratch = Scratch::new("golden-closedrooms");
+    let scratch = Scratch::new(tag);
     let dir = scratch.join("run");
     let dir_s = dir.display().to_string();
     let args = [
@@ -315,11 +319,14 @@ fn a_fixed_seed_closedrooms_run_gives_the_recorded_result() {
     ];
     let mut cmd = command(&binary("launcher", "CC_LAUNCHER_BIN"));
     cmd.args(args);
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
     let mut child = Child::spawn(cmd, scratch.path(), "golden-up");
     match child.wait_timeout(Duration::from_secs(600)) {
         Some(s) if s.success() => {}
         other => panic!(
-            "`launcher {}` ended with {other:?}:\n{}",
+            "`launcher {}` with {env:?} ended with {other:?}:\n{}",
             args.join(" "),
             child.log_tail(40)
         ),
@@ -335,16 +342,32 @@ fn a_fixed_seed_closedrooms_run_gives_the_recorded_result() {
             "{counter} make a run depend on timing: the golden run needs none"
         );
     }
-    let eval = summary.get("eval").cloned().expect("summary.json has eval");
+    let native = env
+        .iter()
+        .any(|(k, v)| *k == "CLUSTERCOMM_NUMERICS" && *v == "native");
     let mut agents = serde_json::Map::new();
     for k in 0..2 {
         let name = format!("agent-{k}");
+        let counters = read_json(&dir.join(&name).join("counters.json"));
+        let mode = counters.pointer("/numerics/mode").and_then(|m| m.as_str());
+        let want = if native { "native" } else { "pinned" };
+        assert_eq!(mode, Some(want), "{name}'s numerics with {env:?}");
+        if !native {
+            assert_eq!(
+                counters
+                    .pointer("/numerics/mkl_cbwr")
+                    .and_then(|m| m.as_str()),
+                Some("COMPATIBLE,STRICT"),
+                "{name}: MKL reports the pinned branch"
+            );
+        }
         agents.insert(
             name.clone(),
             first_and_last_rows(&dir.join(&name).join("metrics.csv")),
         );
     }
-    let actual = serde_json::json!({
+    let eval = summary.get("eval").cloned().expect("summary.json has eval");
+    serde_json::json!({
         "env_steps": summary.get("env_steps"),
         "eval": {
             "episodes": eval.get("episodes"),
@@ -353,24 +376,58 @@ fn a_fixed_seed_closedrooms_run_gives_the_recorded_result() {
             "mean_steps": eval.get("mean_steps"),
         },
         "agents": agents,
-    });
-    check_or_record("closedrooms-seed7.json", &actual, |recorded| {
+    })
+}
+
+/// Asserts that a golden run's values are the recorded ones.
+fn assert_recorded(actual: &serde_json::Value, recorded: &serde_json::Value, how: &str) {
+    assert_eq!(
+        actual["env_steps"], recorded["env_steps"],
+        "{how}: env steps changed"
+    );
+    for field in ["episodes", "mean_reward", "success_rate", "mean_steps"] {
         assert_eq!(
-            actual["env_steps"], recorded["env_steps"],
-            "env steps changed"
+            actual["eval"][field], recorded["eval"][field],
+            "{how}: the evaluation's {field} changed"
         );
-        for field in ["episodes", "mean_reward", "success_rate", "mean_steps"] {
-            assert_eq!(
-                actual["eval"][field], recorded["eval"][field],
-                "the evaluation's {field} changed"
-            );
-        }
-        for k in 0..2 {
-            let name = format!("agent-{k}");
-            let (a, r) = (&actual["agents"][&name], &recorded["agents"][&name]);
-            assert_eq!(a["rows"], r["rows"], "{name}: number of updates changed");
-            compare_rows(&name, "first", &a["first"], &r["first"]);
-            compare_rows(&name, "last", &a["last"], &r["last"]);
-        }
+    }
+    for k in 0..2 {
+        let name = format!("agent-{k}");
+        let (a, r) = (&actual["agents"][&name], &recorded["agents"][&name]);
+        assert_eq!(
+            a["rows"], r["rows"],
+            "{how}: {name}: number of updates changed"
+        );
+        compare_rows(&format!("{how}: {name}"), "first", &a["first"], &r["first"]);
+        compare_rows(&format!("{how}: {name}"), "last", &a["last"], &r["last"]);
+    }
+}
+
+#[test]
+fn a_fixed_seed_closedrooms_run_gives_the_recorded_result() {
+    let actual = golden_run("golden-closedrooms", &[]);
+    check_or_record("closedrooms-seed7.json", &actual, |recorded| {
+        assert_recorded(&actual, recorded, "the machine's own paths");
     });
+}
+
+/// The code paths another CPU would take, forced here: MKL's other branches, libtorch's
+/// other vector widths (whichever this CPU has; one it lacks falls back to the widest it
+/// has), and our own passes without AVX2. The pinned numerics must give the recorded bits
+/// under every one of them, which is what makes the record hold on other machines.
+#[test]
+fn the_golden_run_gives_the_same_bits_on_every_code_path_forced_here() {
+    if recording() {
+        return;
+    }
+    let recorded = read_json(&golden_dir().join("closedrooms-seed7.json"));
+    let paths: [&[(&str, &str)]; 3] = [
+        &[("MKL_CBWR", "AUTO"), ("ATEN_CPU_CAPABILITY", "default")],
+        &[("MKL_CBWR", "AVX512"), ("ATEN_CPU_CAPABILITY", "avx512")],
+        &[("CLUSTERCOMM_SIMD", "off")],
+    ];
+    for (i, env) in paths.into_iter().enumerate() {
+        let actual = golden_run(&format!("golden-path-{i}"), env);
+        assert_recorded(&actual, &recorded, &format!("forced {env:?}"));
+    }
 }

@@ -606,6 +606,7 @@ impl Node {
             peak_rss_mb: runfiles::peak_rss_kb().map(|kb| kb as f64 / 1024.0),
             cpu_seconds: runfiles::cpu_seconds(),
             build: bus::build_info::current(),
+            numerics: Some(crate::numerics::describe(self.learner.simd())),
         }
         .write(&self.run_dir)?;
         Ok(())
