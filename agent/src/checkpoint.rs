@@ -128,6 +128,20 @@ pub fn load_to_resume(dir: &Path, trains: bool) -> Result<Option<Loaded>> {
     }
 }
 
+/// Loads exactly the checkpoint `name` (a `ckpt-<update>` folder) of `dir`: an error
+/// that names the file when it cannot be read, never an older one instead.
+pub fn load_exact(dir: &Path, name: &str) -> Result<Loaded> {
+    if !name.starts_with(CHECKPOINT_PREFIX) || name.contains(['/', '\\']) {
+        return Err(Error::Checkpoint(format!(
+            "--checkpoint {name}: expected the name of a checkpoint folder in {} ({CHECKPOINT_PREFIX}<update>)",
+            dir.display()
+        )));
+    }
+    let path = dir.join(name);
+    let (tensors, state) = read_one(&path)?;
+    Ok((path, tensors, state))
+}
+
 /// Loads the newest readable checkpoint in `dir`; `Ok(None)` when there is none.
 pub fn load(dir: &Path) -> Result<Option<Loaded>> {
     let mut candidates = Vec::new();
@@ -182,5 +196,15 @@ mod tests {
             msg.contains(&ckpt.join(STATE).display().to_string()),
             "{msg}"
         );
+        // Named exactly, it is an error of its own, with the file; so is a path.
+        let msg = load_exact(dir.path(), "ckpt-00000003")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains(&ckpt.join(STATE).display().to_string()),
+            "{msg}"
+        );
+        let msg = load_exact(dir.path(), "../x").unwrap_err().to_string();
+        assert!(msg.contains("--checkpoint"), "{msg}");
     }
 }

@@ -7,6 +7,7 @@
 //! a shortcut around the bus: the children talk only over zenoh.
 
 pub mod bench;
+pub mod checkpoints;
 pub mod child;
 pub mod cli;
 pub mod experiment;

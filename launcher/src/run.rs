@@ -64,6 +64,10 @@ pub struct RunConfig {
     /// with the first `start` of them. `None`: a fixed team of `agents`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub open_team: Option<OpenTeam>,
+    /// The checkpoint each agent resumes from, by id (`--checkpoint`): an evaluation's,
+    /// checked before it started. Empty: each agent's newest readable one.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub checkpoints: Vec<crate::checkpoints::CheckpointUsed>,
 }
 
 /// How an open team starts and grows.
@@ -441,6 +445,9 @@ pub fn launch(
         ];
         if cfg.resume {
             a.push("--resume".into());
+            if let Some(c) = cfg.checkpoints.get(k) {
+                a.push(format!("--checkpoint={}", c.name()));
+            }
         }
         a.extend(cfg.agent_args.iter().cloned());
         a.extend(cfg.faults.agent_args(k));

@@ -76,6 +76,11 @@ pub struct Summary {
     /// and after each is in `faults.cost`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub membership: Option<Membership>,
+    /// An evaluation's: the checkpoint each agent was evaluated from (its folder, update,
+    /// env step and file hashes, and any newer one passed over with
+    /// `--allow-older-checkpoint`); empty after training.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub checkpoints: Vec<crate::checkpoints::CheckpointUsed>,
 }
 
 /// One process's CPU time and memory over a run.
@@ -414,6 +419,7 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
             peak_rss_mb: r.peak_rss_kb as f64 / 1024.0,
         }),
         membership: r.membership.clone(),
+        checkpoints: cfg.checkpoints.clone(),
     };
     let mut s = s;
     let binaries = binaries(cfg, &r);
@@ -495,6 +501,7 @@ mod tests {
             binaries: None,
             env_server: None,
             membership: None,
+            checkpoints: Vec::new(),
         };
         assert_eq!(
             table(&s),

@@ -1,7 +1,8 @@
 //! The run folder and the launcher's own death, as a user meets them: the children of a
 //! `launcher up` die with it; a copied or moved run folder is evaluated from its own
 //! files; a folder has one writer, and a trained run is not overwritten by accident; a
-//! user error is one message, and what a killed writer left is cleaned up.
+//! user error is one message, and what a killed writer left is cleaned up; an evaluation
+//! names the checkpoints it read and refuses a damaged newest one.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -316,6 +317,128 @@ fn temporary_checkpoint_folders_of_a_killed_writer_go_at_the_next_start() {
         "{} is still there",
         latest_tmp.display()
     );
+}
+
+/// `sha256sum path`.
+fn sha256(path: &Path) -> String {
+    let out = std::process::Command::new("sha256sum")
+        .arg(path)
+        .output()
+        .expect("sha256sum");
+    String::from_utf8_lossy(&out.stdout)
+        .split_whitespace()
+        .next()
+        .expect("a hash")
+        .to_owned()
+}
+
+#[test]
+fn an_evaluation_names_its_checkpoints_and_refuses_a_damaged_newest() {
+    let _heavy = heavy_lock();
+    let scratch = Scratch::new("eval-checkpoints");
+    let run = scratch.join("run");
+    // Three updates, a checkpoint after each: the two newest are kept.
+    let mut cmd = command(&launcher_bin());
+    cmd.args([
+        "up",
+        "--env",
+        "closedrooms",
+        "--steps",
+        "1536",
+        "--eval-episodes",
+        "20",
+    ])
+    .args(["--agent-arg=--checkpoint-every=1", "--quiet", "--run-dir"])
+    .arg(&run)
+    .env("RUST_BACKTRACE", "0");
+    Child::spawn(cmd, scratch.path(), "up").expect_success(RUN_TIMEOUT);
+    let run_s = run.display().to_string();
+    let r = launcher(
+        &["eval", &run_s, "--episodes", "20"],
+        scratch.path(),
+        "eval",
+        RUN_TIMEOUT,
+    );
+    assert!(r.status.success(), "eval failed\n{}", r.stderr);
+    let evals = subdirs(&run, "eval-");
+    assert_eq!(evals.len(), 1);
+    let s = read_json(&evals[0].join("summary.json"));
+    let used = s["checkpoints"]
+        .as_array()
+        .expect("summary.json names the checkpoints");
+    assert_eq!(used.len(), 2, "{used:?}");
+    for (k, c) in used.iter().enumerate() {
+        let newest = "ckpt-00000003";
+        let folder = run.join(format!("agent-{k}/checkpoints/{newest}"));
+        assert_eq!(c["agent"], k as u64);
+        assert_eq!(c["path"], format!("agent-{k}/checkpoints/{newest}"));
+        assert_eq!(c["update"], 3);
+        let state = read_json(&folder.join("state.json"));
+        assert_eq!(c["env_step"], state["learner"]["global_step"]);
+        assert!(json_u64(c, "/env_step") >= 1536, "{c}");
+        assert_eq!(
+            c["tensors_sha256"],
+            sha256(&folder.join("tensors.safetensors"))
+        );
+        assert_eq!(c["state_sha256"], sha256(&folder.join("state.json")));
+        assert!(c.get("skipped").is_none(), "{c}");
+    }
+    // agent 1's newest checkpoint cut in half: refused, naming the file, before anything
+    // starts.
+    let t = run.join("agent-1/checkpoints/ckpt-00000003/tensors.safetensors");
+    let bytes = std::fs::read(&t).expect("tensors");
+    std::fs::write(&t, &bytes[..bytes.len() / 2]).expect("cutting a checkpoint");
+    let r = launcher(
+        &["eval", &run_s, "--episodes", "20"],
+        scratch.path(),
+        "refused",
+        RUN_TIMEOUT,
+    );
+    assert!(
+        !r.status.success(),
+        "a damaged newest checkpoint was evaluated"
+    );
+    assert!(r.stderr.contains(&t.display().to_string()), "{}", r.stderr);
+    assert!(
+        r.stderr.contains("--allow-older-checkpoint"),
+        "{}",
+        r.stderr
+    );
+    assert_eq!(
+        subdirs(&run, "eval-").len(),
+        1,
+        "a refused evaluation made a folder"
+    );
+    // Allowed, the older one is evaluated, printed and recorded.
+    let args = [
+        "eval",
+        &run_s,
+        "--episodes",
+        "20",
+        "--allow-older-checkpoint",
+    ];
+    let r = launcher(&args, scratch.path(), "older", RUN_TIMEOUT);
+    assert!(
+        r.status.success(),
+        "eval --allow-older-checkpoint failed\n{}",
+        r.stderr
+    );
+    assert!(
+        r.stderr
+            .contains("passing over agent-1/checkpoints/ckpt-00000003"),
+        "{}",
+        r.stderr
+    );
+    let newer = subdirs(&run, "eval-")
+        .into_iter()
+        .find(|d| d != &evals[0])
+        .expect("a second evaluation folder");
+    let s = read_json(&newer.join("summary.json"));
+    let c = &s["checkpoints"][1];
+    assert_eq!(c["path"], "agent-1/checkpoints/ckpt-00000002");
+    assert_eq!(c["update"], 2);
+    assert_eq!(c["skipped"][0]["path"], "agent-1/checkpoints/ckpt-00000003");
+    assert_eq!(s["checkpoints"][0]["update"], 3, "agent 0 keeps its newest");
 }
 
 /// The pids of the processes whose command line holds `needle` (this test's own

@@ -47,6 +47,11 @@ pub struct Args {
     /// Resume from the newest checkpoint in the run folder.
     #[arg(long)]
     pub resume: bool,
+    /// With --resume: go on from exactly this checkpoint of the run folder's
+    /// checkpoints/ (e.g. ckpt-00000012), an error naming the file if it cannot be read
+    /// [default: the newest readable one]. `launcher eval` names the one it checked.
+    #[arg(long, value_name = "NAME", requires = "resume")]
+    pub checkpoint: Option<String>,
     /// Start from a teammate's newest checkpoint in DIR (its run folder or its
     /// checkpoints folder): its weights, Adam moments and codebook, with this agent's own
     /// counters and randomness. For an agent that joins a running team; with --resume,
@@ -136,6 +141,9 @@ pub struct NodeConfig {
     pub run_dir: PathBuf,
     /// Resume from the newest checkpoint in `run_dir`.
     pub resume: bool,
+    /// With `resume`, exactly this checkpoint folder of `run_dir/checkpoints` (the one
+    /// an evaluation names in its summary), not the newest readable one.
+    pub checkpoint: Option<String>,
     /// Otherwise start from a teammate's newest checkpoint in this folder.
     pub init_from: Option<PathBuf>,
     /// Seed of this agent's randomness (the id is added).
@@ -171,6 +179,7 @@ impl Args {
                 .clone()
                 .unwrap_or_else(|| PathBuf::from(format!("agent-{}", self.id))),
             resume: self.resume,
+            checkpoint: self.checkpoint.clone(),
             init_from: self.init_from.clone(),
             seed: self.seed,
             msg_deadline: Duration::from_millis(self.msg_deadline_ms),

@@ -254,8 +254,11 @@ fn check_fits(
 fn resume(cfg: &NodeConfig, learner: &mut Learner, info: &RunInfo) -> Result<bool> {
     let me = cfg.id;
     let ckpt_dir = cfg.run_dir.join(protocol::layout::CHECKPOINTS);
-    let Some((path, tensors, state)) = checkpoint::load_to_resume(&ckpt_dir, info.train_steps > 0)?
-    else {
+    let loaded = match &cfg.checkpoint {
+        Some(name) => Some(checkpoint::load_exact(&ckpt_dir, name)?),
+        None => checkpoint::load_to_resume(&ckpt_dir, info.train_steps > 0)?,
+    };
+    let Some((path, tensors, state)) = loaded else {
         tracing::info!(agent = me, dir = %ckpt_dir.display(), "no checkpoint to resume from; starting fresh");
         return Ok(false);
     };
@@ -263,11 +266,17 @@ fn resume(cfg: &NodeConfig, learner: &mut Learner, info: &RunInfo) -> Result<boo
     learner
         .restore(&tensors, state.learner)
         .map_err(|e| Error::Checkpoint(format!("resuming from {}: {e}", path.display())))?;
-    let dropped = MetricsWriter::drop_rows_after(
-        &cfg.run_dir.join("metrics.csv"),
-        "update",
-        learner.updates() as f64,
-    )?;
+    // Training goes on from here: rows written after this checkpoint are redone. An
+    // evaluation (of an older checkpoint, maybe) leaves the run's rows alone.
+    let dropped = if info.train_steps > 0 {
+        MetricsWriter::drop_rows_after(
+            &cfg.run_dir.join("metrics.csv"),
+            "update",
+            learner.updates() as f64,
+        )?
+    } else {
+        0
+    };
     tracing::info!(agent = me, path = %path.display(), update = learner.updates(), dropped_metrics_rows = dropped, "resumed");
     Ok(true)
 }

@@ -43,6 +43,7 @@ fn run_config(ctx: &Ctx, name: &str, agents: usize, copies: usize) -> Result<Run
         faults: Default::default(),
         build: bus::build_info::current(),
         open_team: None,
+        checkpoints: Vec::new(),
     })
 }
 

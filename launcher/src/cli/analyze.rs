@@ -20,6 +20,8 @@ pub(super) struct AnalyzeArgs {
     /// Folder of the env-server and agent binaries [default: the launcher's own folder].
     #[arg(long)]
     bin_dir: Option<PathBuf>,
+    #[command(flatten)]
+    checkpoint: super::eval::CheckpointArgs,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -35,6 +37,7 @@ pub(super) fn analyze(a: AnalyzeArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         quiet: a.quiet,
         prefix: "analysis",
         copies: None,
+        allow_older: a.checkpoint.allow_older_checkpoint,
     };
     let (trained, dir) = run.recording(&a.run_dir, "--record-truth", "truth.csv")?;
     let s = run.run_in(&trained, &dir, cancel)?;

@@ -22,9 +22,20 @@ pub(super) struct EvalArgs {
     /// Folder of the env-server and agent binaries [default: the launcher's own folder].
     #[arg(long)]
     bin_dir: Option<PathBuf>,
+    #[command(flatten)]
+    checkpoint: CheckpointArgs,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+}
+
+/// Which checkpoints an evaluation reads.
+#[derive(clap::Args, Clone, Copy, Default)]
+pub(super) struct CheckpointArgs {
+    /// Where an agent's newest checkpoint cannot be read, evaluate its newest readable one
+    /// (printed, and named in summary.json) instead of refusing.
+    #[arg(long)]
+    pub(super) allow_older_checkpoint: bool,
 }
 
 pub(super) fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
@@ -37,6 +48,7 @@ pub(super) fn eval(a: EvalArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         quiet: a.quiet || a.json,
         prefix: "eval",
         copies: None,
+        allow_older: a.checkpoint.allow_older_checkpoint,
     };
     let (_, s) = run.run(&a.run_dir, cancel)?;
     let e = s
@@ -66,6 +78,8 @@ pub(super) struct EvalRun {
     pub(super) prefix: &'static str,
     /// Env copies B [default: the run's].
     pub(super) copies: Option<usize>,
+    /// Evaluate an agent's newest readable checkpoint where its newest cannot be read.
+    pub(super) allow_older: bool,
 }
 
 impl EvalRun {
@@ -108,7 +122,7 @@ impl EvalRun {
     /// that nothing is created for a run that cannot).
     pub(super) fn trained(&self, run_dir: &Path) -> Result<RunConfig> {
         let path = run_dir.join("config.json");
-        let trained = RunConfig::read(run_dir).with_context(|| {
+        let mut trained = RunConfig::read(run_dir).with_context(|| {
             format!(
                 "reading {}: is {} a run folder of `launcher up`?",
                 path.display(),
@@ -143,6 +157,18 @@ impl EvalRun {
                 _ => "launcher eval",
             },
         )?);
+        // Which checkpoint each agent evaluates, named to it: the newest, whole.
+        trained.checkpoints = (0..trained.agents)
+            .map(|k| crate::checkpoints::pick(&trained.run_dir, k, self.allow_older))
+            .collect::<Result<_>>()?;
+        for c in &trained.checkpoints {
+            for s in &c.skipped {
+                eprintln!(
+                    "{}: agent {}: passing over {} ({}); evaluating {} (update {})",
+                    self.prefix, c.agent, s.path, s.error, c.path, c.update
+                );
+            }
+        }
         Ok(trained)
     }
 

@@ -21,6 +21,8 @@ pub(super) struct ReplayArgs {
     /// Folder of the env-server and agent binaries [default: the launcher's own folder].
     #[arg(long)]
     bin_dir: Option<PathBuf>,
+    #[command(flatten)]
+    checkpoint: super::eval::CheckpointArgs,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -37,6 +39,7 @@ pub(super) fn replay(a: ReplayArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         prefix: "replay",
         // One copy: copy 0, the one recorded, plays every episode.
         copies: Some(1),
+        allow_older: a.checkpoint.allow_older_checkpoint,
     };
     let (trained, dir) = run.recording(&a.run_dir, "--record-frames", "frames.jsonl")?;
     let frames_file = dir.join("frames.jsonl");

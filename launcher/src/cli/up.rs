@@ -263,6 +263,7 @@ pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         faults,
         build: bus::build_info::current(),
         open_team,
+        checkpoints: Vec::new(),
     };
     // A configuration error is found before the folder is made; then the folder is
     // this launcher's alone until it exits.
