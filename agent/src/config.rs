@@ -300,9 +300,10 @@ impl AgentConfig {
                 } else if crowded {
                     0.05
                 } else if env == "closedrooms" {
-                    // Measured: with 0.01 one seed in five lets the listener's entropy collapse
-                    // onto "go to a random corner" before the speaker's codebook separates the
-                    // four goals (0.47 success); 0.03 solved seeds 0–6.
+                    // Tuning seeds 100–129, ClusterComm, commit 154e22e: with 0.01 four of
+                    // 30 let the listener's entropy collapse onto "go to a random corner"
+                    // before the speaker's codebook separates the four goals (0.50–0.52
+                    // success); with 0.03 all 30 reach ≥ 0.999 (docs/RESULTS.md, Tuning).
                     0.03
                 } else if small {
                     0.01
