@@ -637,7 +637,7 @@ impl Figure for UsageFigure<'_> {
     }
 }
 
-/// Writes `analysis.md`, `analysis.json`, `mi.png/svg` and `usage.png/svg` into `dir`;
+/// Writes `analysis.md`, `analysis.json`, `mi.svg` and `usage.svg` into `dir`;
 /// returns the files written.
 pub fn write_analysis(dir: &Path, a: &Analysis, samples: &Samples) -> Result<Vec<PathBuf>> {
     let mut files = Vec::new();
@@ -647,17 +647,16 @@ pub fn write_analysis(dir: &Path, a: &Analysis, samples: &Samples) -> Result<Vec
     write_atomic(&json, serde_json::to_string_pretty(a)?.as_bytes())?;
     files.extend([md, json]);
     if !a.agents.is_empty() {
-        let (png, svg) = (dir.join("mi.png"), dir.join("mi.svg"));
+        let svg = dir.join("mi.svg");
         let width = (300 + 180 * a.agents.len() * a.variables.len().max(1)) as u32;
-        render_figure(&MiFigure(a), (width.max(1000), 700), &png, &svg)?;
-        let (upng, usvg) = (dir.join("usage.png"), dir.join("usage.svg"));
+        render_figure(&MiFigure(a), (width.max(1000), 700), &svg)?;
+        let usvg = dir.join("usage.svg");
         render_figure(
             &UsageFigure(a),
             ((600 * a.agents.len()).max(800) as u32, 500),
-            &upng,
             &usvg,
         )?;
-        files.extend([png, svg, upng, usvg]);
+        files.extend([svg, usvg]);
     }
     Ok(files)
 }
@@ -715,7 +714,11 @@ mod tests {
         let md = analysis_markdown(&an, &s);
         assert!(md.contains("| 3.1 | 2 | 0.00 | 1.00 |"), "{md}");
         let files = write_analysis(p, &an, &s).unwrap();
-        assert_eq!(files.len(), 6);
+        let names: Vec<_> = files.iter().filter_map(|f| f.file_name()).collect();
+        assert_eq!(
+            names,
+            ["analysis.md", "analysis.json", "mi.svg", "usage.svg"]
+        );
     }
 
     #[test]

@@ -330,7 +330,7 @@ impl Figure for FrontierFigure<'_> {
     }
 }
 
-/// Writes `frontier.md`, `frontier.csv` and `frontier-<env>.png/svg` into `out`; returns
+/// Writes `frontier.md`, `frontier.csv` and `frontier-<env>.svg` into `out`; returns
 /// the files written (none when no run has a point).
 pub fn write_frontier(out: &Path, runs: &[RunRecord]) -> Result<Vec<PathBuf>> {
     let points = frontier_points(runs);
@@ -353,10 +353,9 @@ pub fn write_frontier(out: &Path, runs: &[RunRecord]) -> Result<Vec<PathBuf>> {
             ),
             points: points.iter().filter(|p| p.env == env).collect(),
         };
-        let png = out.join(format!("frontier-{}.png", env_dir(env)));
         let svg = out.join(format!("frontier-{}.svg", env_dir(env)));
-        render_figure(&fig, (1400, 800), &png, &svg)?;
-        written.extend([png, svg]);
+        render_figure(&fig, (1400, 800), &svg)?;
+        written.push(svg);
     }
     Ok(written)
 }
@@ -468,12 +467,7 @@ mod tests {
             .collect();
         assert_eq!(
             names,
-            [
-                "frontier.md",
-                "frontier.csv",
-                "frontier-closedrooms.png",
-                "frontier-closedrooms.svg"
-            ]
+            ["frontier.md", "frontier.csv", "frontier-closedrooms.svg"]
         );
         assert!(std::fs::metadata(&files[2]).unwrap().len() > 10_000);
     }

@@ -10,7 +10,7 @@
 //!   the env server's `episodes.csv` (training episodes only);
 //! - [`agent_metrics`]: message entropy, index churn and bytes per env step from each
 //!   agent's `metrics.csv`;
-//! - [`plot_curves`], [`plot_metrics`]: PNG and SVG figures (mean over seeds on a common
+//! - [`plot_curves`], [`plot_metrics`]: SVG figures (mean over seeds on a common
 //!   grid, ± std band), drawn with `plotters` and an embedded DejaVu Sans font;
 //! - [`mixed_cells`]: the cells whose runs were built from more than one commit, which
 //!   [`write_all`] refuses to aggregate unless told to;
@@ -299,8 +299,9 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 /// Writes the whole report of an experiment into `out`: `results.md`, `results.csv`,
-/// `results.json` (atomically), and per environment `curves-<env-dir>.png/.svg`
-/// ([`plot_curves`]) and `metrics-<env-dir>.png/.svg` ([`plot_metrics`]). Returns the
+/// `results.json` (atomically), `improvement.svg` ([`plot_improvement`]), and per
+/// environment `curves-<env-dir>.svg` ([`plot_curves`]) and `metrics-<env-dir>.svg`
+/// ([`plot_metrics`]); figures as SVG only, no bitmap copies. Returns the
 /// paths written.
 ///
 /// A cell whose runs were built from different commits ([`mixed_cells`]) is an error
@@ -328,10 +329,9 @@ pub fn write_all(out: &Path, runs: &[RunRecord], allow_mixed: bool) -> Result<Ve
 
     let pairs = improvements(runs);
     if !pairs.is_empty() {
-        let png = out.join("improvement.png");
         let svg = out.join("improvement.svg");
-        plot_improvement(&pairs, &png, &svg)?;
-        written.extend([png, svg]);
+        plot_improvement(&pairs, &svg)?;
+        written.push(svg);
     }
     for t in tables(runs) {
         let dir = env_dir(t.env);
@@ -370,21 +370,18 @@ pub fn write_all(out: &Path, runs: &[RunRecord], allow_mixed: bool) -> Result<Ve
             }
         }
         if !curves.is_empty() {
-            let png = out.join(format!("curves-{dir}.png"));
             let svg = out.join(format!("curves-{dir}.svg"));
-            plot_curves(&format!("{heading}: training"), &curves, &png, &svg)?;
-            written.extend([png, svg]);
+            plot_curves(&format!("{heading}: training"), &curves, &svg)?;
+            written.push(svg);
         }
         if !metric_panels(&metrics).is_empty() {
-            let png = out.join(format!("metrics-{dir}.png"));
             let svg = out.join(format!("metrics-{dir}.svg"));
             plot_metrics(
                 &format!("{heading}: communication (mean ± std over agents and seeds)"),
                 &metrics,
-                &png,
                 &svg,
             )?;
-            written.extend([png, svg]);
+            written.push(svg);
         }
     }
     Ok(written)

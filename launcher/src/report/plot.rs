@@ -1,5 +1,7 @@
-//! Figures: training curves, agent metrics and probability of improvement, as PNG and
-//! SVG (plotters, with an embedded font).
+//! Figures: training curves, agent metrics and probability of improvement, as SVG
+//! (plotters, with an embedded font for the layout). One vector format only: it is what
+//! the docs link and what `--report-only` rebuilds from the records, so no bitmap copy
+//! of a figure is written (or committed); any SVG converter makes one where needed.
 
 use super::*;
 
@@ -254,20 +256,7 @@ pub(super) fn draw_figure<DB: DrawingBackend>(
     Ok(())
 }
 
-/// `a/b.png` → `a/b.tmp.png` (the bitmap backend picks the format from the extension).
-pub(super) fn tmp_path(path: &Path) -> PathBuf {
-    let stem = path
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let name = match path.extension() {
-        Some(ext) => format!("{stem}.tmp.{}", ext.to_string_lossy()),
-        None => format!("{stem}.tmp"),
-    };
-    path.with_file_name(name)
-}
-
-/// Something drawn into a PNG and an SVG by [`render_figure`].
+/// Something drawn into an SVG by [`render_figure`].
 pub(super) trait Figure {
     fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<()>;
 }
@@ -290,7 +279,6 @@ pub(super) fn render(
     panels: &[Panel],
     cols: usize,
     size: (u32, u32),
-    png: &Path,
     svg: &Path,
 ) -> Result<()> {
     render_figure(
@@ -300,33 +288,15 @@ pub(super) fn render(
             cols,
         },
         size,
-        png,
         svg,
     )
 }
 
-/// Draws `fig` into `png` and `svg` (each written atomically; the folders are created).
-pub(super) fn render_figure(
-    fig: &impl Figure,
-    size: (u32, u32),
-    png: &Path,
-    svg: &Path,
-) -> Result<()> {
+/// Draws `fig` into `svg` (written atomically; its folder is created).
+pub(super) fn render_figure(fig: &impl Figure, size: (u32, u32), svg: &Path) -> Result<()> {
     ensure_font()?;
-    for p in [png, svg] {
-        if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        }
-    }
-    let tmp = tmp_path(png);
-    let drawn = fig
-        .draw(BitMapBackend::new(&tmp, size).into_drawing_area())
-        .and_then(|()| {
-            std::fs::rename(&tmp, png).with_context(|| format!("writing {}", png.display()))
-        });
-    if let Err(e) = drawn {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e.context(format!("drawing {}", png.display())));
+    if let Some(dir) = svg.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let mut text = String::new();
     fig.draw(SVGBackend::with_string(&mut text, size).into_drawing_area())
@@ -420,25 +390,23 @@ impl Figure for ImprovementFigure<'_> {
     }
 }
 
-/// Draws [`improvements`] as one figure (rows top to bottom in the given order), PNG and
-/// SVG; fails when there is nothing to compare.
-pub fn plot_improvement(items: &[Improvement], png: &Path, svg: &Path) -> Result<()> {
+/// Draws [`improvements`] as one SVG figure (rows top to bottom in the given order);
+/// fails when there is nothing to compare.
+pub fn plot_improvement(items: &[Improvement], svg: &Path) -> Result<()> {
     if items.is_empty() {
         bail!("no environment has both sides of a comparison to plot");
     }
     let height = 160 + 60 * items.len() as u32;
-    render_figure(&ImprovementFigure(items), (1500, height), png, svg)
+    render_figure(&ImprovementFigure(items), (1500, height), svg)
 }
 
 /// Draws the training curves of one environment: success rate (left, with the legend)
 /// and mean return (right) against training env steps, one line per method (the
 /// paper's names via [`method_name`], with the number of seeds) = the mean over its seeds on a common grid
-/// ([`mean_band`]), with a shaded ± std band. Writes a 1600×800 PNG and an SVG (each
-/// atomically). Fails when no method has a single point.
+/// ([`mean_band`]), with a shaded ± std band. Writes a 1600×800 SVG (atomically). Fails when no method has a single point.
 pub fn plot_curves(
     title: &str,
     series: &[(String, Vec<Vec<CurvePoint>>)],
-    png: &Path,
     svg: &Path,
 ) -> Result<()> {
     let band = |f: fn(&CurvePoint) -> f64| -> Vec<Line> {
@@ -486,7 +454,7 @@ pub fn plot_curves(
             legend: false,
         },
     ];
-    render(title, &panels, 2, (1600, 800), png, svg)
+    render(title, &panels, 2, (1600, 800), svg)
 }
 
 /// Draws the communication metrics of one environment from the agents' `metrics.csv`,
@@ -494,13 +462,8 @@ pub fn plot_curves(
 /// a ± std band (say so in `title`; [`write_all`] does): message entropy (bits), index churn, and bytes per agent per env step
 /// on the discrete and on the latent topic. A panel without data (e.g. every method
 /// NoComm) is left out, and so is a method whose bytes on a topic are all zero (it does
-/// not use that topic). Writes a PNG and an SVG; fails when no panel has data.
-pub fn plot_metrics(
-    title: &str,
-    series: &[(String, Vec<AgentMetrics>)],
-    png: &Path,
-    svg: &Path,
-) -> Result<()> {
+/// not use that topic). Writes an SVG; fails when no panel has data.
+pub fn plot_metrics(title: &str, series: &[(String, Vec<AgentMetrics>)], svg: &Path) -> Result<()> {
     let panels = metric_panels(series);
     if panels.is_empty() {
         bail!("nothing to plot for {title}: no agent metrics with communication data");
@@ -510,7 +473,7 @@ pub fn plot_metrics(
     } else {
         (1600, 650)
     };
-    render(title, &panels, 2, size, png, svg)
+    render(title, &panels, 2, size, svg)
 }
 
 pub(super) fn metric_panels(series: &[(String, Vec<AgentMetrics>)]) -> Vec<Panel> {

@@ -575,7 +575,7 @@ fn synthetic_curve(seed: u64, speed: f64) -> Vec<CurvePoint> {
 }
 
 #[test]
-fn plot_curves_writes_a_png_that_decodes_and_an_svg_with_the_legend() {
+fn plot_curves_writes_one_svg_with_the_lines_and_the_legend_and_no_png() {
     let dir = tempfile::tempdir().unwrap();
     let series: Vec<(String, Vec<Vec<CurvePoint>>)> =
         [("none", 30000.0), ("cluster", 8000.0), ("latent", 6000.0)]
@@ -589,23 +589,19 @@ fn plot_curves_writes_a_png_that_decodes_and_an_svg_with_the_legend() {
                 )
             })
             .collect();
-    let png = dir.path().join("sub/curves-closedrooms.png");
     let svg = dir.path().join("sub/curves-closedrooms.svg");
-    plot_curves("ClosedRooms: training", &series, &png, &svg).unwrap();
-    let decoder = png::Decoder::new(std::fs::File::open(&png).unwrap());
-    let mut reader = decoder.read_info().unwrap();
-    let mut buf = vec![0; reader.output_buffer_size()];
-    let info = reader.next_frame(&mut buf).unwrap();
-    assert_eq!((info.width, info.height), (1600, 800));
-    let px = &buf[..info.buffer_size()];
-    let channels = info.line_size / info.width as usize;
-    // The lines are drawn: ClusterComm's red appears.
-    let red = px
-        .chunks(channels)
-        .filter(|p| p[0] == 214 && p[1] == 39 && p[2] == 40)
-        .count();
-    assert!(red > 500, "{red} red pixels");
+    plot_curves("ClosedRooms: training", &series, &svg).unwrap();
     let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(
+        text.starts_with("<svg") && text.contains("width=\"1600\""),
+        "{}",
+        &text[..200]
+    );
+    // The lines are drawn: ClusterComm's red (214, 39, 40) appears.
+    assert!(
+        text.to_ascii_uppercase().matches("#D62728").count() > 2,
+        "no ClusterComm line"
+    );
     for s in [
         "NoComm (3 seeds)",
         "ClusterComm (3 seeds)",
@@ -616,15 +612,15 @@ fn plot_curves_writes_a_png_that_decodes_and_an_svg_with_the_legend() {
     ] {
         assert!(text.contains(s), "svg lacks {s}");
     }
-    // No temp file is left behind.
+    // One file, no bitmap copy and no temp file left behind.
     let names: Vec<String> = std::fs::read_dir(dir.path().join("sub"))
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
-    assert_eq!(names.len(), 2, "{names:?}");
+    assert_eq!(names, ["curves-closedrooms.svg"]);
     // Nothing to draw is an error, not an empty figure.
     let empty = vec![("none".to_owned(), vec![Vec::new()])];
-    assert!(plot_curves("x", &empty, &png, &svg).is_err());
+    assert!(plot_curves("x", &empty, &svg).is_err());
 }
 
 /// A `summary.json` as the launcher writes it (fields the report does not read
@@ -751,11 +747,8 @@ fn write_all_writes_every_file_of_a_synthetic_experiment() {
             "results.md",
             "results.csv",
             "results.json",
-            "improvement.png",
             "improvement.svg",
-            "curves-closedrooms.png",
             "curves-closedrooms.svg",
-            "metrics-closedrooms.png",
             "metrics-closedrooms.svg"
         ]
     );
