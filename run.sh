@@ -44,10 +44,11 @@ case "$cmd" in
         cargo test --release --workspace --all-targets --no-fail-fast "$@" 2>&1 | tee "$log"
         status=${PIPESTATUS[0]}
         set -e
-        read -r passed failed < <(grep -E '^test result:' "$log" |
-            sed -E 's/.* ([0-9]+) passed; ([0-9]+) failed.*/\1 \2/' |
-            awk '{p += $1; f += $2} END {print p + 0, f + 0}')
-        echo "summary: $passed passed, $failed failed"
+        read -r passed failed ignored < <(grep -E '^test result:' "$log" |
+            sed -E 's/.* ([0-9]+) passed; ([0-9]+) failed; ([0-9]+) ignored.*/\1 \2 \3/' |
+            awk '{p += $1; f += $2; i += $3} END {print p + 0, f + 0, i + 0}')
+        # Ignored: the opt-in suites that were not opted in (see README, "Tests").
+        echo "summary: $passed passed, $failed failed, $ignored skipped"
         exit "$status"
         ;;
     tensorboard)
