@@ -10,6 +10,8 @@
 //!   the env server's `episodes.csv` (training episodes only);
 //! - [`agent_metrics`]: message entropy, index churn and bytes per env step from each
 //!   agent's `metrics.csv`;
+//! - [`LearningSpeed`]: a run's env steps to reach a training success rate and the area
+//!   under its success curve, which `paper.md` compares where NoComm saturates;
 //! - [`plot_curves`], [`plot_metrics`]: SVG figures (mean over seeds on a common
 //!   grid, ± std band), drawn with `plotters` and an embedded DejaVu Sans font;
 //! - [`mixed_cells`]: the cells whose runs were built from more than one commit, which
@@ -35,12 +37,14 @@ use serde::{Deserialize, Serialize, Serializer};
 mod analysis;
 mod curves;
 mod frontier;
+mod learning;
 mod plot;
 mod tables;
 
 pub use analysis::*;
 pub use curves::*;
 pub use frontier::*;
+pub use learning::*;
 pub use plot::*;
 pub use tables::*;
 

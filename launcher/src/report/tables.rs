@@ -21,7 +21,7 @@ pub(super) fn mean_std(xs: &[f64]) -> (Option<f64>, Option<f64>) {
 pub(super) const BOOTSTRAP_SEED: u64 = 0x5eed;
 
 /// `0.98 [0.95, 1.00]`: a point estimate and its interval, two decimals.
-pub(super) fn estimate_cell(e: Option<Estimate>) -> String {
+pub(crate) fn estimate_cell(e: Option<Estimate>) -> String {
     match e {
         Some(e) => format!(
             "{} [{}, {}]",
