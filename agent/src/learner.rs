@@ -1006,10 +1006,9 @@ impl Learner {
             for mb in order.chunks(mb_size) {
                 // φ_o's first layer as a sum of the weight rows of the non-zero cells.
                 let enc = self.net.encode_obs_sparse(&self.rollout.obs, mb)?;
-                let mb_msg = match &b_msg {
-                    Some(m) => Some(m.index_select(0, &Tensor::from_slice(mb).to_device(dev))),
-                    None => None,
-                };
+                let mb_msg = b_msg
+                    .as_ref()
+                    .map(|m| m.index_select(0, &Tensor::from_slice(mb).to_device(dev)));
                 let (logits, new_value) = self.net.heads(&enc.z, mb_msg.as_ref());
                 mbuf.gather(&self.rollout, &adv, &ret, mb, actions, any_missed);
                 mbuf.logits.resize(mb.len() * actions, 0.0);

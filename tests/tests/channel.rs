@@ -103,7 +103,7 @@ fn a_trained_speaker_says_about_one_bit_on_the_goal_and_random_says_nothing() {
         pure * 10 >= rows.len() * 8,
         "most messages name one corner:\n{table}"
     );
-    for f in ["mi.png", "usage.png", "truth.csv", "messages-agent-0.csv"] {
+    for f in ["mi.svg", "usage.svg", "truth.csv", "messages-agent-0.csv"] {
         assert!(dir.join(f).is_file(), "{f} written");
     }
 
@@ -117,7 +117,7 @@ fn a_trained_speaker_says_about_one_bit_on_the_goal_and_random_says_nothing() {
         md.contains("Random sends no messages: every mutual information is 0 bits"),
         "{md}"
     );
-    assert!(!dir.join("mi.png").exists());
+    assert!(!dir.join("mi.svg").exists());
 }
 
 #[test]

@@ -30,21 +30,33 @@ fn launcher(args: &[&str], dir: &Path, name: &str, timeout: Duration) -> CliOutp
     }
 }
 
-fn png_size(path: &Path) -> (u32, u32) {
-    let file = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let mut reader = png::Decoder::new(file)
-        .read_info()
-        .unwrap_or_else(|e| panic!("{} is not a PNG: {e}", path.display()));
-    let mut buf = vec![0; reader.output_buffer_size()];
-    let info = reader
-        .next_frame(&mut buf)
-        .unwrap_or_else(|e| panic!("{} does not decode: {e}", path.display()));
+/// The `width` and `height` of an SVG figure's root element, after checking that it draws
+/// something (paths or lines beyond the frame).
+fn svg_size(path: &Path) -> (f64, f64) {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let root = text
+        .find("<svg")
+        .map(|i| &text[i..])
+        .unwrap_or_else(|| panic!("{} is not an SVG", path.display()));
+    let attr = |name: &str| -> f64 {
+        let key = format!(" {name}=\"");
+        let start = root
+            .find(&key)
+            .unwrap_or_else(|| panic!("{}: no {name} on <svg>", path.display()))
+            + key.len();
+        let end = start + root[start..].find('"').expect("a closing quote");
+        root[start..end]
+            .trim_end_matches("px")
+            .parse()
+            .unwrap_or_else(|e| panic!("{}: {name}: {e}", path.display()))
+    };
+    let marks = text.matches("<path").count() + text.matches("<polyline").count();
     assert!(
-        buf.iter().any(|&b| b != buf[0]),
-        "{} is a blank image",
+        marks > 2,
+        "{} draws nothing ({marks} paths)",
         path.display()
     );
-    (info.width, info.height)
+    (attr("width"), attr("height"))
 }
 
 #[test]
@@ -76,9 +88,7 @@ fn an_experiment_of_two_tiny_runs_writes_every_file_and_resumes() {
         "results.md",
         "results.csv",
         "results.json",
-        "curves-closedrooms.png",
         "curves-closedrooms.svg",
-        "metrics-closedrooms.png",
         "metrics-closedrooms.svg",
         "runs/closedrooms/none/seed-0/summary.json",
         "runs/closedrooms/cluster/seed-0/summary.json",
@@ -86,9 +96,13 @@ fn an_experiment_of_two_tiny_runs_writes_every_file_and_resumes() {
     ] {
         assert!(out.join(f).is_file(), "{f} is missing\n{}", r.stderr);
     }
-    let (w, h) = png_size(&out.join("curves-closedrooms.png"));
-    assert!(w >= 800 && h >= 500, "curves PNG is {w}×{h}");
-    png_size(&out.join("metrics-closedrooms.png"));
+    let (w, h) = svg_size(&out.join("curves-closedrooms.svg"));
+    assert!(w >= 800.0 && h >= 500.0, "curves SVG is {w}×{h}");
+    svg_size(&out.join("metrics-closedrooms.svg"));
+    assert!(
+        !out.join("curves-closedrooms.png").exists(),
+        "one vector format only: no PNG beside the SVG"
+    );
     let svg = std::fs::read_to_string(out.join("curves-closedrooms.svg")).unwrap();
     assert!(
         svg.contains("ClusterComm") && svg.contains("NoComm"),
