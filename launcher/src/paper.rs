@@ -21,14 +21,9 @@ pub const PAPER_ENVS: [&str; 6] = [
     "redbluedoors",
 ];
 
-/// Seeds of a paper cell: 10, as in the paper, for ClosedRooms, 2-agent Bottleneck and
-/// the cheap Random baseline; 5 for the other learned cells.
-pub fn paper_seed_count(env: &str, comm: &str) -> u64 {
-    if comm == "random" || env == "closedrooms" || env == "bottleneck:2" {
-        10
-    } else {
-        5
-    }
+/// Seeds of a paper cell: 10 in every cell, the paper's 10 repeats.
+pub fn paper_seed_count(_env: &str, _comm: &str) -> u64 {
+    10
 }
 
 /// How far our mean success rate may lie from the paper's, either way, and still count
@@ -696,13 +691,20 @@ mod tests {
     }
 
     #[test]
-    fn the_paper_plan_gives_ten_seeds_where_the_paper_and_random_need_them() {
+    fn the_paper_plan_gives_ten_seeds_in_every_cell() {
         let p = SeedPlan::Paper;
-        assert_eq!(p.for_cell("closedrooms", "cluster"), 0..10);
-        assert_eq!(p.for_cell("bottleneck:2", "none"), 0..10);
-        assert_eq!(p.for_cell("lbf", "random"), 0..10);
-        assert_eq!(p.for_cell("lbf", "cluster"), 0..5);
-        assert_eq!(p.for_cell("bottleneck:4", "latent"), 0..5);
+        for env in PAPER_ENVS {
+            for comm in [
+                "none",
+                "latent",
+                "cluster",
+                "cluster-spherical",
+                "centroid",
+                "random",
+            ] {
+                assert_eq!(p.for_cell(env, comm), 0..10, "{env} {comm}");
+            }
+        }
         assert_eq!(SeedPlan::Range(3..4).for_cell("lbf", "none"), 3..4);
     }
 

@@ -13,8 +13,8 @@ pub(super) struct ExperimentArgs {
         conflicts_with = "preset"
     )]
     env: Vec<String>,
-    /// The paper's whole grid: its six configurations × its six methods, 10 seeds for
-    /// ClosedRooms, 2-agent Bottleneck and Random, 5 elsewhere, with the frozen defaults;
+    /// The paper's whole grid: its six configurations × its six methods, 10 seeds in
+    /// every cell (the paper's repeats), with the frozen defaults;
     /// also writes paper.md (ours beside the paper's Tables 1 and 2).
     #[arg(long, value_enum)]
     preset: Option<Preset>,
