@@ -2,6 +2,7 @@
 //! commits per cell, as Markdown, CSV and JSON.
 
 use super::*;
+use crate::summary::MIXED;
 
 /// Mean and sample standard deviation (`None` below two values).
 pub(super) fn mean_std(xs: &[f64]) -> (Option<f64>, Option<f64>) {
@@ -192,7 +193,8 @@ pub struct MixedCell {
     pub commits: Vec<(String, Vec<u64>)>,
 }
 
-/// The cells whose runs come from more than one commit, in table order. Each run is
+/// The cells whose runs come from more than one commit, or hold a run whose own
+/// processes did ([`MIXED`]), in table order. Each run is
 /// `(env label, comm, seed, commit)`; `launcher experiment` adds the cells it is about
 /// to run with its own commit.
 pub fn mixed_cells<'a>(
@@ -217,7 +219,9 @@ pub fn mixed_cells<'a>(
             None => c.commits.push((commit.to_owned(), vec![seed])),
         }
     }
-    cells.retain(|c| c.commits.len() > 1);
+    // One commit per cell, and not `mixed`: a run whose env server and agents were
+    // built from different commits is refused as two commits in a cell are.
+    cells.retain(|c| c.commits.len() > 1 || c.commits.iter().any(|(x, _)| x == MIXED));
     for c in &mut cells {
         for (_, seeds) in &mut c.commits {
             seeds.sort_unstable();
@@ -249,7 +253,8 @@ pub fn mixed_error(out: &Path, cells: &[MixedCell]) -> anyhow::Error {
         })
         .collect();
     anyhow!(
-        "runs built from different commits would be aggregated into one cell:\n{}\n\
+        "runs built from different commits would be aggregated into one cell \
+         (mixed: a run whose env server and agents differ in build):\n{}\n\
          pass --allow-mixed to aggregate them anyway (results.md then lists the commits of \
          each cell), or rerun those runs with one build (delete their folders under {} and \
          run the experiment again)",

@@ -826,6 +826,17 @@ fn a_cell_of_mixed_commits_is_refused_unless_allowed() {
         ]
     );
 
+    // A run whose own processes differ in build is refused even alone in its cell.
+    assert_eq!(
+        mixed_cells([("closedrooms", "latent", 0, crate::summary::MIXED)]),
+        vec![MixedCell {
+            env: "closedrooms".into(),
+            comm: "latent".into(),
+            commits: vec![(crate::summary::MIXED.into(), vec![0])],
+        }]
+    );
+    assert!(mixed_cells([("closedrooms", "latent", 0, a.as_str())]).is_empty());
+
     let e = format!("{:#}", write_all(out.path(), &runs, false).unwrap_err());
     for needle in [
         "closedrooms / ClusterComm: aaaaaaaaaaaa (seeds 0, 2), bbbbbbbbbbbb (seed 1)",
