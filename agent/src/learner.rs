@@ -21,6 +21,7 @@ use crate::adam::Adam;
 use crate::comm::{msg_in_dim, set_shape};
 use crate::config::{CommMode, Resolved, RewardNorm};
 use crate::fastnet::ActNet;
+use crate::hostnet::HostNet;
 use crate::kmeans::{churn, Codebook, ProductCodebook};
 use crate::net::{with_torch_rng, NetShape, Policy};
 use crate::ppo::{
@@ -211,6 +212,16 @@ struct MinibatchBuf {
     new_value: Vec<f32>,
     d_logits: Vec<f32>,
     d_value: Vec<f32>,
+    /// The message inputs of the rows, for the host pass.
+    msg: Vec<f32>,
+}
+
+/// A minibatch's forward pass, kept for its backward pass.
+enum Pass<'a> {
+    /// On the host ([`HostNet`]).
+    Host(HostNet),
+    /// libtorch's graph: φ_o, the logits and the values.
+    Torch(crate::net::SparseEncoding<'a>, Tensor, Tensor),
 }
 
 impl MinibatchBuf {
@@ -976,7 +987,8 @@ impl Learner {
         // Flatten.
         // On the update's device (`to_device` is a no-op on the CPU).
         let dev = self.device;
-        let b_msg = (self.msg_in > 0).then(|| matrix(&self.rollout.msg, n, self.msg_in, dev));
+        let b_msg = (self.msg_in > 0 && !HostNet::covers(&self.net))
+            .then(|| matrix(&self.rollout.msg, n, self.msg_in, dev));
         // Only where some action was replaced by the no-op is there anything to mask.
         let any_missed = self.rollout.chosen.contains(&0.0);
         if self.probe.is_none() && self.codebook.is_some() {
@@ -999,22 +1011,45 @@ impl Learner {
         let mut order: Vec<i64> = (0..n as i64).collect();
         // The minibatch's rows of the rollout, and the loss's gradients, on the host.
         let mut mbuf = MinibatchBuf::default();
+        let host_pass = HostNet::covers(&self.net);
         'epochs: for _ in 0..c.base.update_epochs {
             for i in (1..n).rev() {
                 order.swap(i, self.rng.random_range(0..=i));
             }
             for mb in order.chunks(mb_size) {
-                // φ_o's first layer as a sum of the weight rows of the non-zero cells.
-                let enc = self.net.encode_obs_sparse(&self.rollout.obs, mb)?;
-                let mb_msg = b_msg
-                    .as_ref()
-                    .map(|m| m.index_select(0, &Tensor::from_slice(mb).to_device(dev)));
-                let (logits, new_value) = self.net.heads(&enc.z, mb_msg.as_ref());
                 mbuf.gather(&self.rollout, &adv, &ret, mb, actions, any_missed);
                 mbuf.logits.resize(mb.len() * actions, 0.0);
                 mbuf.new_value.resize(mb.len(), 0.0);
-                logits.f_copy_data(&mut mbuf.logits, mb.len() * actions)?;
-                new_value.f_copy_data(&mut mbuf.new_value, mb.len())?;
+                // The forward pass: on the host where it covers the network (the CPU, the
+                // paper's message encoder), else libtorch's with φ_o's first layer as a
+                // sum of the weight rows of the non-zero cells.
+                let pass = if host_pass {
+                    let rows = self.rollout.obs.check_rows(mb)?;
+                    mbuf.msg.clear();
+                    for &r in &rows {
+                        mbuf.msg.extend_from_slice(
+                            &self.rollout.msg[r * self.msg_in..(r + 1) * self.msg_in],
+                        );
+                    }
+                    let mut host = HostNet::of(&self.net)?;
+                    host.forward(
+                        &self.rollout.obs,
+                        &rows,
+                        &mbuf.msg,
+                        &mut mbuf.logits,
+                        &mut mbuf.new_value,
+                    )?;
+                    Pass::Host(host)
+                } else {
+                    let enc = self.net.encode_obs_sparse(&self.rollout.obs, mb)?;
+                    let mb_msg = b_msg
+                        .as_ref()
+                        .map(|m| m.index_select(0, &Tensor::from_slice(mb).to_device(dev)));
+                    let (logits, new_value) = self.net.heads(&enc.z, mb_msg.as_ref());
+                    logits.f_copy_data(&mut mbuf.logits, mb.len() * actions)?;
+                    new_value.f_copy_data(&mut mbuf.new_value, mb.len())?;
+                    Pass::Torch(enc, logits, new_value)
+                };
                 let l = host_losses(
                     &HostMinibatch {
                         logits: &mbuf.logits,
@@ -1031,15 +1066,26 @@ impl Learner {
                     &mut mbuf.d_logits,
                     &mut mbuf.d_value,
                 );
-                // Backpropagate the host's gradients: ∂/∂θ Σ logits ∘ G + Σ values ∘ g.
-                let g_logits = Tensor::from_slice(&mbuf.d_logits)
-                    .view([mb.len() as i64, actions as i64])
-                    .to_device(dev);
-                let g_value = Tensor::from_slice(&mbuf.d_value).to_device(dev);
-                let seed = (&logits * g_logits).sum(tch::Kind::Float)
-                    + (&new_value * g_value).sum(tch::Kind::Float);
                 self.opt.zero_grad();
-                self.net.backward_sparse(&seed, &enc)?;
+                match pass {
+                    Pass::Host(host) => host.backward(
+                        &self.net,
+                        &self.rollout.obs,
+                        &mbuf.msg,
+                        &mbuf.d_logits,
+                        &mbuf.d_value,
+                    )?,
+                    Pass::Torch(enc, logits, new_value) => {
+                        // Backpropagate the host's gradients: ∂/∂θ Σ logits ∘ G + Σ values ∘ g.
+                        let g_logits = Tensor::from_slice(&mbuf.d_logits)
+                            .view([mb.len() as i64, actions as i64])
+                            .to_device(dev);
+                        let g_value = Tensor::from_slice(&mbuf.d_value).to_device(dev);
+                        let seed = (&logits * g_logits).sum(tch::Kind::Float)
+                            + (&new_value * g_value).sum(tch::Kind::Float);
+                        self.net.backward_sparse(&seed, &enc)?;
+                    }
+                }
                 self.opt.clip_grad_norm(c.base.max_grad_norm);
                 self.opt.step(lr);
                 clipfracs.push(l.clipfrac);

@@ -22,6 +22,7 @@ pub mod checkpoint;
 pub mod comm;
 pub mod config;
 pub mod fastnet;
+pub mod hostnet;
 pub mod game;
 pub mod kmeans;
 pub mod learner;

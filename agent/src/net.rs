@@ -373,11 +373,52 @@ impl Policy {
     }
 }
 
+/// A layer's weight and bias.
+pub(crate) type LayerRef<'a> = (&'a Tensor, Option<&'a Tensor>);
+
+fn of(l: &nn::Linear) -> LayerRef<'_> {
+    (&l.ws, l.bs.as_ref())
+}
+
+/// The parameters of a [`Policy`] with the paper's message encoder, for the host pass
+/// ([`crate::hostnet`]).
+pub(crate) struct Parts<'a> {
+    pub l1: LayerRef<'a>,
+    pub l2: LayerRef<'a>,
+    pub msg: Option<(LayerRef<'a>, LayerRef<'a>)>,
+    pub actor: LayerRef<'a>,
+    pub critic: LayerRef<'a>,
+    pub radius: Option<&'a Tensor>,
+}
+
+impl Policy {
+    /// Whether the parameters live on the CPU.
+    pub fn on_cpu(&self) -> bool {
+        self.obs_enc.l1.ws.device() == Device::Cpu
+    }
+
+    /// The parameters by layer (the set encoder's are not given: its message encoder
+    /// is left out).
+    pub(crate) fn parts(&self) -> Parts<'_> {
+        Parts {
+            l1: of(&self.obs_enc.l1),
+            l2: of(&self.obs_enc.l2),
+            msg: match &self.msg_enc {
+                Some(MsgEnc::Concat(m)) => Some((of(&m.l1), of(&m.l2))),
+                _ => None,
+            },
+            actor: of(&self.actor),
+            critic: of(&self.critic),
+            radius: self.radius.as_ref(),
+        }
+    }
+}
+
 /// Adds `values` (in the parameter's layout) to the gradient of `param`, as a backward
 /// pass through it would: in place on the host where the gradient is a host tensor;
 /// through libtorch where it is on another device or does not exist yet (then libtorch
 /// creates it as for any other parameter: d/dθ Σ θ ∘ v = v, exactly).
-fn add_grad(param: &Tensor, values: &[f32]) -> Result<()> {
+pub(crate) fn add_grad(param: &Tensor, values: &[f32]) -> Result<()> {
     let mut grad = param.grad();
     // SAFETY: the parameter's gradient alone is borrowed, while nothing else runs on it.
     if let Some(acc) = unsafe { crate::adam::host_f32(&grad) } {
