@@ -236,11 +236,11 @@ impl HostStep {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// A parameter of `n` values and a gradient for it, from a seed.
-    fn param(n: usize, seed: u64, scale: f32) -> Vec<f32> {
+    pub(crate) fn param(n: usize, seed: u64, scale: f32) -> Vec<f32> {
         let mut x = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
         (0..n)
             .map(|_| {

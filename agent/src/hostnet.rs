@@ -448,25 +448,9 @@ struct Grads {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::net::tests::grads;
     use crate::net::{with_torch_rng, NetShape};
     use tch::{nn, Device, Kind};
-
-    fn grads(vs: &nn::VarStore) -> Vec<(String, Vec<f32>)> {
-        let mut out: Vec<(String, Vec<f32>)> = vs
-            .variables()
-            .into_iter()
-            .map(|(name, v)| {
-                let g = v.grad();
-                assert!(g.defined(), "{name} has no gradient");
-                (name, Vec::try_from(g.flatten(0, -1)).unwrap())
-            })
-            .collect();
-        out.sort_by(|a, b| a.0.cmp(&b.0));
-        for (_, v) in vs.variables() {
-            let _ = v.grad().detach_().zero_();
-        }
-        out
-    }
 
     /// The host pass against libtorch's network and autograd: the same logits and values,
     /// and every parameter's gradient of `Σ logits ∘ G + Σ values ∘ g`, to 1e-5, with and

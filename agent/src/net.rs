@@ -470,7 +470,7 @@ pub fn logprob_entropy(logits: &Tensor, actions: &Tensor) -> (Tensor, Tensor) {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     #[test]
@@ -508,7 +508,8 @@ mod tests {
     }
 
     /// Every parameter's gradient, by name.
-    fn grads(vs: &nn::VarStore) -> Vec<(String, Vec<f32>)> {
+    /// Every parameter's gradient by name (sorted), then zeroed.
+    pub(crate) fn grads(vs: &nn::VarStore) -> Vec<(String, Vec<f32>)> {
         let mut out: Vec<(String, Vec<f32>)> = vs
             .variables()
             .into_iter()
