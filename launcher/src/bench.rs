@@ -42,6 +42,7 @@ mod rtt;
 mod runs;
 mod stats;
 mod table;
+mod team;
 
 use baseline::Baseline;
 pub use baseline::{BaselineReport, Comparison, Range};
@@ -51,6 +52,7 @@ use rtt::zenoh_rtt;
 use runs::{acting_run, training_run};
 use stats::Pick;
 use table::thousands;
+pub use team::TeamFigure;
 
 /// The environment every measurement runs on.
 const ENV: &str = "bottleneck";
@@ -106,6 +108,18 @@ pub struct BenchArgs {
     /// and its range over the runs; the targets are judged on the medians.
     #[arg(long, value_name = "R", default_value_t = 1)]
     pub repeat: usize,
+    /// Team sizes of the big-team rows: LBF training runs, NoComm and ClusterComm, with
+    /// the messages' deliveries per lock-step and CPU per delivery [default: 8,16; with
+    /// --quick: none, unless given].
+    #[arg(long, value_name = "N,N", value_delimiter = ',')]
+    pub team: Option<Vec<usize>>,
+    /// Env steps of each big-team run [default: 3 rollouts, 24576 at 64 copies; --quick:
+    /// 2 rollouts].
+    #[arg(long, value_name = "STEPS", value_parser = bus::parse_steps)]
+    pub team_steps: Option<u64>,
+    /// Measure only the big-team rows (no round trip, acting or training rows).
+    #[arg(long)]
+    pub team_only: bool,
     /// Folder of another build's launcher, env-server and agent binaries: run the same
     /// bench with them too (through their own `launcher bench`, alternating with this
     /// build's runs under --repeat) and compare figure by figure.
@@ -323,6 +337,9 @@ pub struct Figures {
     pub acting: Vec<ActingFigure>,
     /// Training figures, one per agents × copies.
     pub training: Vec<TrainingFigure>,
+    /// Big-team training figures (LBF), one per team size × method (none with --quick).
+    #[serde(default)]
+    pub team: Vec<TeamFigure>,
     /// Largest peak resident memory per kind of process.
     pub peak_rss_mb: PeakRss,
 }
@@ -417,6 +434,7 @@ impl BenchReport {
             None => None,
         };
         let mut targets = targets(figures.zenoh_rtt_us_p50, &figures.acting, &figures.training);
+        targets.extend(team::targets(&figures.team));
         for t in &mut targets {
             t.runs_passing = runs
                 .iter()
@@ -470,6 +488,12 @@ struct Plan {
     /// Budget of the 2-agent training rows, env steps.
     train_steps: u64,
     training: Vec<TrainRow>,
+    /// Big-team rows: team size and method, in order.
+    team: Vec<(usize, protocol::CommMode)>,
+    /// Budget of each big-team row, env steps.
+    team_steps: u64,
+    /// Only the big-team rows (`--team-only`).
+    team_only: bool,
 }
 
 impl Plan {
@@ -504,7 +528,29 @@ impl Plan {
                 steps: job_rollouts * BOTTLENECK_ROLLOUT * job_copies as u64,
             }])
             .collect();
+        let sizes = match &a.team {
+            Some(s) => s.clone(),
+            None if a.quick && !a.team_only => Vec::new(),
+            None => team::TEAM_SIZES.to_vec(),
+        };
+        if let Some(&n) = sizes.iter().find(|&&n| !(2..=16).contains(&n)) {
+            bail!("--team takes LBF team sizes from 2 to 16, got {n}");
+        }
+        if a.team_only && sizes.is_empty() {
+            bail!("--team-only needs at least one --team size");
+        }
+        let team_copies = crate::experiment::default_copies(team::TEAM_ENV, 16) as u64;
+        let team_rollout = protocol::defaults::rollout_steps(team::TEAM_ENV) as u64 * team_copies;
+        let team_steps = a
+            .team_steps
+            .unwrap_or(if a.quick { 2 } else { 3 } * team_rollout);
         let p = Self {
+            team: sizes
+                .iter()
+                .flat_map(|&n| team::TEAM_COMMS.map(|c| (n, c)))
+                .collect(),
+            team_steps,
+            team_only: a.team_only,
             repeat: a.repeat,
             pings: a.pings.unwrap_or(5000),
             acting,
@@ -533,11 +579,22 @@ impl Plan {
             "no update time could be measured",
             "",
         )?;
+        if !p.team.is_empty() {
+            crate::settings::Rollout::of(team::TEAM_ENV, &[], team_copies as usize)?.check(
+                "--team-steps",
+                team_steps,
+                "no big-team update would be measured",
+                "",
+            )?;
+        }
         Ok(p)
     }
 
     fn stages(&self) -> usize {
-        2 + self.acting.len() + self.training.len()
+        if self.team_only {
+            return self.team.len();
+        }
+        2 + self.acting.len() + self.training.len() + self.team.len()
     }
 }
 
@@ -706,6 +763,9 @@ fn measure_all(
 fn measure(plan: &Plan, ctx: &mut Ctx) -> Result<RunReport> {
     let start = Instant::now();
     let loadavg_start = loadavg();
+    if plan.team_only {
+        return measure_teams(plan, ctx, start, loadavg_start);
+    }
     ctx.announce(&format!(
         "raw zenoh round trip, 2 processes on loopback, {} pings",
         plan.pings
@@ -771,6 +831,7 @@ fn measure(plan: &Plan, ctx: &mut Ctx) -> Result<RunReport> {
         );
         training.push(f);
     }
+    let team = team_rows(plan, ctx)?;
     let runs = acting
         .iter()
         .map(|f| &f.peak_rss_mb)
@@ -783,7 +844,8 @@ fn measure(plan: &Plan, ctx: &mut Ctx) -> Result<RunReport> {
         peak.env_server = peak.env_server.max(r.env_server);
         peak.agent = r.agents.iter().copied().fold(peak.agent, f64::max);
     }
-    let targets = targets(rtt.p50, &acting, &training);
+    let mut targets = targets(rtt.p50, &acting, &training);
+    targets.extend(team::targets(&team));
     Ok(RunReport {
         figures: Figures {
             zenoh_rtt_us_p50: rtt.p50,
@@ -796,9 +858,82 @@ fn measure(plan: &Plan, ctx: &mut Ctx) -> Result<RunReport> {
             zenoh_fanout_cpu_us_per_round_trip: fan_cpu,
             acting,
             training,
+            team,
             peak_rss_mb: peak,
         },
         targets,
+        loadavg_start,
+        wall_seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// The big-team rows of `plan`, with their CPU per delivery.
+fn team_rows(plan: &Plan, ctx: &mut Ctx) -> Result<Vec<TeamFigure>> {
+    let copies = crate::experiment::default_copies(team::TEAM_ENV, 16);
+    let mut rows = Vec::new();
+    for &(n, comm) in &plan.team {
+        ctx.announce(&format!(
+            "big team, {n} {} players, {}, {copies} copies, {} env steps",
+            team::TEAM_ENV,
+            comm.paper_name(),
+            thousands(plan.team_steps as f64)
+        ));
+        let f = runs::team_run(ctx, n, comm, copies, plan.team_steps)?;
+        eprintln!(
+            "        {} env steps/s; lock-step p50 {:.0} µs; {:.0} deliveries per lock-step",
+            thousands(f.training_env_steps_per_sec),
+            f.lockstep_us_p50,
+            f.deliveries_per_lock_step
+        );
+        rows.push(f);
+    }
+    team::fill_cpu_per_delivery(&mut rows);
+    Ok(rows)
+}
+
+/// `--team-only`: a run of the big-team rows alone; the other figures stay empty (0).
+fn measure_teams(
+    plan: &Plan,
+    ctx: &mut Ctx,
+    start: Instant,
+    loadavg_start: f64,
+) -> Result<RunReport> {
+    let team = team_rows(plan, ctx)?;
+    let setup = RttSetup {
+        echoes: 0,
+        samples: 0,
+        ping_bytes: 0,
+        pong_bytes: 0,
+    };
+    let mut peak = PeakRss {
+        launcher: kb_to_mb(vm_hwm_kb("self").unwrap_or(0)),
+        ..Default::default()
+    };
+    for f in &team {
+        peak.env_server = peak.env_server.max(f.peak_rss_mb.env_server);
+        peak.agent = f
+            .peak_rss_mb
+            .agents
+            .iter()
+            .copied()
+            .fold(peak.agent, f64::max);
+    }
+    Ok(RunReport {
+        targets: team::targets(&team),
+        figures: Figures {
+            zenoh_rtt_us_p50: 0.0,
+            zenoh_rtt_us_p99: 0.0,
+            zenoh_rtt: setup.clone(),
+            zenoh_rtt_cpu_us_per_round_trip: RttCpu::default(),
+            zenoh_fanout_us_p50: 0.0,
+            zenoh_fanout_us_p99: 0.0,
+            zenoh_fanout: setup,
+            zenoh_fanout_cpu_us_per_round_trip: RttCpu::default(),
+            acting: Vec::new(),
+            training: Vec::new(),
+            team,
+            peak_rss_mb: peak,
+        },
         loadavg_start,
         wall_seconds: start.elapsed().as_secs_f64(),
     })
@@ -949,6 +1084,7 @@ mod tests {
             zenoh_fanout_cpu_us_per_round_trip: RttCpu::default(),
             acting: vec![figure(2, 16, p50, 10_000.0), figure(2, 64, p50, sps)],
             training: Vec::new(),
+            team: Vec::new(),
             peak_rss_mb: PeakRss::default(),
         };
         RunReport {
@@ -1049,6 +1185,9 @@ mod tests {
             comm: protocol::CommMode::Cluster,
             repeat: 1,
             baseline: None,
+            team: None,
+            team_steps: None,
+            team_only: false,
         };
         let p = Plan::new(&a).expect("defaults are valid");
         assert!(Plan::new(&BenchArgs {
@@ -1085,7 +1224,46 @@ mod tests {
         })
         .expect("valid");
         assert_eq!(full.acting.len(), 6);
-        assert_eq!(full.stages(), 11);
+        // The big-team rows: 8 and 16 players, NoComm and ClusterComm, 3 LBF rollouts;
+        // --quick leaves them out unless asked.
+        assert_eq!(
+            full.team,
+            [8, 16]
+                .iter()
+                .flat_map(
+                    |&n| [protocol::CommMode::None, protocol::CommMode::Cluster].map(|c| (n, c))
+                )
+                .collect::<Vec<_>>()
+        );
+        assert_eq!(full.team_steps, 3 * 128 * 64);
+        assert_eq!(full.stages(), 15);
+        assert!(p.team.is_empty(), "--quick has no big-team rows");
+        let quick16 = Plan::new(&BenchArgs {
+            team: Some(vec![16]),
+            ..a.clone()
+        })
+        .expect("valid");
+        assert_eq!(quick16.team.len(), 2);
+        assert_eq!(quick16.team_steps, 2 * 128 * 64);
+        assert_eq!(quick16.stages(), p.stages() + 2);
+        let only = Plan::new(&BenchArgs {
+            team_only: true,
+            team: Some(vec![16]),
+            ..a.clone()
+        })
+        .expect("valid");
+        assert_eq!(only.stages(), 2, "--team-only: the team rows alone");
+        assert!(Plan::new(&BenchArgs {
+            team: Some(vec![17]),
+            ..a.clone()
+        })
+        .is_err());
+        assert!(Plan::new(&BenchArgs {
+            team_steps: Some(8191),
+            team: Some(vec![8]),
+            ..a.clone()
+        })
+        .is_err_and(|e| e.to_string().contains("--team-steps")));
         assert_eq!(full.training.len(), 3);
         assert_eq!(full.training[2].steps, 3 * 64 * 64);
         assert!(Plan::new(&BenchArgs {

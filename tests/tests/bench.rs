@@ -192,6 +192,8 @@ fn quick_bench_reports_every_figure() {
     for p in ["launcher", "env_server", "agent"] {
         positive(&v, &format!("/peak_rss_mb/{p}"));
     }
+    // --quick leaves the big-team rows (8 and 16 LBF players) out: they take minutes.
+    assert!(array(&v, "/team").is_empty(), "{:#}", v["team"]);
     let targets = array(&v, "/targets");
     assert_eq!(targets.len(), 3, "{v:#}");
     for t in targets {

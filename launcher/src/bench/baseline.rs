@@ -215,6 +215,16 @@ impl Baseline {
             a.train_steps.is_some(),
         )?;
         pass("--pings", Some(plan.pings.to_string()), a.pings.is_some())?;
+        if let Some(sizes) = &a.team {
+            let sizes: Vec<String> = sizes.iter().map(|n| n.to_string()).collect();
+            pass("--team", Some(sizes.join(",")), true)?;
+        }
+        if a.team_steps.is_some() {
+            pass("--team-steps", Some(plan.team_steps.to_string()), true)?;
+        }
+        if a.team_only {
+            pass("--team-only", None, true)?;
+        }
         if let Some(c) = &a.zenoh_config {
             pass("--zenoh-config", Some(c.display().to_string()), true)?;
         }

@@ -5,17 +5,32 @@ use std::time::{Duration, Instant, SystemTime};
 use anyhow::{bail, Context, Result};
 use env_server::cli::EnvArgs;
 use protocol::Keys;
+use runfiles::counters::AgentCounters;
 use runfiles::metrics::MetricsTable;
 use runfiles::report::ServeReport;
 
 use super::procfs::{kb_to_mb, ChildKind, Sampler};
 use super::stats::percentiles;
+use super::team::{TeamFigure, TEAM_ENV};
 use super::{ActingFigure, Ctx, RunCpu, RunRss, TrainingFigure, ENV};
 use crate::progress::Progress;
 use crate::run::{self, Outcome, RunConfig};
 use crate::summary;
 
 fn run_config(ctx: &Ctx, name: &str, agents: usize, copies: usize) -> Result<RunConfig> {
+    run_config_of(ctx, name, ENV, ctx.comm, agents, copies)
+}
+
+/// The run `name` on `env` with `agents` agents in mode `comm` and `copies` copies, in
+/// `ctx`'s folder, with `ctx`'s binaries and zenoh configuration.
+fn run_config_of(
+    ctx: &Ctx,
+    name: &str,
+    env: &str,
+    comm: protocol::CommMode,
+    agents: usize,
+    copies: usize,
+) -> Result<RunConfig> {
     let run_dir = ctx.dir.join(name);
     let zenoh_arg = ctx
         .zenoh_config
@@ -25,9 +40,9 @@ fn run_config(ctx: &Ctx, name: &str, agents: usize, copies: usize) -> Result<Run
     let mut ports = crate::cli::endpoints(agents + 1)?;
     Ok(RunConfig {
         run_id: format!("bench-{name}-{:08x}", rand::random::<u32>()),
-        env: EnvArgs::named(ENV, Some(agents)),
+        env: EnvArgs::named(env, Some(agents)),
         agents,
-        comm: ctx.comm,
+        comm,
         steps: 0,
         copies,
         seed: 0,
@@ -237,6 +252,73 @@ pub(super) fn training_run(
             env_server: per_step(cpu.env_server),
             agents: cpu.agents.iter().map(|&c| per_step(c)).collect(),
         },
+        peak_rss_mb: RunRss {
+            env_server: kb_to_mb(r.peak_rss_kb),
+            agents: agent_rss,
+        },
+    })
+}
+
+/// A training run of a big team (`team::TEAM_ENV`, `agents` players, mode `comm`, the
+/// set message encoder where it talks, as docs/SCALING.md runs them) for `steps` env
+/// steps: its rate, lock-step latency, each process's CPU per lock-step and the messages'
+/// deliveries per lock-step, counted from the agents' `counters.json`.
+pub(super) fn team_run(
+    ctx: &Ctx,
+    agents: usize,
+    comm: protocol::CommMode,
+    copies: usize,
+    steps: u64,
+) -> Result<TeamFigure> {
+    let name = format!("team-{agents}a-{}", comm.as_str());
+    let mut cfg = run_config_of(ctx, &name, TEAM_ENV, comm, agents, copies)?;
+    cfg.steps = steps;
+    if comm.communicates() {
+        cfg.agent_args.push("--msg-encoder=set".into());
+    }
+    let start = Instant::now();
+    let Launched {
+        report: r,
+        agent_rss,
+        cpu,
+    } = launch(ctx, &cfg, |r| r.train_seconds)?;
+    let s = summary::write(&cfg, start.elapsed().as_secs_f64())?;
+    let lock_steps = r.train_env_steps / copies.max(1) as u64;
+    if lock_steps == 0 || r.train_seconds <= 0.0 {
+        bail!(
+            "the team run {} trained no lock-step",
+            cfg.run_dir.display()
+        );
+    }
+    let mut sent = 0u64;
+    let mut silences = 0u64;
+    for k in 0..agents {
+        let dir = cfg.run_dir.join(format!("agent-{k}"));
+        let c = AgentCounters::read(&dir, false)
+            .with_context(|| format!("reading {}/counters.json", dir.display()))?;
+        sent += c.train.msg_payloads;
+        silences += c.train.silences_received;
+    }
+    let per = |c: f64| c * 1e6 / lock_steps as f64;
+    Ok(TeamFigure {
+        agents,
+        copies,
+        comm: comm.as_str().into(),
+        env_steps: s.env_steps,
+        lock_steps,
+        seconds: r.train_seconds,
+        training_env_steps_per_sec: s.env_steps_per_sec,
+        lockstep_us_p50: r.lockstep.p50_us,
+        lockstep_us_p99: r.lockstep.p99_us,
+        missed_actions: r.counters.missed_actions.iter().sum(),
+        deliveries_per_lock_step: (sent * agents.saturating_sub(1) as u64) as f64
+            / lock_steps as f64,
+        silences_per_lock_step: silences as f64 / lock_steps as f64,
+        cpu_us_per_lock_step: RunCpu {
+            env_server: per(cpu.env_server),
+            agents: cpu.agents.iter().map(|&c| per(c)).collect(),
+        },
+        cpu_us_per_delivery: None,
         peak_rss_mb: RunRss {
             env_server: kb_to_mb(r.peak_rss_kb),
             agents: agent_rss,

@@ -133,6 +133,24 @@ impl BenchReport {
                 self.repeat
             ));
         }
+        if fig.zenoh_rtt.samples > 0 {
+            self.bus_and_runs(&mut o);
+            if !fig.team.is_empty() {
+                o.push('\n');
+            }
+        }
+        o.push_str(&super::team::table(&fig.team));
+        self.peak_and_targets(&mut o);
+        if let Some(b) = &self.baseline {
+            o.push_str(&self.baseline_table(b));
+        }
+        o.push_str(&format!("\nWall time {:.0} s.", self.wall_seconds));
+        o
+    }
+
+    /// The round trips and the acting and training tables.
+    fn bus_and_runs(&self, o: &mut String) {
+        let fig = &self.figures;
         let rtt = &fig.zenoh_rtt_cpu_us_per_round_trip;
         o.push_str(&format!(
             "Raw zenoh round trip, 2 processes on loopback, one in flight ({} timed; {} B out, {} B back): p50 {} µs, p99 {} µs; CPU per round trip: pinger {} µs, echo {} µs\n\n",
@@ -214,6 +232,11 @@ impl BenchReport {
                 mbs(&f.peak_rss_mb.agents)
             ));
         }
+    }
+
+    /// The rest of the table (after [`Self::bus_and_runs`] and the big-team rows).
+    fn peak_and_targets(&self, o: &mut String) {
+        let fig = &self.figures;
         let p = &fig.peak_rss_mb;
         o.push_str(&format!(
             "\nPeak resident memory (VmHWM), largest over the runs: launcher {:.0} MB, env-server {:.0} MB, agent {:.0} MB\n\n",
@@ -230,6 +253,8 @@ impl BenchReport {
         for t in &self.targets {
             let (measured, goal) = if t.kind == "max" {
                 (format!("{:.2}×", t.measured), format!("≤ {:.2}×", t.goal))
+            } else if t.kind == "min_ratio" {
+                (format!("{:.2}×", t.measured), format!("≥ {:.2}×", t.goal))
             } else {
                 (thousands(t.measured), format!("≥ {}", thousands(t.goal)))
             };
@@ -259,11 +284,6 @@ impl BenchReport {
                 fig.zenoh_fanout_us_p50 / fig.zenoh_rtt_us_p50.max(1e-9)
             ));
         }
-        if let Some(b) = &self.baseline {
-            o.push_str(&self.baseline_table(b));
-        }
-        o.push_str(&format!("\nWall time {:.0} s.", self.wall_seconds));
-        o
     }
 }
 
