@@ -94,6 +94,12 @@ struct ServeArgs {
     /// Training budget in env steps (lock-steps × copies); 0 skips training.
     #[arg(long, default_value_t = 100_000)]
     train_steps: u64,
+    /// Resume a run at this training lock-step (what its earlier env server did, e.g.
+    /// an agent checkpoint's env steps / copies): count on from here to --train-steps,
+    /// keep episodes.csv's training rows before it and append [default: 0, a new run,
+    /// a new episodes.csv]. `launcher up --resume` sets it.
+    #[arg(long, default_value_t = 0, value_name = "LOCK_STEPS")]
+    start_step: u64,
     /// Evaluation episodes after training; 0 skips evaluation.
     #[arg(long, default_value_t = 0)]
     eval_episodes: u64,
@@ -282,6 +288,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         copies: a.copies,
         seed: a.seed,
         train_steps: a.train_steps,
+        start_step: a.start_step,
         eval_episodes: a.eval_episodes,
         step_deadline: Duration::from_millis(a.step_deadline_ms),
         update_timeout: Duration::from_secs(a.update_timeout_s),

@@ -42,6 +42,12 @@ pub struct ServeConfig {
     pub seed: u64,
     /// Training budget in env steps (lock-steps × copies); 0 skips training.
     pub train_steps: u64,
+    /// Training lock-steps an earlier server of this run already did: a resumed run
+    /// (`launcher up --resume`) counts on from here to the same budget, keeps the rows of
+    /// `episodes.csv` before it (and their episodes in the training figures) and draws
+    /// its worlds from a seed of its own. 0: a run from its start.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub start_step: u64,
     /// Evaluation episodes after training; 0 skips evaluation.
     pub eval_episodes: u64,
     /// How long an acting agent may take to answer an observation.
@@ -72,6 +78,21 @@ pub struct ServeConfig {
     /// that leaves or vanishes loses it the same way. `None`: a fixed team, every agent
     /// waited for at the start and kept in the world when it vanishes (it acts the no-op).
     pub open_team: Option<usize>,
+}
+
+fn is_zero(x: &u64) -> bool {
+    *x == 0
+}
+
+/// The seed of the worlds of a run that starts at lock-step `start_step`: `seed` itself
+/// for a run from its start, another one for each resumption (a resumed run must not
+/// replay the episodes its first lock-steps saw).
+pub fn world_seed(seed: u64, start_step: u64) -> u64 {
+    if start_step == 0 {
+        seed
+    } else {
+        seed ^ start_step.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+    }
 }
 
 /// What the receive path hands to the step loop.
@@ -381,7 +402,7 @@ struct Core {
 
 impl Core {
     fn new(cfg: &ServeConfig) -> Result<Self> {
-        let venv = VecEnv::new(&cfg.env, cfg.copies, cfg.seed)?;
+        let venv = VecEnv::new(&cfg.env, cfg.copies, world_seed(cfg.seed, cfg.start_step))?;
         let spec = venv.spec().clone();
         let n = spec.agents;
         let b = cfg.copies;
@@ -398,7 +419,7 @@ impl Core {
                 )));
             }
         }
-        let episodes_out = EpisodeWriter::open(cfg, n)?;
+        let (episodes_out, kept) = EpisodeWriter::open(cfg, n)?;
         let frames = match &cfg.record_frames {
             Some(p) => Some(FrameWriter::create(p)?),
             None => None,
@@ -409,7 +430,10 @@ impl Core {
         };
         let now = Instant::now();
         let train_lock_steps = cfg.train_steps.div_ceil(b as u64);
-        let phase = if train_lock_steps > 0 {
+        // A resumed run starts where the one before it left off (an evaluation, if that
+        // one had spent its budget).
+        let start_step = cfg.start_step.min(train_lock_steps);
+        let phase = if train_lock_steps > start_step {
             Phase::Train
         } else {
             Phase::Eval
@@ -431,6 +455,9 @@ impl Core {
             counters: EnvCounters {
                 missed_actions: vec![0; n],
                 absent_steps: vec![0; n],
+                step: start_step,
+                env_steps: start_step * b as u64,
+                episodes: kept.train.n,
                 ..Default::default()
             },
             report: ServeReport {
@@ -468,10 +495,10 @@ impl Core {
                 final_obs: Vec::with_capacity(b * spec.obs_dim),
                 missed: false,
             },
-            train_acc: Acc::default(),
+            train_acc: kept.train,
             tail_from: train_lock_steps - train_lock_steps / 10,
-            train_tail: Acc::default(),
-            train_final: None,
+            train_tail: kept.tail,
+            train_final: kept.last,
             eval_acc: Acc::default(),
             eval_active: Vec::new(),
             eval_started: 0,
@@ -480,7 +507,7 @@ impl Core {
             train_start: now,
             eval_clock: None,
             last_counters: now,
-            step: 0,
+            step: start_step,
             closing_rounds: 0,
             episodes_out,
             frames,
@@ -1171,6 +1198,63 @@ const EVAL_TAGS: SummaryTags = [
     "eval/episodes",
 ];
 
+/// What of `episodes.csv` at `path` a run resumed at lock-step `start` keeps: the text
+/// (`header`, then every whole training row of a lock-step before `start`) and those
+/// episodes' figures (`tail_from`: the first lock-step of the budget's last tenth). A
+/// header that is not `header` is an error: the file is another run's.
+fn kept_rows(
+    path: &std::path::Path,
+    header: &str,
+    start: u64,
+    tail_from: u64,
+) -> Result<(String, Kept)> {
+    let text = std::fs::read_to_string(path)?;
+    let mut lines = text.split_inclusive('\n');
+    match lines.next() {
+        Some(h) if h.trim_end() == header => {}
+        _ => {
+            return Err(Error::InvalidConfig(format!(
+                "{} is not this run's (its header is not `{header}`): resume the run it \
+                 belongs to, or start a new one",
+                path.display()
+            )))
+        }
+    }
+    let mut out = format!("{header}\n");
+    let mut kept = Kept::default();
+    let width = header.split(',').count();
+    for line in lines {
+        // A row a kill cut short has no newline; it is done again.
+        let Some(row) = line.strip_suffix('\n') else {
+            break;
+        };
+        let f: Vec<&str> = row.split(',').collect();
+        let parsed = (f.len() == width && f[1] == Phase::Train.as_str())
+            .then(|| {
+                let step: u64 = f[0].parse().ok()?;
+                let success = f[3] == "1";
+                let steps: u32 = f[4].parse().ok()?;
+                let mean: f64 = f[5].parse().ok()?;
+                Some((step, success, steps, mean))
+            })
+            .flatten();
+        let Some((step, success, steps, mean)) = parsed else {
+            continue;
+        };
+        if step >= start {
+            continue;
+        }
+        let mean32 = [mean as f32];
+        kept.train.add(&mean32, success, steps);
+        if step >= tail_from {
+            kept.tail.add(&mean32, success, steps);
+        }
+        kept.last = Some((mean, success, steps));
+        out.push_str(line);
+    }
+    Ok((out, kept))
+}
+
 impl TeamBoard {
     /// `s` at `env_steps` under `tags`.
     fn summary(&mut self, env_steps: u64, tags: SummaryTags, s: &EpisodeSummary) -> Result<()> {
@@ -1195,36 +1279,64 @@ impl TeamBoard {
     }
 }
 
+/// The training episodes of `episodes.csv` that a resumed run keeps: all of them, those
+/// of the last tenth of the budget, and the last one.
+#[derive(Default)]
+struct Kept {
+    train: Acc,
+    tail: Acc,
+    last: Option<(f64, bool, u32)>,
+}
+
 impl EpisodeWriter {
-    fn open(cfg: &ServeConfig, agents: usize) -> Result<Self> {
+    /// Opens `episodes.csv` and the team's event file in the run folder. A run from its
+    /// start writes a new `episodes.csv`; a resumed one ([`ServeConfig::start_step`])
+    /// keeps the whole training rows before its first lock-step, drops the rest (the
+    /// lock-steps it does again, and a row a kill cut in half) and appends.
+    fn open(cfg: &ServeConfig, agents: usize) -> Result<(Self, Kept)> {
         use std::io::Write;
         let Some(dir) = &cfg.run_dir else {
-            return Ok(Self {
+            let none = Self {
                 out: None,
                 board: None,
-            });
+            };
+            return Ok((none, Kept::default()));
         };
         std::fs::create_dir_all(dir)?;
-        let mut f = std::io::BufWriter::new(std::fs::File::create(dir.join("episodes.csv"))?);
         let mut header = String::from("step,phase,copy,success,steps,mean_return");
         for k in 0..agents {
             header.push_str(&format!(",return_{k}"));
         }
-        writeln!(f, "{header}")?;
+        let path = dir.join("episodes.csv");
+        let copies = cfg.copies.max(1) as u64;
+        let train_lock_steps = cfg.train_steps.div_ceil(copies);
+        let start = cfg.start_step.min(train_lock_steps);
+        let (f, kept) = if start > 0 && path.exists() {
+            let tail_from = train_lock_steps - train_lock_steps / 10;
+            let (text, kept) = kept_rows(&path, &header, start, tail_from)?;
+            runfiles::write_atomic(&path, text.as_bytes())?;
+            let f = std::fs::OpenOptions::new().append(true).open(&path)?;
+            (f, kept)
+        } else {
+            let mut f = std::fs::File::create(&path)?;
+            writeln!(f, "{header}")?;
+            (f, Kept::default())
+        };
         let mut events = runfiles::tensorboard::EventWriter::create(dir)?;
         events.json_text("config", cfg)?;
-        let copies = cfg.copies.max(1) as u64;
         let window = (cfg.train_steps / 500).max(copies);
-        Ok(Self {
-            out: Some(f),
+        let writer = Self {
+            out: Some(std::io::BufWriter::new(f)),
             board: Some(TeamBoard {
                 events,
                 copies,
                 window,
-                next: window,
+                // A resumed run's first window ends where the earlier run's next would.
+                next: (start * copies / window + 1) * window,
                 acc: Acc::default(),
             }),
-        })
+        };
+        Ok((writer, kept))
     }
 
     fn write(&mut self, step: u64, phase: Phase, eps: &[Episode]) -> Result<()> {
@@ -1330,6 +1442,7 @@ mod tests {
             copies,
             seed: 1,
             train_steps,
+            start_step: 0,
             eval_episodes: 0,
             step_deadline: Duration::from_secs(5),
             update_timeout: Duration::from_secs(5),
@@ -1602,5 +1715,70 @@ mod tests {
             episodes(7)[..],
             "in order, none lost"
         );
+    }
+
+    #[test]
+    fn a_resumed_run_keeps_the_whole_training_rows_before_its_start() {
+        use crate::envs::EnvName;
+        let dir = std::env::temp_dir().join(format!("cc-resume-episodes-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut cfg = training(
+            EnvConfig::new(EnvName::ClosedRooms, None).unwrap(),
+            2,
+            40,
+            None,
+        );
+        cfg.run_dir = Some(dir.clone());
+        cfg.start_step = 10;
+        let path = dir.join("episodes.csv");
+        let header = "step,phase,copy,success,steps,mean_return,return_0,return_1";
+        // Rows before lock-step 10 stay (18 is in the last tenth of 20 lock-steps: no
+        // such row here); 12 is done again; an evaluation row and a row cut by a kill go.
+        std::fs::write(
+            &path,
+            format!(
+                "{header}\n3,train,0,1,4,0.50000,0.5,0.5\n9,train,1,0,16,0.00000,0,0\n\
+                 12,train,0,1,3,1.00000,1,1\n2,eval,0,1,3,1.0,1,1\n13,train,1,1"
+            ),
+        )
+        .unwrap();
+        let (mut w, kept) = EpisodeWriter::open(&cfg, 2).unwrap();
+        assert_eq!(kept.train.n, 2);
+        assert_eq!(kept.train.success, 1);
+        assert_eq!(kept.train.steps, 20);
+        assert_eq!(kept.tail.n, 0);
+        assert_eq!(kept.last, Some((0.0, false, 16)));
+        let ep = Episode {
+            copy: 1,
+            returns: vec![1.0, 1.0],
+            success: true,
+            steps: 5,
+        };
+        w.write(10, Phase::Train, &[ep]).unwrap();
+        w.flush().unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(
+            text,
+            format!(
+                "{header}\n3,train,0,1,4,0.50000,0.5,0.5\n9,train,1,0,16,0.00000,0,0\n\
+                 10,train,1,1,5,1.00000,1.00000,1.00000\n"
+            )
+        );
+        // Another run's file is not appended to.
+        std::fs::write(&path, "a,b\n1,2\n").unwrap();
+        let err = EpisodeWriter::open(&cfg, 2)
+            .err()
+            .expect("another run's file");
+        assert!(err.to_string().contains("episodes.csv"), "{err}");
+        // A run from its start writes a new file.
+        cfg.start_step = 0;
+        let (_, kept) = EpisodeWriter::open(&cfg, 2).unwrap();
+        assert_eq!(kept.train.n, 0);
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            format!("{header}\n")
+        );
+        drop(w);
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

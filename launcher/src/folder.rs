@@ -104,6 +104,31 @@ pub fn claim(folder: &Path, overwrite: bool) -> Result<Lock> {
     lock(folder, "launcher up")
 }
 
+/// Takes the run in `folder` for `launcher up --resume` and locks it: the folder must
+/// hold a run that has not finished (no `summary.json`). A folder another launcher writes
+/// is refused.
+pub fn claim_resume(folder: &Path) -> Result<Lock> {
+    if !folder.join("config.json").is_file() {
+        bail!(
+            "{} holds no run to resume (no config.json); start one with `launcher up --run-dir {}`",
+            folder.display(),
+            folder.display()
+        );
+    }
+    let lock = lock(folder, "launcher up --resume")?;
+    if folder.join("summary.json").exists() {
+        bail!(
+            "the run in {} has finished (it has its summary.json): there is nothing to resume; \
+             evaluate it with `launcher eval {}`, or train it again with `launcher up --run-dir \
+             {} --overwrite`",
+            folder.display(),
+            folder.display(),
+            folder.display()
+        );
+    }
+    Ok(lock)
+}
+
 /// Removes what a writer killed in the middle of a write left in the run folder `run_dir`
 /// and its agents' folders: checkpoint folders `.ckpt-*.tmp-<pid>` and files
 /// `.<name>.tmp-<pid>`. Only for a folder no one writes (held with [`lock`]). Returns

@@ -18,6 +18,7 @@ pub mod progress;
 pub mod records;
 pub mod replay;
 pub mod report;
+pub mod resume;
 pub mod run;
 pub mod settings;
 pub mod stats;

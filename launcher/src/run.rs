@@ -90,7 +90,22 @@ pub(crate) fn test_config_json(copies: usize, steps: u64, seed: u64) -> serde_js
     })
 }
 
+/// The env server's flag that resumes a run at a lock-step (`launcher up --resume`).
+pub const START_STEP: &str = "--start-step";
+
 impl RunConfig {
+    /// `launcher up --resume`: the training lock-step the env server goes on from (its
+    /// [`START_STEP`], which the resumption adds to `env_args`; [`crate::resume::plan`]).
+    /// The run's logs are then appended to and the fault plan's actions before it are not
+    /// done again. `None`: a launch from the start, or an evaluation.
+    pub fn resume_at(&self) -> Option<u64> {
+        let prefix = format!("{START_STEP}=");
+        self.env_args
+            .iter()
+            .rev()
+            .find_map(|a| a.strip_prefix(&prefix)?.parse().ok())
+    }
+
     /// Reads `run_dir/config.json`, the one reader of that file (fields added since a
     /// run folder was written take their defaults). Its paths are resolved against
     /// `run_dir`, where the folder is now: a copied or moved folder reads its own files,
@@ -412,9 +427,10 @@ pub fn launch(
     ]);
     env_args.extend(cfg.env_args.iter().cloned());
 
-    // Fresh logs (a restarted agent appends to its own).
+    // Fresh logs (a restarted agent appends to its own, and so does a resumed run).
     for name in std::iter::once("env-server".to_owned())
         .chain((0..cfg.agents).map(|k| format!("agent-{k}")))
+        .filter(|_| cfg.resume_at().is_none())
     {
         let log = logs.join(format!("{name}.log"));
         File::create(&log).with_context(|| format!("creating {}", log.display()))?;
@@ -552,7 +568,9 @@ fn supervise(
     progress: &mut Progress,
 ) -> Result<Outcome> {
     let plan = cfg.faults.actions();
-    let mut next = 0;
+    // A resumed run does not do again what the run before it did.
+    let from = cfg.resume_at().unwrap_or(0) * cfg.copies as u64;
+    let mut next = plan.iter().take_while(|a| a.at < from).count();
     let mut flog = FaultLog {
         kills: vec![0; cfg.agents],
         restarts: vec![0; cfg.agents],

@@ -81,6 +81,12 @@ pub struct Summary {
     /// `--allow-older-checkpoint`); empty after training.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub checkpoints: Vec<crate::checkpoints::CheckpointUsed>,
+    /// Each `launcher up --resume` of the run, oldest first: the env step it went on
+    /// from and each agent's checkpoint (`resumptions.json`); empty for a run that ran
+    /// in one go. The counters, `episodes.csv` and the training figures cover the whole
+    /// run; `wall_seconds` and the processes' costs the last launch.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub resumptions: Vec<crate::resume::Resumption>,
 }
 
 /// One process's CPU time and memory over a run.
@@ -420,6 +426,7 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
         }),
         membership: r.membership.clone(),
         checkpoints: cfg.checkpoints.clone(),
+        resumptions: crate::resume::read_all(&cfg.run_dir)?,
     };
     let mut s = s;
     let binaries = binaries(cfg, &r);
@@ -502,6 +509,7 @@ mod tests {
             env_server: None,
             membership: None,
             checkpoints: Vec::new(),
+            resumptions: Vec::new(),
         };
         assert_eq!(
             table(&s),

@@ -87,6 +87,24 @@ enum Command {
     // --- end launcher bench ---
 }
 
+impl Cli {
+    /// Parses the process's arguments (exits with clap's message on an error): as
+    /// `Cli::parse`, except that `up --resume` needs no `--env` (the run's folder has it).
+    pub fn parse_args() -> Self {
+        use clap::{CommandFactory, FromArgMatches};
+        let cmd = Self::command().mut_subcommand("up", |up| {
+            up.mut_arg("env", |a| {
+                // Required, as clap's own `required` would say it, unless resuming.
+                a.required(false)
+                    .required_unless_present("resume")
+                    .default_value("")
+            })
+        });
+        let matches = cmd.get_matches();
+        Self::from_arg_matches(&matches).unwrap_or_else(|e| e.exit())
+    }
+}
+
 /// Whether errors are shown with their details: `--verbose` or `CLUSTERCOMM_DEBUG` set
 /// (to anything but `0` or nothing).
 fn debug_errors(verbose: bool) -> bool {

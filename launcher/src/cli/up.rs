@@ -30,6 +30,13 @@ pub(super) struct UpArgs {
     /// <run-dir>.old-<time> and start a new one in its place.
     #[arg(long)]
     overwrite: bool,
+    /// Continue the stopped, crashed or killed run in RUN_DIR to its budget, with the
+    /// configuration in its config.json: each agent from its newest readable checkpoint,
+    /// the env-step counter from the newest of them; metrics.csv, episodes.csv and the
+    /// TensorBoard curves go on, and summary.json lists the resumption. Only --bin-dir and
+    /// --quiet apply with it.
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["run_dir", "overwrite"])]
+    pub(super) resume: Option<PathBuf>,
     /// Evaluation episodes after training.
     #[arg(long, default_value_t = 1000)]
     eval_episodes: u64,
@@ -188,6 +195,9 @@ pub(super) fn run_id(dir: &std::path::Path) -> String {
 }
 
 pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
+    if let Some(dir) = a.resume.clone() {
+        return resume(a, &dir, cancel);
+    }
     // An open team's world is built for its capacity.
     let (env_cfg, start) = a.env.team(a.max_agents)?;
     let spec = env_cfg.spec();
@@ -282,17 +292,90 @@ pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         cfg.copies,
         run_dir.display()
     );
+    train(&cfg, cancel, a.quiet)
+}
+
+/// `launcher up --resume DIR`: the run in `dir` goes on to its budget.
+fn resume(a: UpArgs, dir: &std::path::Path, cancel: &Arc<AtomicBool>) -> Result<()> {
+    let defines_run = !a.env.env.is_empty()
+        || a.steps.is_some()
+        || a.copies.is_some()
+        || a.listen.is_some()
+        || a.max_agents.is_some()
+        || a.init_from.is_some()
+        || !a.extra.agent_args.is_empty()
+        || !a.extra.env_args.is_empty()
+        || !a.faults.to_args().is_empty();
+    if defines_run {
+        bail!(
+            "--resume goes on with the run's own configuration (config.json in {}): drop the \
+             flags that define a run (--env, --steps, --copies, faults, …); --bin-dir and \
+             --quiet apply",
+            dir.display()
+        );
+    }
+    let _lock = crate::folder::claim_resume(dir)?;
+    let mut cfg = RunConfig::read(dir)?;
+    if cfg.open_team.is_some() {
+        bail!("{}: an open team (--max-agents) cannot be resumed yet; train it again with --overwrite", dir.display());
+    }
+    if let Some(d) = &a.bin_dir {
+        cfg.bin_dir = d.clone();
+    } else if !cfg.bin_dir.join("agent").is_file() {
+        cfg.bin_dir = run::default_bin_dir()?;
+    }
+    // Fresh ports: the run's old ones may be taken by now.
+    let mut ports = endpoints(cfg.agents + 1)?;
+    cfg.listen = ports.remove(0);
+    cfg.agent_listen = ports;
+    cfg.check()?;
+    let lock_steps = cfg.steps.div_ceil(cfg.copies.max(1) as u64);
+    let r = crate::resume::plan(dir, cfg.agents, cfg.copies, lock_steps);
+    for c in &r.checkpoints {
+        for s in &c.skipped {
+            eprintln!(
+                "agent {}: skipping unreadable checkpoint {}: {}",
+                c.agent, s.path, s.error
+            );
+        }
+    }
+    cfg.resume = true;
+    cfg.env_args
+        .push(format!("{}={}", run::START_STEP, r.lock_step));
+    crate::resume::record(dir, &r)?;
+    eprintln!(
+        "resuming the run in {} at {} of {} env steps (agents' checkpoints: {}{})",
+        dir.display(),
+        r.env_steps,
+        cfg.steps,
+        r.checkpoints
+            .iter()
+            .map(|c| format!("{} update {}", c.agent, c.update))
+            .collect::<Vec<_>>()
+            .join(", "),
+        match r.fresh.as_slice() {
+            [] => String::new(),
+            f => format!("; starting fresh: {f:?}"),
+        }
+    );
+    train(&cfg, cancel, a.quiet)
+}
+
+/// Runs `cfg` to its end and writes its summary (exit status 130 when interrupted).
+fn train(cfg: &RunConfig, cancel: &Arc<AtomicBool>, quiet: bool) -> Result<()> {
+    let run_dir = &cfg.run_dir;
     let start = Instant::now();
-    let outcome = run_with_progress(&cfg, cancel, a.quiet)?;
+    let outcome = run_with_progress(cfg, cancel, quiet)?;
     let wall = start.elapsed().as_secs_f64();
     if outcome == Outcome::Interrupted {
         eprintln!(
-            "interrupted; checkpoints and metrics so far are in {}",
+            "interrupted; checkpoints and metrics so far are in {} (go on with `launcher up --resume {}`)",
+            run_dir.display(),
             run_dir.display()
         );
         std::process::exit(130);
     }
-    let s = summary::write(&cfg, wall)?;
+    let s = summary::write(cfg, wall)?;
     println!("{}", summary::table(&s));
     println!(
         "{} env steps in {:.1} s ({:.0} env steps/s while training); summary: {}",
