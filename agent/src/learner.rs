@@ -219,7 +219,7 @@ struct MinibatchBuf {
 /// A minibatch's forward pass, kept for its backward pass.
 enum Pass<'a> {
     /// On the host ([`HostNet`]).
-    Host(HostNet),
+    Host(Box<HostNet>),
     /// libtorch's graph: φ_o, the logits and the values.
     Torch(crate::net::SparseEncoding<'a>, Tensor, Tensor),
 }
@@ -1039,7 +1039,7 @@ impl Learner {
                         &mut mbuf.logits,
                         &mut mbuf.new_value,
                     )?;
-                    Pass::Host(host)
+                    Pass::Host(Box::new(host))
                 } else {
                     let enc = self.net.encode_obs_sparse(&self.rollout.obs, mb)?;
                     let mb_msg = b_msg
