@@ -303,7 +303,8 @@ impl AgentConfig {
                     // Tuning seeds 100–129, ClusterComm, commit 154e22e: with 0.01 four of
                     // 30 let the listener's entropy collapse onto "go to a random corner"
                     // before the speaker's codebook separates the four goals (0.50–0.52
-                    // success); with 0.03 all 30 reach ≥ 0.999 (docs/RESULTS.md, Tuning).
+                    // success); with 0.03 all 30 reach ≥ 0.999, and 29 of 30 on the final
+                    // numerics of 7f61879 (docs/RESULTS.md, Tuning).
                     0.03
                 } else if small {
                     0.01
