@@ -662,7 +662,7 @@ mod tests {
                 .count()
         };
         assert_eq!(count("closedrooms", "cluster"), 10);
-        assert_eq!(count("bottleneck:3", "cluster"), 5);
+        assert_eq!(count("bottleneck:3", "cluster"), 10);
         assert_eq!(count("bottleneck:3", "random"), 10);
         c.seeds = SeedPlan::Range(100..102);
         let seeds: Vec<u64> = cells(&c).iter().map(|x| x.seed).collect();
