@@ -30,7 +30,7 @@ pub(super) struct ExperimentArgs {
     /// 100..102) [default: 3; the paper's counts with --preset paper].
     #[arg(long)]
     seeds: Option<SeedPlan>,
-    /// Output folder (runs/, results.md, results.csv, results.json, curves-*.png/svg).
+    /// Output folder (runs/, results.md, results.csv, results.json, curves-*.svg).
     #[arg(long)]
     out: PathBuf,
     /// Runs at a time [default: one per two cores, at least 1].
