@@ -987,8 +987,11 @@ impl Learner {
         // Flatten.
         // On the update's device (`to_device` is a no-op on the CPU).
         let dev = self.device;
-        let b_msg = (self.msg_in > 0 && !HostNet::covers(&self.net))
-            .then(|| matrix(&self.rollout.msg, n, self.msg_in, dev));
+        // The forward and backward pass on the host where it covers the network; else
+        // libtorch's, which wants the message inputs as one tensor.
+        let host_pass = HostNet::covers(&self.net);
+        let b_msg =
+            (self.msg_in > 0 && !host_pass).then(|| matrix(&self.rollout.msg, n, self.msg_in, dev));
         // Only where some action was replaced by the no-op is there anything to mask.
         let any_missed = self.rollout.chosen.contains(&0.0);
         if self.probe.is_none() && self.codebook.is_some() {
@@ -1011,7 +1014,6 @@ impl Learner {
         let mut order: Vec<i64> = (0..n as i64).collect();
         // The minibatch's rows of the rollout, and the loss's gradients, on the host.
         let mut mbuf = MinibatchBuf::default();
-        let host_pass = HostNet::covers(&self.net);
         'epochs: for _ in 0..c.base.update_epochs {
             for i in (1..n).rev() {
                 order.swap(i, self.rng.random_range(0..=i));
