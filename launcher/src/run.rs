@@ -292,11 +292,13 @@ impl Proc {
         }
     }
 
-    /// SIGKILL, and waits for it.
+    /// SIGKILL, and waits for it (so [`Proc::gone`] is true at once).
     fn kill_now(&mut self) {
-        if let Some(c) = &mut self.child {
+        if let (None, Some(c)) = (self.status, &mut self.child) {
             let _ = c.kill();
-            let _ = c.wait();
+            if let Ok(s) = c.wait() {
+                self.status = Some(s);
+            }
         }
     }
 }
@@ -512,7 +514,9 @@ fn inject(
         let what = match a.what {
             ActionKind::Kill => {
                 p.killed_on_purpose = true;
-                p.signal(libc::SIGKILL);
+                // Reaped here, so a restart due in the same poll sees it gone and does
+                // not count a second kill.
+                p.kill_now();
                 log.kills[a.agent] += 1;
                 "kill"
             }
@@ -748,5 +752,48 @@ mod tests {
         assert_eq!(last_lines("a\nb\nc\n", 2), "b\nc");
         assert_eq!(last_lines("a\nError: x\nb\n", 5), "a\nError: x\nb");
         assert_eq!(last_lines("", 3), "");
+    }
+
+    #[test]
+    fn a_kill_and_a_restart_due_in_one_poll_count_one_kill() {
+        use super::{inject, FaultLog, Proc};
+        use crate::faults::{Action, ActionKind};
+        let dir = tempfile::tempdir().unwrap();
+        let sleep = std::path::Path::new("/bin/sleep");
+        let args = vec!["30".to_owned()];
+        let mut procs = vec![
+            Proc::spawn("env-server", sleep, &args, &dir.path().join("env.log")).unwrap(),
+            Proc::spawn("agent-0", sleep, &args, &dir.path().join("a0.log")).unwrap(),
+        ];
+        let first = procs[1].child.as_ref().map(|c| c.id());
+        let plan = [
+            Action {
+                at: 6000,
+                agent: 0,
+                what: ActionKind::Kill,
+            },
+            Action {
+                at: 10000,
+                agent: 0,
+                what: ActionKind::Restart,
+            },
+        ];
+        let mut log = FaultLog {
+            kills: vec![0],
+            restarts: vec![0],
+            pauses: vec![0],
+            ..FaultLog::default()
+        };
+        let mut next = 0;
+        inject(&mut procs, &plan, &mut next, 11296, &mut log).unwrap();
+        assert_eq!(next, 2);
+        assert_eq!((log.kills[0], log.restarts[0]), (1, 1), "{log:?}");
+        // The restart started a new process (resuming), and the old one is gone.
+        assert!(!procs[1].gone());
+        assert_ne!(procs[1].child.as_ref().map(|c| c.id()), first);
+        assert!(procs[1].args.iter().any(|a| a == "--resume"));
+        for p in &mut procs {
+            p.kill_now();
+        }
     }
 }
