@@ -500,6 +500,12 @@ fn centroid_evaluation_with_indices_behaves_exactly_as_with_vectors() {
 
 /// Every fault kind in one short run: the run completes, the faults are counted in
 /// summary.json, and the killed agent comes back from its checkpoint.
+///
+/// While agent 1 is dead the env server steps agent 0 alone, over a thousand lock
+/// steps a second, and the restarted process takes most of a second to start: it
+/// rejoins thousands of env steps after its restart step. So it is restarted early,
+/// and the faults that need both agents (the pause, the delay and the drop that agent
+/// 1 hears as silence) come late in the run, on agent 0, which is never killed.
 #[test]
 fn a_run_survives_kill_restart_pause_delay_and_drop() {
     let _heavy = heavy_lock();
@@ -514,22 +520,22 @@ fn a_run_survives_kill_restart_pause_delay_and_drop() {
             "--comm",
             "cluster",
             "--steps",
-            "40000",
+            "64000",
             "--eval-episodes",
             "100",
             "--run-dir",
             &run_s,
             "--agent-arg=--checkpoint-every=2",
             "--kill",
-            "1@8k",
+            "1@6k",
             "--restart",
-            "1@14k",
+            "1@10k",
             "--pause",
-            "0@20k..21k",
+            "0@40k..41k",
             "--delay",
-            "1=3@26k..30k",
+            "0=3@44k..48k",
             "--drop",
-            "0=0.5@30k..32k",
+            "0=0.5@48k..52k",
             "--quiet",
         ],
         scratch.path(),
@@ -538,7 +544,7 @@ fn a_run_survives_kill_restart_pause_delay_and_drop() {
     );
     assert!(r.status.success(), "the run failed\n{}", r.stderr);
     let s = read_json(&run.join("summary.json"));
-    assert!(json_u64(&s, "/env_steps") >= 40_000, "{s}");
+    assert!(json_u64(&s, "/env_steps") >= 64_000, "{s}");
     assert_eq!(json_u64(&s, "/eval/episodes"), 100);
     let f = &s["faults"];
     assert_eq!(json_u64s(f, "/kills"), [0, 1], "{f}");
@@ -561,7 +567,7 @@ fn a_run_survives_kill_restart_pause_delay_and_drop() {
     let dropped = json_u64s(f, "/dropped_messages");
     assert!(dropped[0] > 0 && dropped[1] == 0, "{f}");
     let delayed = json_u64s(f, "/delayed_steps");
-    assert!(delayed[1] > 0 && delayed[0] == 0, "{f}");
+    assert!(delayed[0] > 0 && delayed[1] == 0, "{f}");
     // The listener heard silence while the speaker was away or dropped its messages.
     assert!(json_u64s(f, "/silences_received")[1] > 0, "{f}");
     // One cost entry per fault, with episodes before and after.
