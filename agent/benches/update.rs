@@ -70,6 +70,7 @@ fn run_updates(
             truncated: &no_cut,
             final_obs: &[],
             missed: false,
+            cut: false,
         };
         match l.step(&o, &msg, &msg, true) {
             Ok(Some(stats)) => out.push((stats, thread_cpu_ms() - cpu)),

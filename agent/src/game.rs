@@ -113,6 +113,7 @@ pub fn referential_game(
                 truncated: &no_cut,
                 final_obs: &[],
                 missed: false,
+                cut: false,
             };
             agents[k].step(&o, &msg[k], &msg[k], train)?;
             actions[k] = agents[k].actions().to_vec();

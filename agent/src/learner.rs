@@ -318,6 +318,9 @@ pub struct Observed<'a> {
     /// The env replaced this agent's previous actions by the no-op (they missed the
     /// deadline).
     pub missed: bool,
+    /// Every episode that ended here was cut rather than played out (a new env server
+    /// took over the run): the transitions end, but the episodes are not counted.
+    pub cut: bool,
 }
 
 /// Counters and randomness that a checkpoint restores.
@@ -748,7 +751,7 @@ impl Learner {
             for &r in rewards {
                 self.reward_stats.push(r);
             }
-            self.tally(rewards, dones, true);
+            self.tally(rewards, dones, !o.cut);
         } else if self.chain == Chain::Folding && train {
             // The observation after a skipped one: these are the rewards and done flags of
             // the no-op the env applied, one more env step of the last transition.
@@ -768,7 +771,7 @@ impl Learner {
                     }
                 }
             }
-            self.tally(rewards, dones, true);
+            self.tally(rewards, dones, !o.cut);
         } else {
             // No stored action waits for these rewards: the first observation, evaluation,
             // or a mode that stores no rollout.
@@ -1348,6 +1351,7 @@ mod tests {
             truncated: &[false; 3],
             final_obs: &[],
             missed,
+            cut: false,
         }
     }
 
@@ -1700,6 +1704,7 @@ mod tests {
             truncated: &[false, true, false],
             final_obs: &final_obs,
             missed: false,
+            cut: false,
         };
         l.step(&o, &[], &[], true).unwrap();
         // By hand: copy 1's stack before the reset, shifted by one frame, then the final

@@ -103,6 +103,7 @@ fn allocations_per_step(mode: CommMode, train: bool, steps: usize) -> Vec<u64> {
             truncated: &no_cut,
             final_obs: &[],
             missed: false,
+            cut: false,
         };
         let before = allocs();
         let updated = l.step(&o, &msg, &msg, train).expect("step").is_some();

@@ -100,6 +100,12 @@ struct ServeArgs {
     /// a new episodes.csv]. `launcher up --resume` sets it.
     #[arg(long, default_value_t = 0, value_name = "LOCK_STEPS")]
     start_step: u64,
+    /// Take over a run whose agents are still running, after its env server died (the
+    /// launcher restarts a dead env server this way): keep all of episodes.csv, go on from
+    /// the step after the newest one the agents announce (at least --start-step), and
+    /// start a new episode in every copy.
+    #[arg(long)]
+    take_over: bool,
     /// Evaluation episodes after training; 0 skips evaluation.
     #[arg(long, default_value_t = 0)]
     eval_episodes: u64,
@@ -289,6 +295,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         seed: a.seed,
         train_steps: a.train_steps,
         start_step: a.start_step,
+        take_over: a.take_over,
         eval_episodes: a.eval_episodes,
         step_deadline: Duration::from_millis(a.step_deadline_ms),
         update_timeout: Duration::from_secs(a.update_timeout_s),

@@ -48,6 +48,15 @@ pub struct ServeConfig {
     /// its worlds from a seed of its own. 0: a run from its start.
     #[serde(skip_serializing_if = "is_zero")]
     pub start_step: u64,
+    /// This server takes over a run whose agents are still running (the earlier env
+    /// server died): it keeps every row of `episodes.csv`, waits a moment for each
+    /// present agent's [`protocol::Status`] (which carries the last step it acted on) and
+    /// goes on from the step after the newest of them, or from `start_step` if that is
+    /// later, so that step numbers on the bus never go back. Every copy starts a new
+    /// episode (the first observation has every done flag set: the episodes in flight
+    /// were cut, and are counted in [`ServeReport::cut_episodes`]).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub take_over: bool,
     /// Evaluation episodes after training; 0 skips evaluation.
     pub eval_episodes: u64,
     /// How long an acting agent may take to answer an observation.
@@ -113,6 +122,8 @@ pub enum Event {
         agent: usize,
         /// Its new state.
         state: AgentState,
+        /// The step it is at (the last it acted on).
+        step: u64,
     },
     /// Agent `agent` appeared in (true) or vanished from (false) liveliness.
     Presence {
@@ -268,6 +279,17 @@ impl Server {
             }
             c = self.wait(c, Duration::from_millis(100))?;
         }
+        if c.cfg.take_over {
+            // Each running agent announces the step it is at when it sees this server.
+            let asked = Instant::now();
+            while asked.elapsed() < TAKE_OVER_WAIT
+                && !self.cancel.load(Ordering::Relaxed)
+                && (0..c.n).any(|k| c.peers[k].present && c.heard_steps[k].is_none())
+            {
+                c = self.wait(c, Duration::from_millis(20))?;
+            }
+            c.take_over();
+        }
         if self.cancel.load(Ordering::Relaxed) {
             c.train_start = Instant::now();
         } else {
@@ -398,6 +420,9 @@ struct Core {
     failed: Option<Error>,
     fast_rounds: u64,
     slow_rounds: u64,
+    /// While joining: the step of each agent's last [`Event::Status`] (a take-over goes on
+    /// after the newest).
+    heard_steps: Vec<Option<u64>>,
 }
 
 impl Core {
@@ -473,7 +498,9 @@ impl Core {
             },
             train_lock_steps,
             phase,
-            dones: vec![phase == Phase::Eval; b],
+            // The first observation starts every episode; from a later step than 0 (a
+            // resumed run, a take-over) it also ends those the agents were in.
+            dones: vec![phase == Phase::Eval || start_step > 0 || cfg.take_over; b],
             successes: vec![false; b],
             truncated: vec![false; b],
             final_obs: vec![Vec::with_capacity(b * spec.obs_dim); n],
@@ -517,8 +544,37 @@ impl Core {
             failed: None,
             fast_rounds: 0,
             slow_rounds: 0,
+            heard_steps: vec![None; n],
             venv,
         })
+    }
+
+    /// A take-over ([`ServeConfig::take_over`]): goes on from the step after the newest
+    /// the agents announced (or the configured start, if later), in evaluation if the
+    /// training budget was spent by then; the episodes in flight were cut.
+    fn take_over(&mut self) {
+        let heard = self.heard_steps.iter().flatten().max().map(|&s| s + 1);
+        let from = self.step;
+        self.step = self.step.max(heard.unwrap_or(0));
+        let train_lock_steps = self.train_lock_steps;
+        if self.phase == Phase::Train && self.step >= train_lock_steps {
+            self.phase = Phase::Eval;
+            self.outbox = EpisodeOutbox::new(Phase::Eval);
+            self.report.train_env_steps = train_lock_steps * self.b as u64;
+        }
+        self.counters.step = self.step;
+        self.counters.env_steps = self.step.min(train_lock_steps) * self.b as u64;
+        if self.phase == Phase::Train {
+            self.report.cut_episodes = self.b as u64;
+        }
+        self.report.took_over_at = Some(self.step);
+        tracing::info!(
+            step = self.step,
+            configured = from,
+            heard = ?self.heard_steps,
+            phase = self.phase.as_str(),
+            "taking over the run"
+        );
     }
 
     /// Everyone is present: the first observations go out.
@@ -619,9 +675,10 @@ impl Core {
                         p.present = alive;
                     }
                 }
-                Event::Status { agent, state } => {
+                Event::Status { agent, state, step } => {
                     if let Some(p) = self.peers.get_mut(agent) {
                         p.state = state;
+                        self.heard_steps[agent] = Some(step);
                     }
                 }
                 Event::Act { .. } => {}
@@ -702,7 +759,7 @@ impl Core {
                 p.since = Instant::now();
                 true
             }
-            Event::Status { agent, state } => {
+            Event::Status { agent, state, .. } => {
                 if let Some(p) = self.peers.get_mut(agent) {
                     if state == AgentState::Updating {
                         self.anyone_updated = true;
@@ -1185,6 +1242,9 @@ struct TeamBoard {
 
 /// Tags of an [`EpisodeSummary`]: success rate, episode length, mean return, episodes.
 type SummaryTags = [&'static str; 4];
+/// How long a take-over waits for the running agents to announce their steps.
+const TAKE_OVER_WAIT: Duration = Duration::from_secs(3);
+
 const TEAM_TAGS: SummaryTags = [
     "team/success_rate",
     "team/episode_length",
@@ -1311,9 +1371,16 @@ impl EpisodeWriter {
         let copies = cfg.copies.max(1) as u64;
         let train_lock_steps = cfg.train_steps.div_ceil(copies);
         let start = cfg.start_step.min(train_lock_steps);
-        let (f, kept) = if start > 0 && path.exists() {
+        // A take-over keeps every training row its predecessor wrote: nothing is done
+        // again.
+        let keep_before = if cfg.take_over {
+            train_lock_steps
+        } else {
+            start
+        };
+        let (f, kept) = if keep_before > 0 && path.exists() {
             let tail_from = train_lock_steps - train_lock_steps / 10;
-            let (text, kept) = kept_rows(&path, &header, start, tail_from)?;
+            let (text, kept) = kept_rows(&path, &header, keep_before, tail_from)?;
             runfiles::write_atomic(&path, text.as_bytes())?;
             let f = std::fs::OpenOptions::new().append(true).open(&path)?;
             (f, kept)
@@ -1443,6 +1510,7 @@ mod tests {
             seed: 1,
             train_steps,
             start_step: 0,
+            take_over: false,
             eval_episodes: 0,
             step_deadline: Duration::from_secs(5),
             update_timeout: Duration::from_secs(5),
@@ -1557,6 +1625,67 @@ mod tests {
         assert_eq!(report.counters.missed_actions, vec![0, 1]);
         assert_eq!(report.counters.late_actions, 1);
         assert!(!report.interrupted);
+    }
+
+    /// A take-over goes on after the newest step the running agents announce (not from
+    /// its own, older start), cuts every episode in flight, and keeps episodes.csv.
+    #[test]
+    fn a_take_over_goes_on_after_the_agents_newest_step_and_cuts_the_episodes() {
+        use crate::envs::EnvName;
+        let dir = tempfile::tempdir().unwrap();
+        let env = EnvConfig::new(EnvName::Bottleneck, Some(2)).unwrap();
+        let mut cfg = training(env, 2, 2 * 40, None);
+        cfg.run_dir = Some(dir.path().to_owned());
+        cfg.start_step = 10;
+        cfg.take_over = true;
+        let header = "step,phase,copy,success,steps,mean_return,return_0,return_1";
+        let rows =
+            format!("{header}\n3,train,0,1,4,0.50000,0.5,0.5\n14,train,1,0,16,0.00000,0,0\n");
+        std::fs::write(dir.path().join("episodes.csv"), &rows).unwrap();
+        let (server, rx) = on_wire(&cfg);
+        let looping = {
+            let s = server.clone();
+            std::thread::spawn(move || s.run())
+        };
+        for agent in 0..2 {
+            server.handle(Event::Presence { agent, alive: true });
+        }
+        // Agent 0 acted on step 16 before the old server died, agent 1 on 15.
+        for (agent, step) in [(0, 16), (1, 15)] {
+            server.handle(Event::Status {
+                agent,
+                state: AgentState::Acting,
+                step,
+            });
+        }
+        let first: Vec<Obs> = (0..2)
+            .map(|_| rx.recv_timeout(Duration::from_secs(5)).unwrap().1)
+            .collect();
+        for o in &first {
+            assert_eq!((o.step, o.phase), (17, Phase::Train));
+            assert_eq!(o.dones, [true, true], "every episode in flight is cut");
+            assert_eq!(o.successes, [false, false]);
+            assert_eq!(o.truncated, [false, false]);
+        }
+        for step in 17..=40 {
+            for agent in 0..2 {
+                server.handle(Event::Act {
+                    agent,
+                    step,
+                    actions: vec![0, 0],
+                });
+            }
+        }
+        let report = looping.join().unwrap().unwrap();
+        assert_eq!(report.took_over_at, Some(17));
+        assert_eq!(report.cut_episodes, 2);
+        assert_eq!(report.train_env_steps, 80);
+        assert_eq!(report.counters.missed_actions, vec![0, 0]);
+        let text = std::fs::read_to_string(dir.path().join("episodes.csv")).unwrap();
+        assert!(
+            text.starts_with(&rows),
+            "the earlier rows are kept:\n{text}"
+        );
     }
 
     /// An open team of capacity 3 that starts with agents 0 and 1: agent 2's body enters

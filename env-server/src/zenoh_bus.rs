@@ -96,6 +96,7 @@ impl ZenohServerBus {
                             t1(Event::Status {
                                 agent,
                                 state: s.state,
+                                step: s.step,
                             });
                         } else {
                             let key = k.status(agent);

@@ -80,6 +80,15 @@ pub struct ServeReport {
     /// absent for a fixed team.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub membership: Option<Membership>,
+    /// This env server took over a run whose earlier env server died
+    /// (`env-server serve --take-over`): the lock-step it went on from. Its counters and
+    /// latencies cover only its own part of the run; `episodes.csv` holds all of it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub took_over_at: Option<u64>,
+    /// Episodes in flight when the earlier env server died (one per copy at a take-over,
+    /// in training): cut, never finished, and in no row of `episodes.csv`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub cut_episodes: u64,
 }
 
 /// The membership of an open team over a run, as the env server saw it: an agent is a
@@ -117,4 +126,8 @@ pub struct MembershipChange {
     /// Lock-steps the transition has lasted (the episode length, less where the run
     /// ended first).
     pub transition_lock_steps: u64,
+}
+
+fn is_zero(x: &u64) -> bool {
+    *x == 0
 }

@@ -105,6 +105,10 @@ pub(crate) struct Gate {
     /// A peer came into sight since the last step (CentroidComm evaluation sends its
     /// centres again).
     pub(crate) peer_joined: bool,
+    /// The next observation's done flags end no episode this process took part in: it is
+    /// this process's first, or the first of an env server that took over the run (the
+    /// episodes its predecessor had in flight were cut, and are counted there).
+    pub(crate) fresh_episodes: bool,
 }
 
 /// The gate and the step loop's wake-up.
@@ -124,6 +128,7 @@ impl Hub {
                 events: VecDeque::new(),
                 rule,
                 peer_joined: false,
+                fresh_episodes: true,
             }),
             wake: Condvar::new(),
         }
@@ -321,6 +326,11 @@ const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
 /// for it to go.
 pub(crate) struct Watch {
     env_alive: bool,
+    /// The env server's token has been in sight before.
+    env_seen: bool,
+    /// An env server came back (after one was gone) and has not been told this agent's
+    /// step yet.
+    env_returned: bool,
     /// Since when the env server's token has been gone (after it was there).
     env_gone_since: Option<Instant>,
     /// How long it may stay gone before the agent leaves (`None`: forever).
@@ -335,6 +345,8 @@ impl Watch {
     pub(crate) fn new(env_gone_timeout: Option<Duration>) -> Self {
         Self {
             env_alive: false,
+            env_seen: false,
+            env_returned: false,
             env_gone_since: None,
             env_gone_timeout,
             pending_shutdown: None,
@@ -351,6 +363,10 @@ impl Watch {
                 self.pending_shutdown = Some((Instant::now(), reason));
             }
             Event::EnvAlive(alive) => {
+                if alive && self.env_seen && !self.env_alive {
+                    self.env_returned = true;
+                }
+                self.env_seen |= alive;
                 self.env_alive = alive;
                 self.env_gone_since = (!alive).then(Instant::now);
                 if !alive {
@@ -429,6 +445,24 @@ pub(crate) fn step_loop(
             tracing::warn!(agent = me, reason, "leaving");
             gate.turn = Turn::Closed;
             return Ok(());
+        }
+        if std::mem::take(&mut watch.env_returned) {
+            // A new env server takes over: it goes on after the step this agent is at,
+            // and its first observation cuts the episodes this agent was in.
+            gate.fresh_episodes = true;
+            drop(gate);
+            {
+                let mut n = lock(node);
+                let step = n.last_step;
+                tracing::info!(
+                    agent = me,
+                    step,
+                    "the env server is back; announcing the step"
+                );
+                n.status(protocol::AgentState::Acting, step);
+            }
+            gate = lock(&hub.gate);
+            continue;
         }
         // Observations, in order: an older one than the held one is ignored; a newer one
         // replaces it, and the held one is skipped (its rewards and episodes are kept).

@@ -31,7 +31,9 @@ struct EpisodeTally {
 }
 
 /// What an observation payload tells the learner.
-fn observed(obs: &Obs) -> Observed<'_> {
+/// What the learner takes of `obs`; `cut`: its done flags end episodes that a take-over
+/// of the env server cut (see [`Observed::cut`]).
+fn observed(obs: &Obs, cut: bool) -> Observed<'_> {
     Observed {
         frame: &obs.obs,
         rewards: &obs.rewards,
@@ -39,6 +41,7 @@ fn observed(obs: &Obs) -> Observed<'_> {
         truncated: &obs.truncated,
         final_obs: &obs.final_obs,
         missed: obs.missed,
+        cut,
     }
 }
 
@@ -315,29 +318,33 @@ impl Node {
             skipped = obs.step,
             "fell behind; skipping an observation"
         );
-        self.count_outcomes(obs);
+        let cut = self.count_outcomes(obs);
         // Its messages never came: a truncated copy's final observation hears silence.
         if obs.truncated.contains(&true) {
             self.silent_final_input();
         }
         self.learner
-            .skip(&observed(obs), &self.final_msg_in, train)?;
+            .skip(&observed(obs, cut), &self.final_msg_in, train)?;
         Ok(())
     }
 
     /// What an observation reports, whether this agent acts on it or skips it: a missed
     /// action (counted per phase), and the training episodes that ended (for the next
-    /// metrics row).
-    fn count_outcomes(&mut self, obs: &Obs) {
+    /// metrics row). Returns whether its episodes were cut rather than played (the first
+    /// observation of this process, or of an env server that took over the run: see
+    /// [`super::hub::Gate::fresh_episodes`]), which are not counted.
+    fn count_outcomes(&mut self, obs: &Obs) -> bool {
         if obs.missed {
             self.counters.phase[phase_ix(obs.phase)].missed_actions += 1;
         }
-        if obs.phase == Phase::Train {
+        let cut = std::mem::take(&mut lock(&self.hub.gate).fresh_episodes);
+        if obs.phase == Phase::Train && !cut {
             for (&done, &success) in obs.dones.iter().zip(&obs.successes) {
                 self.episode_tally.episodes += done as u64;
                 self.episode_tally.successes += success as u64;
             }
         }
+        cut
     }
 
     /// At the first evaluation observation: drop the partial rollout, save, and (for
@@ -437,7 +444,7 @@ impl Node {
         let ph = phase_ix(obs.phase);
         self.counters.phase[ph].steps += 1;
         self.counters.phase[ph].env_steps += b as u64;
-        self.count_outcomes(obs);
+        let cut = self.count_outcomes(obs);
         let silent = self.hear(obs);
         if t > 0 {
             self.counters.phase[ph].silences_received += silent as u64;
@@ -454,9 +461,9 @@ impl Node {
         if updating {
             self.status(AgentState::Updating, t);
         }
-        let stats = self
-            .learner
-            .step(&observed(obs), &self.msg_in, &self.final_msg_in, train)?;
+        let stats =
+            self.learner
+                .step(&observed(obs, cut), &self.msg_in, &self.final_msg_in, train)?;
         if updating {
             self.status(AgentState::Acting, t);
         }

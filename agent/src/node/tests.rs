@@ -363,3 +363,46 @@ fn an_agent_outside_the_team_is_refused() {
         "{err}"
     );
 }
+
+/// When an env server comes back after one was gone, the agent announces the step it is
+/// at (the new server goes on after it), and the first observation's done flags (every
+/// episode cut by the take-over) are not counted as episodes the agent played.
+#[test]
+fn a_returning_env_server_hears_the_step_and_its_cut_episodes_are_not_counted() {
+    let mut a = start(CommMode::None, &["--num-steps=3", "--num-minibatches=1"]);
+    a.inlet.on_obs(obs(0));
+    let mut o = obs(1);
+    o.dones = vec![true, false];
+    o.successes = vec![true, false];
+    a.inlet.on_obs(o);
+    a.inlet.on_env(false);
+    a.inlet.on_env(true);
+    let puts = a
+        .bus
+        .wait_for("the step announced to the new env server", |p| {
+            p.iter().any(|(t, ..)| *t == Topic::Status)
+        });
+    let status: Vec<Status> = puts
+        .iter()
+        .filter(|(t, ..)| *t == Topic::Status)
+        .map(|(_, p, _)| decode::<Status>(p, &Expect::default()).unwrap())
+        .collect();
+    assert_eq!(
+        status.iter().map(|s| (s.state, s.step)).collect::<Vec<_>>(),
+        vec![(AgentState::Acting, 1)]
+    );
+    a.inlet.wait_open();
+    let mut o = obs(5);
+    o.dones = vec![true, true];
+    a.inlet.on_obs(o);
+    a.inlet.on_obs(obs(6));
+    a.bus.wait_for("the update's statistics", |p| {
+        p.iter().any(|(t, ..)| *t == Topic::TrainStats)
+    });
+    a.stop().unwrap();
+    let rows = std::fs::read_to_string(a.dir.path().join("metrics.csv")).unwrap();
+    let header: Vec<&str> = rows.lines().next().unwrap().split(',').collect();
+    let col = header.iter().position(|h| *h == "charts/episodes").unwrap();
+    let row: Vec<&str> = rows.lines().nth(1).unwrap().split(',').collect();
+    assert_eq!(row[col], "1", "only the episode played to its end:\n{rows}");
+}
