@@ -74,7 +74,25 @@ pub enum Fault {
         /// Env step.
         at: u64,
     },
+    /// `--kill env@T`: SIGKILL the env server at env step `at`. The launcher restarts it
+    /// at once, as after a crash: the new one takes over the run (the agents carry on;
+    /// the episodes in flight are cut and counted). No env step passes while it is down.
+    #[serde(rename = "kill_env")]
+    KillEnv {
+        /// Env step.
+        at: u64,
+    },
+    /// `--restart env@T`: at env step `at`, replace the env server by a new process that
+    /// takes over the run.
+    #[serde(rename = "restart_env")]
+    RestartEnv {
+        /// Env step.
+        at: u64,
+    },
 }
+
+/// The name that puts a process fault on the env server instead of an agent.
+pub const ENV: &str = "env";
 
 fn agent_id(s: &str, flag: &str) -> Result<usize> {
     s.trim()
@@ -89,6 +107,18 @@ impl Fault {
         let (a, t) = v.split_once('@').with_context(|| {
             format!("--{flag} {v:?}: expected AGENT@ENV_STEPS, e.g. 1@20k (pause: 1@20k..30k)")
         })?;
+        if a.trim() == ENV {
+            let at = parse_steps(t).map_err(anyhow::Error::msg)?;
+            return match flag {
+                "kill" => Ok(Fault::KillEnv { at }),
+                "restart" => Ok(Fault::RestartEnv { at }),
+                _ => bail!(
+                    "--{flag} {v:?}: only --kill and --restart take the env server (`env@T`); \
+                     no env step passes while it is stopped, so a pause of it could not end \
+                     at a step"
+                ),
+            };
+        }
         let agent = agent_id(a, flag)?;
         Ok(match flag {
             "kill" => Fault::Kill {
@@ -151,8 +181,8 @@ impl Fault {
         })
     }
 
-    /// The agent the fault hits.
-    pub fn agent(&self) -> usize {
+    /// The agent the fault hits (`None`: the env server).
+    pub fn agent(&self) -> Option<usize> {
         match *self {
             Fault::Kill { agent, .. }
             | Fault::Restart { agent, .. }
@@ -160,7 +190,8 @@ impl Fault {
             | Fault::Delay { agent, .. }
             | Fault::Drop { agent, .. }
             | Fault::Join { agent, .. }
-            | Fault::Leave { agent, .. } => agent,
+            | Fault::Leave { agent, .. } => Some(agent),
+            Fault::KillEnv { .. } | Fault::RestartEnv { .. } => None,
         }
     }
 
@@ -186,11 +217,8 @@ impl FaultPlan {
     /// Builds and checks the plan against the team size; at most one delay and one drop per agent.
     pub fn new(faults: Vec<Fault>, agents: usize) -> Result<Self> {
         for f in &faults {
-            if f.agent() >= agents {
-                bail!(
-                    "fault {f:?} names agent {}, but the run has {agents} agents (0..{agents})",
-                    f.agent()
-                );
+            if let Some(a) = f.agent().filter(|&a| a >= agents) {
+                bail!("fault {f:?} names agent {a}, but the run has {agents} agents (0..{agents})");
             }
         }
         for a in 0..agents {
@@ -270,7 +298,7 @@ impl FaultPlan {
             }
             // The launcher's own process faults act on a process that is in the team.
             let until = leaves.first().copied().unwrap_or(u64::MAX);
-            for f in self.faults.iter().filter(|f| f.agent() == k) {
+            for f in self.faults.iter().filter(|f| f.agent() == Some(k)) {
                 let at = match *f {
                     Fault::Kill { at, .. } | Fault::Restart { at, .. } => at,
                     Fault::Pause { window, .. } => window.from,
@@ -341,6 +369,8 @@ impl FaultPlan {
                     act(window.from, ActionKind::Stop);
                     act(window.to, ActionKind::Cont);
                 }
+                Fault::KillEnv { at } => act(at, ActionKind::Kill),
+                Fault::RestartEnv { at } => act(at, ActionKind::Restart),
                 Fault::Delay { .. } | Fault::Drop { .. } => {}
             }
         }
@@ -390,6 +420,22 @@ impl FaultPlan {
                         to: at.saturating_add(1),
                     },
                 ),
+                // The env server is down between two env steps: the cost is in the
+                // episodes around it (those in flight were cut).
+                Fault::KillEnv { at } | Fault::RestartEnv { at } => (
+                    format!(
+                        "{} the env server at {at}",
+                        if matches!(f, Fault::KillEnv { .. }) {
+                            "kill"
+                        } else {
+                            "restart"
+                        }
+                    ),
+                    StepWindow {
+                        from: at,
+                        to: at.saturating_add(1),
+                    },
+                ),
                 Fault::Pause { agent, window } => (format!("pause agent {agent} {window}"), window),
                 Fault::Delay { agent, ms, window } => {
                     (format!("delay agent {agent} by {ms} ms {window}"), window)
@@ -426,13 +472,14 @@ impl FaultPlan {
 pub struct Action {
     /// Env step at which to act.
     pub at: u64,
-    /// Agent id.
-    pub agent: usize,
+    /// Agent id (`None`: the env server).
+    pub agent: Option<usize>,
     /// What to do.
     pub what: ActionKind,
 }
 
-/// What the launcher does to an agent process.
+/// What the launcher does to an agent process (kill and restart: or to the env server,
+/// whose new process takes over the run).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ActionKind {
     /// SIGKILL.
@@ -601,7 +648,7 @@ mod tests {
             ["--fault-drop=0.25", "--fault-drop-window=1000..2000"]
         );
         assert!(p.agent_args(0).is_empty());
-        let a: Vec<(u64, usize, ActionKind)> = p
+        let a: Vec<(u64, Option<usize>, ActionKind)> = p
             .actions()
             .iter()
             .map(|a| (a.at, a.agent, a.what))
@@ -609,9 +656,9 @@ mod tests {
         assert_eq!(
             a,
             [
-                (5_000, 0, ActionKind::Kill),
-                (10_000, 1, ActionKind::Stop),
-                (20_000, 1, ActionKind::Cont)
+                (5_000, Some(0), ActionKind::Kill),
+                (10_000, Some(1), ActionKind::Stop),
+                (20_000, Some(1), ActionKind::Cont)
             ]
         );
         let two_drops = vec![
@@ -654,7 +701,7 @@ mod tests {
         let ok = plan(&[("join", "2@10k"), ("leave", "1@20k"), ("leave", "2@30k")]);
         ok.check_team(2, Some(4)).unwrap();
         assert_eq!(ok.joiners(), [2]);
-        let kinds: Vec<(u64, usize, ActionKind)> = ok
+        let kinds: Vec<(u64, Option<usize>, ActionKind)> = ok
             .actions()
             .iter()
             .map(|a| (a.at, a.agent, a.what))
@@ -662,9 +709,9 @@ mod tests {
         assert_eq!(
             kinds,
             [
-                (10_000, 2, ActionKind::Join),
-                (20_000, 1, ActionKind::Leave),
-                (30_000, 2, ActionKind::Leave)
+                (10_000, Some(2), ActionKind::Join),
+                (20_000, Some(1), ActionKind::Leave),
+                (30_000, Some(2), ActionKind::Leave)
             ]
         );
         for (bad, why) in [

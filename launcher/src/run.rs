@@ -191,7 +191,28 @@ pub struct FaultLog {
     pub restarts: Vec<u64>,
     /// Pauses per agent.
     pub pauses: Vec<u64>,
+    /// Env servers started in place of one that died or was killed; each took the run
+    /// over (`env-server serve --take-over`).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub env_restarts: u64,
+    /// Of those, the env servers that died on their own (not killed by the plan).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub env_crashes: u64,
+    /// `(env step, what)` for every kill, death and restart of the env server.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub env_events: Vec<(u64, String)>,
 }
+
+fn is_zero(x: &u64) -> bool {
+    *x == 0
+}
+
+/// The env server's flag that makes it take over a run whose agents are still running.
+pub const TAKE_OVER: &str = "--take-over";
+
+/// How many times the launcher replaces an env server that died on its own, in one run,
+/// before it gives up (an env server that keeps dying has a bug to read in its log).
+pub const MAX_ENV_CRASHES: u64 = 3;
 
 /// A child process with its log file (an open team's agent that has not joined yet has
 /// no process).
@@ -262,6 +283,18 @@ impl Proc {
     /// Whether there is no process running: never started, or exited.
     fn gone(&mut self) -> bool {
         self.child.is_none() || self.poll().is_some()
+    }
+
+    /// A new env server in place of this one (which has exited) that takes the run over
+    /// at `lock_step` or after the newest step its running agents announce.
+    fn respawn_taking_over(&mut self, lock_step: u64) -> Result<()> {
+        let prefix = format!("{START_STEP}=");
+        self.args
+            .retain(|a| !a.starts_with(&prefix) && a != TAKE_OVER);
+        self.args.push(format!("{prefix}{lock_step}"));
+        self.args.push(TAKE_OVER.into());
+        self.child = None;
+        self.start()
     }
 
     /// A new process in place of this one (which has exited), resuming from its
@@ -497,12 +530,13 @@ pub fn launch(
     result
 }
 
-/// Does the due fault actions; returns how many were done.
+/// Does the due fault actions.
 fn inject(
     procs: &mut [Proc],
     plan: &[crate::faults::Action],
     next: &mut usize,
     env_steps: u64,
+    copies: u64,
     log: &mut FaultLog,
 ) -> Result<()> {
     while let Some(a) = plan.get(*next) {
@@ -510,14 +544,36 @@ fn inject(
             break;
         }
         *next += 1;
-        let p = &mut procs[1 + a.agent];
+        let Some(agent) = a.agent else {
+            let env = &mut procs[0];
+            let what = match a.what {
+                // The supervisor sees it dead and replaces it, as after a crash.
+                ActionKind::Kill => {
+                    env.killed_on_purpose = true;
+                    env.kill_now();
+                    "kill"
+                }
+                _ => {
+                    env.killed_on_purpose = true;
+                    env.kill_now();
+                    env.respawn_taking_over(env_steps / copies.max(1))?;
+                    log.env_restarts += 1;
+                    "restart"
+                }
+            };
+            tracing::warn!(env_steps, what, "fault injected on the env server");
+            eprintln!("fault: {what} env-server at {env_steps} env steps");
+            log.env_events.push((env_steps, what.to_owned()));
+            continue;
+        };
+        let p = &mut procs[1 + agent];
         let what = match a.what {
             ActionKind::Kill => {
                 p.killed_on_purpose = true;
                 // Reaped here, so a restart due in the same poll sees it gone and does
                 // not count a second kill.
                 p.kill_now();
-                log.kills[a.agent] += 1;
+                log.kills[agent] += 1;
                 "kill"
             }
             ActionKind::Restart => {
@@ -525,15 +581,15 @@ fn inject(
                     p.killed_on_purpose = true;
                     p.signal(libc::SIGCONT);
                     p.kill_now();
-                    log.kills[a.agent] += 1;
+                    log.kills[agent] += 1;
                 }
                 p.respawn_resumed()?;
-                log.restarts[a.agent] += 1;
+                log.restarts[agent] += 1;
                 "restart"
             }
             ActionKind::Stop => {
                 p.signal(libc::SIGSTOP);
-                log.pauses[a.agent] += 1;
+                log.pauses[agent] += 1;
                 "stop"
             }
             ActionKind::Cont => {
@@ -555,12 +611,12 @@ fn inject(
         let kind = match a.what {
             ActionKind::Join | ActionKind::Leave => "team",
             _ => {
-                tracing::warn!(agent = a.agent, env_steps, what, "fault injected");
+                tracing::warn!(agent, env_steps, what, "fault injected");
                 "fault"
             }
         };
         eprintln!("{kind}: {what} {} at {env_steps} env steps", p.name);
-        log.events.push((env_steps, a.agent, what.to_owned()));
+        log.events.push((env_steps, agent, what.to_owned()));
     }
     Ok(())
 }
@@ -582,8 +638,16 @@ fn supervise(
         ..Default::default()
     };
     let out_dir = cfg.env_out.as_ref().unwrap_or(&cfg.run_dir).clone();
-    let result = supervise_inner(procs, cancel, progress, &plan, &mut next, &mut flog);
-    if !cfg.faults.is_empty() {
+    let result = supervise_inner(
+        procs,
+        cancel,
+        progress,
+        &plan,
+        &mut next,
+        cfg.copies as u64,
+        &mut flog,
+    );
+    if !cfg.faults.is_empty() || flog.env_restarts > 0 {
         if let Err(e) = crate::summary::write_json(&out_dir.join("faults.json"), &flog) {
             tracing::error!(error = %e, "writing faults.json");
         }
@@ -597,6 +661,7 @@ fn supervise_inner(
     progress: &mut Progress,
     plan: &[crate::faults::Action],
     next: &mut usize,
+    copies: u64,
     flog: &mut FaultLog,
 ) -> Result<Outcome> {
     let mut env_done_at: Option<Instant> = None;
@@ -606,7 +671,7 @@ fn supervise_inner(
     loop {
         progress.tick();
         if env_done_at.is_none() {
-            inject(procs, plan, next, progress.env_steps(), flog)?;
+            inject(procs, plan, next, progress.env_steps(), copies, flog)?;
         }
         if cancel.load(Ordering::Relaxed) {
             progress.finish("interrupted");
@@ -632,6 +697,12 @@ fn supervise_inner(
                         env_done_at = Some(Instant::now());
                         release = true;
                     }
+                    continue;
+                }
+                if i == 0
+                    && env_done_at.is_none()
+                    && replace_env(p, &status, progress, copies, flog)?
+                {
                     continue;
                 }
                 if agent_after_env || (i > 0 && p.killed_on_purpose) {
@@ -674,6 +745,41 @@ fn supervise_inner(
         }
         std::thread::sleep(Duration::from_millis(100));
     }
+}
+
+/// An env server that exited without finishing the run: replaced by one that takes the
+/// run over (the agents wait for it) when it was killed by the plan, or died after it had
+/// started stepping (a crash, a kill from outside) and fewer than [`MAX_ENV_CRASHES`]
+/// did so before. Returns whether it was replaced; an env server that failed before its
+/// first step (a bad flag, a port in use) is not, its error is the run's.
+fn replace_env(
+    p: &mut Proc,
+    status: &ExitStatus,
+    progress: &Progress,
+    copies: u64,
+    flog: &mut FaultLog,
+) -> Result<bool> {
+    use std::os::unix::process::ExitStatusExt;
+    let env_steps = progress.env_steps();
+    let planned = p.killed_on_purpose;
+    if !planned {
+        if (env_steps == 0 && status.signal().is_none()) || flog.env_crashes >= MAX_ENV_CRASHES {
+            return Ok(false);
+        }
+        flog.env_crashes += 1;
+        tracing::error!(%status, env_steps, log = %p.log.display(), "the env server died; starting one that takes the run over");
+        eprintln!(
+            "env-server died ({status}) at {env_steps} env steps; a new one takes the run over \
+             (last lines of {}:\n{})",
+            p.log.display(),
+            tail(&p.log, 5)
+        );
+        flog.env_events.push((env_steps, "died".into()));
+    }
+    p.respawn_taking_over(env_steps / copies.max(1))?;
+    flog.env_restarts += 1;
+    flog.env_events.push((env_steps, "restart".into()));
+    Ok(true)
 }
 
 fn wait_all(procs: &mut [Proc], timeout: Duration) {
@@ -769,12 +875,12 @@ mod tests {
         let plan = [
             Action {
                 at: 6000,
-                agent: 0,
+                agent: Some(0),
                 what: ActionKind::Kill,
             },
             Action {
                 at: 10000,
-                agent: 0,
+                agent: Some(0),
                 what: ActionKind::Restart,
             },
         ];
@@ -785,13 +891,28 @@ mod tests {
             ..FaultLog::default()
         };
         let mut next = 0;
-        inject(&mut procs, &plan, &mut next, 11296, &mut log).unwrap();
+        inject(&mut procs, &plan, &mut next, 11296, 16, &mut log).unwrap();
         assert_eq!(next, 2);
         assert_eq!((log.kills[0], log.restarts[0]), (1, 1), "{log:?}");
         // The restart started a new process (resuming), and the old one is gone.
         assert!(!procs[1].gone());
         assert_ne!(procs[1].child.as_ref().map(|c| c.id()), first);
         assert!(procs[1].args.iter().any(|a| a == "--resume"));
+        // The env server's restart replaces it by one that takes the run over where the
+        // run is (a --start-step of an earlier resumption gives way).
+        procs[0].args.push("--start-step=7".into());
+        let env_first = procs[0].child.as_ref().map(|c| c.id());
+        let plan = [Action {
+            at: 12000,
+            agent: None,
+            what: ActionKind::Restart,
+        }];
+        let mut next = 0;
+        inject(&mut procs, &plan, &mut next, 12800, 16, &mut log).unwrap();
+        assert_eq!((log.env_restarts, log.env_crashes), (1, 0));
+        assert_eq!(log.env_events, [(12800, "restart".to_owned())]);
+        assert_ne!(procs[0].child.as_ref().map(|c| c.id()), env_first);
+        assert_eq!(procs[0].args, ["30", "--start-step=800", "--take-over"]);
         for p in &mut procs {
             p.kill_now();
         }

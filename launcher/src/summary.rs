@@ -260,8 +260,26 @@ pub struct FaultsSummary {
     pub dropped_messages: Vec<u64>,
     /// Steps held back on purpose, per agent.
     pub delayed_steps: Vec<u64>,
+    /// Env servers started in place of one that died or was killed (each took the run
+    /// over, the agents carrying on).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub env_restarts: u64,
+    /// Of those, env servers that died on their own.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub env_crashes: u64,
+    /// `(env step, what)` of every kill, death and restart of the env server.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub env_events: Vec<(u64, String)>,
+    /// Training episodes the env server had in flight when it went down: cut, never
+    /// finished, in no row of `episodes.csv`.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub cut_episodes: u64,
     /// Training success before, during and after each fault.
     pub cost: Vec<crate::faults::FaultCost>,
+}
+
+fn is_zero(x: &u64) -> bool {
+    *x == 0
 }
 
 /// The builds the env server and each agent recorded (unknown where one did not).
@@ -342,13 +360,13 @@ fn faults_summary(
     r: &ServeReport,
     bw: Option<&Bandwidth>,
 ) -> Option<FaultsSummary> {
-    if cfg.faults.is_empty() {
-        return None;
-    }
     let log: crate::run::FaultLog = std::fs::read_to_string(cfg.run_dir.join("faults.json"))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or_default();
+    if cfg.faults.is_empty() && log.env_restarts == 0 {
+        return None;
+    }
     let episodes = crate::faults::training_episodes(&cfg.run_dir.join("episodes.csv"), cfg.copies)
         .unwrap_or_default();
     let pick = |f: fn(&AgentBandwidth) -> u64| -> Vec<u64> {
@@ -367,6 +385,16 @@ fn faults_summary(
         silences_received: pick(|a| a.silences_received),
         dropped_messages: pick(|a| a.dropped),
         delayed_steps: pick(|a| a.delayed),
+        env_restarts: log.env_restarts,
+        env_crashes: log.env_crashes,
+        // A take-over in training cuts the episode in flight in every copy.
+        cut_episodes: log
+            .env_events
+            .iter()
+            .filter(|(t, what)| what == "restart" && *t < cfg.steps)
+            .count() as u64
+            * cfg.copies as u64,
+        env_events: log.env_events,
         cost: crate::faults::costs(
             &cfg.faults,
             &episodes,

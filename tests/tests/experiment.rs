@@ -600,3 +600,98 @@ fn a_run_survives_kill_restart_pause_delay_and_drop() {
         "agent 1 resumed at update {resumed} and stopped learning at update {last}"
     );
 }
+
+/// The env server is not a single point of failure: killed, and later replaced, it is
+/// taken over each time by a new process while the agents carry on (no agent restarts,
+/// their updates go on counting), the episodes in flight are cut and counted, and the
+/// run reaches its budget and evaluates.
+#[test]
+fn a_new_env_server_takes_the_run_over_and_the_agents_carry_on() {
+    let _heavy = heavy_lock();
+    let scratch = Scratch::new("env-faults");
+    let run = scratch.join("run");
+    let run_s = run.display().to_string();
+    let r = launcher(
+        &[
+            "up",
+            "--env",
+            "closedrooms",
+            "--comm",
+            "cluster",
+            "--steps",
+            "48000",
+            "--eval-episodes",
+            "50",
+            "--run-dir",
+            &run_s,
+            "--kill",
+            "env@16k",
+            "--restart",
+            "env@32k",
+            "--quiet",
+        ],
+        scratch.path(),
+        "up",
+        Duration::from_secs(300),
+    );
+    assert!(r.status.success(), "the run failed\n{}", r.stderr);
+    let s = read_json(&run.join("summary.json"));
+    assert!(json_u64(&s, "/env_steps") >= 48_000, "{s}");
+    assert_eq!(json_u64(&s, "/eval/episodes"), 50);
+    let f = &s["faults"];
+    assert_eq!(json_u64(f, "/env_restarts"), 2, "{f}");
+    assert!(
+        f.get("env_crashes").is_none(),
+        "nothing crashed on its own: {f}"
+    );
+    let what: Vec<&str> = f["env_events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e[1].as_str().unwrap())
+        .collect();
+    assert_eq!(what, ["kill", "restart", "restart"], "{f}");
+    assert_eq!(json_u64(f, "/cut_episodes"), 2 * 16, "{f}");
+    assert_eq!(json_u64s(f, "/kills"), [0, 0], "{f}");
+    // Each new env server went on after the steps the agents announced.
+    let env_log = std::fs::read_to_string(run.join("logs/env-server.log")).unwrap();
+    assert_eq!(
+        env_log.matches("taking over the run").count(),
+        2,
+        "{env_log}"
+    );
+    let stats = read_json(&run.join("env-stats.json"));
+    let took_over = json_u64(&stats, "/took_over_at");
+    assert!(took_over * 16 >= 32_000, "{stats}");
+    for k in 0..2 {
+        let log = std::fs::read_to_string(run.join(format!("logs/agent-{k}.log"))).unwrap();
+        assert_eq!(
+            log.matches("the env server is back").count(),
+            2,
+            "agent {k}:\n{log}"
+        );
+        assert!(!log.contains("resumed"), "agent {k} was restarted:\n{log}");
+        // One process trained throughout: its updates count 1, 2, ... without a gap.
+        let metrics = std::fs::read_to_string(run.join(format!("agent-{k}/metrics.csv"))).unwrap();
+        let updates: Vec<u64> = metrics
+            .lines()
+            .skip(1)
+            .filter_map(|l| l.split(',').nth(1)?.parse().ok())
+            .collect();
+        assert!(updates.len() >= 40, "agent {k}: {updates:?}");
+        assert!(
+            updates.iter().zip(1..).all(|(&u, i)| u == i),
+            "agent {k}: {updates:?}"
+        );
+    }
+    // episodes.csv: whole rows, training steps never going back.
+    let episodes = std::fs::read_to_string(run.join("episodes.csv")).unwrap();
+    let steps: Vec<u64> = episodes
+        .lines()
+        .skip(1)
+        .filter(|l| l.contains(",train,"))
+        .map(|l| l.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    assert!(steps.windows(2).all(|w| w[0] <= w[1]), "steps go back");
+    assert!(steps.last().copied().unwrap_or(0) * 16 > 40_000);
+}

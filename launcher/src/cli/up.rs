@@ -87,10 +87,14 @@ pub(super) struct ExtraArgs {
 #[derive(clap::Args, Clone, Default)]
 pub(super) struct FaultArgs {
     /// SIGKILL agent AGENT at env step T, e.g. --kill 1@20k (it stays away; repeatable).
+    /// `env@T` kills the env server: the launcher starts a new one at once that takes
+    /// the run over, as after a crash (the agents carry on; the episodes in flight are cut
+    /// and counted; no env step passes while it is down).
     #[arg(long, value_name = "AGENT@T")]
     kill: Vec<String>,
     /// At env step T, kill agent AGENT if it runs and start it again from its newest
-    /// checkpoint, e.g. --restart 1@30k (repeatable).
+    /// checkpoint, e.g. --restart 1@30k (repeatable). `env@T` replaces the env server by
+    /// a new process that takes the run over.
     #[arg(long, value_name = "AGENT@T")]
     restart: Vec<String>,
     /// Freeze agent AGENT (SIGSTOP) from env step FROM to TO, then let it go on (SIGCONT),
