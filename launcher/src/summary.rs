@@ -429,8 +429,11 @@ pub fn write(cfg: &RunConfig, wall_seconds: f64) -> Result<Summary> {
         seed: cfg.seed,
         env_steps: r.train_env_steps,
         wall_seconds,
+        // The last env server's own steps over its own training time: one that took the
+        // run over, or resumed it, started counting where the one before it stopped.
         env_steps_per_sec: if r.train_seconds > 0.0 {
-            r.train_env_steps as f64 / r.train_seconds
+            let first = r.took_over_at.or(cfg.resume_at()).unwrap_or(0) * cfg.copies as u64;
+            r.train_env_steps.saturating_sub(first) as f64 / r.train_seconds
         } else {
             0.0
         },
