@@ -630,41 +630,64 @@ fn supervise(
     let plan = cfg.faults.actions();
     // A resumed run does not do again what the run before it did.
     let from = cfg.resume_at().unwrap_or(0) * cfg.copies as u64;
-    let mut next = plan.iter().take_while(|a| a.at < from).count();
-    let mut flog = FaultLog {
+    let next = plan.iter().take_while(|a| a.at < from).count();
+    let out_dir = cfg.env_out.as_ref().unwrap_or(&cfg.run_dir).clone();
+    let path = out_dir.join("faults.json");
+    // A resumed run goes on with what the launchers before it did (each wrote the log as
+    // it went: one killed mid-run loses nothing).
+    let earlier = cfg
+        .resume_at()
+        .and_then(|_| std::fs::read_to_string(&path).ok())
+        .and_then(|t| serde_json::from_str::<FaultLog>(&t).ok())
+        .filter(|l| l.kills.len() == cfg.agents);
+    let mut flog = earlier.unwrap_or_else(|| FaultLog {
         kills: vec![0; cfg.agents],
         restarts: vec![0; cfg.agents],
         pauses: vec![0; cfg.agents],
         ..Default::default()
+    });
+    let mut faults = Faults {
+        plan: &plan,
+        next,
+        copies: cfg.copies as u64,
+        log: &mut flog,
+        path: &path,
     };
-    let out_dir = cfg.env_out.as_ref().unwrap_or(&cfg.run_dir).clone();
-    let result = supervise_inner(
-        procs,
-        cancel,
-        progress,
-        &plan,
-        &mut next,
-        cfg.copies as u64,
-        &mut flog,
-    );
+    let result = supervise_inner(procs, cancel, progress, &mut faults);
     if !cfg.faults.is_empty() || flog.env_restarts > 0 {
-        if let Err(e) = crate::summary::write_json(&out_dir.join("faults.json"), &flog) {
-            tracing::error!(error = %e, "writing faults.json");
-        }
+        write_fault_log(&path, &flog);
     }
     result
+}
+
+fn write_fault_log(path: &Path, log: &FaultLog) {
+    if let Err(e) = crate::summary::write_json(path, log) {
+        tracing::error!(error = %e, path = %path.display(), "writing the fault log");
+    }
+}
+
+/// The fault plan as a run goes: its actions, the next one due, and the log of what was
+/// done (written to `path` as it grows).
+struct Faults<'a> {
+    plan: &'a [crate::faults::Action],
+    next: usize,
+    copies: u64,
+    log: &'a mut FaultLog,
+    path: &'a Path,
 }
 
 fn supervise_inner(
     procs: &mut [Proc],
     cancel: &AtomicBool,
     progress: &mut Progress,
-    plan: &[crate::faults::Action],
-    next: &mut usize,
-    copies: u64,
-    flog: &mut FaultLog,
+    faults: &mut Faults<'_>,
 ) -> Result<Outcome> {
+    let (plan, copies, log_path) = (faults.plan, faults.copies, faults.path);
+    let next = &mut faults.next;
+    let flog = &mut *faults.log;
     let mut env_done_at: Option<Instant> = None;
+    let logged = |l: &FaultLog| l.events.len() + l.env_events.len();
+    let mut written = logged(flog);
     // An agent leaves cleanly right after the env server's shutdown message, which can
     // be a moment before the env server process itself has exited.
     let mut agent_left_at: Option<Instant> = None;
@@ -672,6 +695,10 @@ fn supervise_inner(
         progress.tick();
         if env_done_at.is_none() {
             inject(procs, plan, next, progress.env_steps(), copies, flog)?;
+        }
+        if logged(flog) != written {
+            write_fault_log(log_path, flog);
+            written = logged(flog);
         }
         if cancel.load(Ordering::Relaxed) {
             progress.finish("interrupted");
