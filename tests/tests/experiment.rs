@@ -695,3 +695,65 @@ fn a_new_env_server_takes_the_run_over_and_the_agents_carry_on() {
     assert!(steps.windows(2).all(|w| w[0] <= w[1]), "steps go back");
     assert!(steps.last().copied().unwrap_or(0) * 16 > 40_000);
 }
+
+/// An env server that dies on its own (here SIGKILLed from outside the launcher, as the
+/// kernel's OOM killer would) is replaced the same way, and counted as a crash.
+#[test]
+fn an_env_server_killed_from_outside_is_replaced_and_counted_as_a_crash() {
+    let _heavy = heavy_lock();
+    let scratch = Scratch::new("env-crash");
+    let run = scratch.join("run");
+    let run_s = run.display().to_string();
+    let mut cmd = command(&launcher_bin());
+    cmd.args([
+        "up",
+        "--env",
+        "closedrooms",
+        "--steps",
+        "64000",
+        "--eval-episodes",
+        "20",
+        "--run-dir",
+        &run_s,
+        "--quiet",
+    ])
+    .env("RUST_BACKTRACE", "0");
+    let mut up = Child::spawn(cmd, scratch.path(), "up");
+    // The env server's pid, once it has stepped (agent 0 wrote a metrics row).
+    let env_pid = || -> Option<i32> {
+        std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
+            let cmd = std::fs::read(e.path().join("cmdline")).ok()?;
+            let cmd = String::from_utf8_lossy(&cmd);
+            (cmd.contains("serve") && cmd.contains(&run_s) && cmd.contains("env-server"))
+                .then(|| e.file_name().to_str()?.parse().ok())
+                .flatten()
+        })
+    };
+    let stepped =
+        || MetricsCsv::read(&run.join("agent-0/metrics.csv")).is_ok_and(|m| m.rows.len() >= 3);
+    assert!(
+        wait_until(RUN_TIMEOUT, || stepped() || up.try_status().is_some()),
+        "no updates\n{}",
+        up.log_tail(30)
+    );
+    let pid = env_pid().expect("the env server's process");
+    // SAFETY: kill(2) on a pid just read from /proc; at worst it has exited.
+    unsafe {
+        libc::kill(pid, libc::SIGKILL);
+    }
+    up.expect_success(RUN_TIMEOUT);
+    let s = read_json(&run.join("summary.json"));
+    assert!(json_u64(&s, "/env_steps") >= 64_000, "{s}");
+    assert_eq!(json_u64(&s, "/eval/episodes"), 20);
+    let f = &s["faults"];
+    assert_eq!(json_u64(f, "/env_restarts"), 1, "{f}");
+    assert_eq!(json_u64(f, "/env_crashes"), 1, "{f}");
+    let what: Vec<&str> = f["env_events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e[1].as_str().unwrap())
+        .collect();
+    assert_eq!(what, ["died", "restart"], "{f}");
+    assert!(up.stderr().contains("env-server died"), "{}", up.stderr());
+}
