@@ -546,20 +546,15 @@ fn inject(
         *next += 1;
         let Some(agent) = a.agent else {
             let env = &mut procs[0];
-            let what = match a.what {
-                // The supervisor sees it dead and replaces it, as after a crash.
-                ActionKind::Kill => {
-                    env.killed_on_purpose = true;
-                    env.kill_now();
-                    "kill"
-                }
-                _ => {
-                    env.killed_on_purpose = true;
-                    env.kill_now();
-                    env.respawn_taking_over(env_steps / copies.max(1))?;
-                    log.env_restarts += 1;
-                    "restart"
-                }
+            env.killed_on_purpose = true;
+            env.kill_now();
+            // After a kill the supervisor sees it dead and replaces it, as after a crash.
+            let what = if a.what == ActionKind::Restart {
+                env.respawn_taking_over(env_steps / copies.max(1))?;
+                log.env_restarts += 1;
+                "restart"
+            } else {
+                "kill"
             };
             tracing::warn!(env_steps, what, "fault injected on the env server");
             eprintln!("fault: {what} env-server at {env_steps} env steps");

@@ -682,6 +682,32 @@ impl MetricsCsv {
     }
 }
 
+/// Starts the launcher (`CC_LAUNCHER_BIN` or the built one) with `args` and no
+/// backtraces, its output captured in `dir` as `name`; not waited for.
+pub fn start_launcher<S: AsRef<std::ffi::OsStr>>(args: &[S], dir: &Path, name: &str) -> Child {
+    let mut cmd = command(&binary("launcher", "CC_LAUNCHER_BIN"));
+    cmd.args(args).env("RUST_BACKTRACE", "0");
+    Child::spawn(cmd, dir, name)
+}
+
+/// The pids of the processes whose command line holds every one of `needles` (this test's
+/// own process aside).
+pub fn processes_with(needles: &[&str]) -> Vec<u32> {
+    let me = std::process::id();
+    std::fs::read_dir("/proc")
+        .expect("/proc")
+        .flatten()
+        .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
+        .filter(|&pid| pid != me)
+        .filter(|pid| {
+            std::fs::read(format!("/proc/{pid}/cmdline")).is_ok_and(|c| {
+                let cmd = String::from_utf8_lossy(&c).replace('\0', " ");
+                needles.iter().all(|n| cmd.contains(n))
+            })
+        })
+        .collect()
+}
+
 /// Lines of `log` that contain `needle`.
 pub fn count_lines(log: &str, needle: &str) -> usize {
     log.lines().filter(|l| l.contains(needle)).count()

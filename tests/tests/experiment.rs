@@ -704,8 +704,7 @@ fn an_env_server_killed_from_outside_is_replaced_and_counted_as_a_crash() {
     let scratch = Scratch::new("env-crash");
     let run = scratch.join("run");
     let run_s = run.display().to_string();
-    let mut cmd = command(&launcher_bin());
-    cmd.args([
+    let args = [
         "up",
         "--env",
         "closedrooms",
@@ -716,19 +715,8 @@ fn an_env_server_killed_from_outside_is_replaced_and_counted_as_a_crash() {
         "--run-dir",
         &run_s,
         "--quiet",
-    ])
-    .env("RUST_BACKTRACE", "0");
-    let mut up = Child::spawn(cmd, scratch.path(), "up");
-    // The env server's pid, once it has stepped (agent 0 wrote a metrics row).
-    let env_pid = || -> Option<i32> {
-        std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
-            let cmd = std::fs::read(e.path().join("cmdline")).ok()?;
-            let cmd = String::from_utf8_lossy(&cmd);
-            (cmd.contains("serve") && cmd.contains(&run_s) && cmd.contains("env-server"))
-                .then(|| e.file_name().to_str()?.parse().ok())
-                .flatten()
-        })
-    };
+    ];
+    let mut up = start_launcher(&args, scratch.path(), "up");
     let stepped =
         || MetricsCsv::read(&run.join("agent-0/metrics.csv")).is_ok_and(|m| m.rows.len() >= 3);
     assert!(
@@ -736,7 +724,9 @@ fn an_env_server_killed_from_outside_is_replaced_and_counted_as_a_crash() {
         "no updates\n{}",
         up.log_tail(30)
     );
-    let pid = env_pid().expect("the env server's process");
+    let pid = *processes_with(&["env-server", "serve", &run_s])
+        .first()
+        .expect("the env server's process") as i32;
     // SAFETY: kill(2) on a pid just read from /proc; at worst it has exited.
     unsafe {
         libc::kill(pid, libc::SIGKILL);

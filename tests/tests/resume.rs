@@ -3,23 +3,17 @@
 //! column, `episodes.csv`, the env-step counter and `summary.json`'s list of
 //! resumptions.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
 use e2e::*;
-
-fn launcher_bin() -> PathBuf {
-    binary("launcher", "CC_LAUNCHER_BIN")
-}
 
 /// Copies of ClosedRooms and its rollout (32 lock-steps): an update every 512 env steps.
 const COPIES: u64 = 16;
 const UPDATE_ENV_STEPS: u64 = 32 * COPIES;
 
 fn launcher(args: &[&str], dir: &Path, name: &str) -> Child {
-    let mut cmd = command(&launcher_bin());
-    cmd.args(args).env("RUST_BACKTRACE", "0");
-    Child::spawn(cmd, dir, name)
+    start_launcher(args, dir, name)
 }
 
 /// The training rows of `episodes.csv` (header left out) whose lock-step is below `below`.

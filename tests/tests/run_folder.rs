@@ -441,27 +441,6 @@ fn an_evaluation_names_its_checkpoints_and_refuses_a_damaged_newest() {
     assert_eq!(s["checkpoints"][0]["update"], 3, "agent 0 keeps its newest");
 }
 
-/// The pids of the processes whose command line holds `needle` (this test's own
-/// processes aside).
-fn processes_with(needle: &str) -> Vec<u32> {
-    let me = std::process::id();
-    std::fs::read_dir("/proc")
-        .expect("/proc")
-        .flatten()
-        .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
-        .filter(|&pid| pid != me)
-        .filter(|pid| {
-            std::fs::read(format!("/proc/{pid}/cmdline"))
-                .map(|c| {
-                    String::from_utf8_lossy(&c)
-                        .replace('\0', " ")
-                        .contains(needle)
-                })
-                .unwrap_or(false)
-        })
-        .collect()
-}
-
 #[test]
 fn children_die_with_a_sigkilled_launcher() {
     let _heavy = heavy_lock();
@@ -486,7 +465,7 @@ fn children_die_with_a_sigkilled_launcher() {
         .as_str()
         .expect("config.json names the run id")
         .to_owned();
-    let before = processes_with(&run_id);
+    let before = processes_with(&[&run_id]);
     assert!(
         before.len() >= 3,
         "expected the env server and two agents of {run_id}, found pids {before:?}"
@@ -497,7 +476,7 @@ fn children_die_with_a_sigkilled_launcher() {
         "launcher survived SIGKILL"
     );
     std::thread::sleep(Duration::from_secs(5));
-    let after = processes_with(&run_id);
+    let after = processes_with(&[&run_id]);
     for pid in &after {
         // SAFETY: kill(2) on a leftover of this test's own run, so the next test starts clean.
         unsafe {

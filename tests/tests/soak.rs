@@ -10,21 +10,11 @@
 //! never back); every injected fault is in `summary.json`; the evaluation solves the
 //! task. What it survived is printed. Without `CLUSTERCOMM_SOAK` it is reported ignored.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use e2e::*;
 use libtest_mimic::{Arguments, Failed, Trial};
-
-fn launcher_bin() -> PathBuf {
-    binary("launcher", "CC_LAUNCHER_BIN")
-}
-
-fn launcher(args: &[String], dir: &Path, name: &str) -> Child {
-    let mut cmd = command(&launcher_bin());
-    cmd.args(args).env("RUST_BACKTRACE", "0");
-    Child::spawn(cmd, dir, name)
-}
 
 /// A small deterministic generator (SplitMix64): the schedule is the seed's.
 struct Rng(u64);
@@ -101,20 +91,6 @@ fn acted(run: &Path) -> u64 {
         .map_or(0, |x| x as u64)
 }
 
-/// Whether any process still has `needle` (the run folder) on its command line.
-fn processes_of(needle: &str) -> Vec<String> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
-        if let Ok(cmd) = std::fs::read(e.path().join("cmdline")) {
-            let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
-            if cmd.contains(needle) {
-                out.push(cmd);
-            }
-        }
-    }
-    out
-}
-
 /// A checkpoint folder is readable: `state.json` is JSON and `tensors.safetensors` has
 /// a JSON header whose tensors lie inside the file.
 fn check_checkpoint(dir: &Path) -> Result<(), String> {
@@ -182,7 +158,7 @@ fn one_run(scratch: &Scratch, round: u64, rng: &mut Rng, tally: &mut Tally) -> R
     ]);
     args.extend(flags.iter().cloned());
     eprintln!("[soak] run {round}: {}", flags.join(" "));
-    let mut up = launcher(&args, scratch.path(), &format!("up-{round}"));
+    let mut up = start_launcher(&args, scratch.path(), &format!("up-{round}"));
     // The launcher is SIGKILLed twice, at a random point of each third of the budget's
     // first two thirds, and the run resumed.
     for third in 0..2u64 {
@@ -205,7 +181,7 @@ fn one_run(scratch: &Scratch, round: u64, rng: &mut Rng, tally: &mut Tally) -> R
         up.wait_timeout(Duration::from_secs(5));
         tally.launcher_kills += 1;
         std::thread::sleep(Duration::from_secs(5));
-        let left = processes_of(&run_s);
+        let left = processes_with(&[&run_s]);
         if !left.is_empty() {
             return Err(format!("run {round}: processes outlived the launcher: {left:?}").into());
         }
@@ -213,13 +189,8 @@ fn one_run(scratch: &Scratch, round: u64, rng: &mut Rng, tally: &mut Tally) -> R
             "[soak] run {round}: launcher killed at {} env steps; resuming",
             acted(&run)
         );
-        up = launcher(
-            &[
-                "up".into(),
-                "--resume".into(),
-                run_s.clone(),
-                "--quiet".into(),
-            ],
+        up = start_launcher(
+            &["up", "--resume", &run_s, "--quiet"],
             scratch.path(),
             &format!("resume-{round}-{third}"),
         );

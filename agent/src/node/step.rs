@@ -318,7 +318,8 @@ impl Node {
             skipped = obs.step,
             "fell behind; skipping an observation"
         );
-        let cut = self.count_outcomes(obs);
+        let cut = std::mem::take(&mut lock(&self.hub.gate).fresh_episodes);
+        self.count_outcomes(obs, cut);
         // Its messages never came: a truncated copy's final observation hears silence.
         if obs.truncated.contains(&true) {
             self.silent_final_input();
@@ -330,21 +331,19 @@ impl Node {
 
     /// What an observation reports, whether this agent acts on it or skips it: a missed
     /// action (counted per phase), and the training episodes that ended (for the next
-    /// metrics row). Returns whether its episodes were cut rather than played (the first
+    /// metrics row). `cut`: its episodes were cut rather than played (the first
     /// observation of this process, or of an env server that took over the run: see
-    /// [`super::hub::Gate::fresh_episodes`]), which are not counted.
-    fn count_outcomes(&mut self, obs: &Obs) -> bool {
+    /// [`super::hub::Gate::fresh_episodes`]), and are not counted.
+    fn count_outcomes(&mut self, obs: &Obs, cut: bool) {
         if obs.missed {
             self.counters.phase[phase_ix(obs.phase)].missed_actions += 1;
         }
-        let cut = std::mem::take(&mut lock(&self.hub.gate).fresh_episodes);
         if obs.phase == Phase::Train && !cut {
             for (&done, &success) in obs.dones.iter().zip(&obs.successes) {
                 self.episode_tally.episodes += done as u64;
                 self.episode_tally.successes += success as u64;
             }
         }
-        cut
     }
 
     /// At the first evaluation observation: drop the partial rollout, save, and (for
@@ -378,18 +377,20 @@ impl Node {
     }
 
     /// The message input of step `t` from the peers' messages of step t−1, as the mailbox
-    /// holds them; returns how many peers were silent.
-    fn hear(&mut self, obs: &Obs) -> usize {
+    /// holds them; returns how many peers were silent, and whether the observation's
+    /// episodes were cut ([`super::hub::Gate::fresh_episodes`], taken under the same lock).
+    fn hear(&mut self, obs: &Obs) -> (usize, bool) {
         let b = self.learner.spec().copies;
         let prev = obs.step.checked_sub(1);
         let cut = obs.truncated.contains(&true);
         let mut gate = lock(&self.hub.gate);
+        let fresh = std::mem::take(&mut gate.fresh_episodes);
         if std::mem::take(&mut gate.peer_joined) && self.send_indices {
             tracing::info!(agent = self.me, "a peer joined: sending the centres again");
             self.announce_centres = true;
         }
         let mailbox = &gate.mailbox;
-        if self.mode.discrete() {
+        let silent = if self.mode.discrete() {
             // On the stack: no allocation per step (N ≤ MAX_AGENTS, checked at join).
             let mut heard: [Option<&[u8]>; protocol::MAX_AGENTS] = [None; protocol::MAX_AGENTS];
             for (slot, &j) in heard.iter_mut().zip(&self.others) {
@@ -428,7 +429,8 @@ impl Node {
             rec.iter().filter(|r| r.is_none()).count()
         } else {
             0
-        }
+        };
+        (silent, fresh)
     }
 
     /// Acts on `obs`: hears the peers, steps the learner (updating when the rollout is
@@ -444,8 +446,8 @@ impl Node {
         let ph = phase_ix(obs.phase);
         self.counters.phase[ph].steps += 1;
         self.counters.phase[ph].env_steps += b as u64;
-        let cut = self.count_outcomes(obs);
-        let silent = self.hear(obs);
+        let (silent, cut) = self.hear(obs);
+        self.count_outcomes(obs, cut);
         if t > 0 {
             self.counters.phase[ph].silences_received += silent as u64;
         }
