@@ -64,11 +64,11 @@ fn run_updates(
         }
         let cpu = thread_cpu_ms();
         let o = Observed {
-            frame: &frame,
+            frame: protocol::Frames::Cells(&frame),
             rewards: &rewards,
             dones: &dones,
             truncated: &no_cut,
-            final_obs: &[],
+            final_obs: protocol::Frames::Cells(&[]),
             missed: false,
             cut: false,
         };

@@ -87,6 +87,12 @@ pub struct AgentConfig {
     #[arg(long, value_enum)]
     #[serde(default)]
     pub reward_norm: Option<RewardNorm>,
+    /// Standardise every observation input by running statistics of this agent's
+    /// training frames, clipped to ±10 (CleanRL's `NormalizeObservation` for vector
+    /// observations; frozen in evaluation, kept in checkpoints).
+    #[arg(long)]
+    #[serde(default)]
+    pub obs_norm: bool,
     /// Normalise advantages per minibatch.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub norm_adv: bool,

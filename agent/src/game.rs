@@ -107,11 +107,11 @@ pub fn referential_game(
         let no_cut = vec![false; copies];
         for k in 0..2 {
             let o = Observed {
-                frame: &frames[k],
+                frame: protocol::Frames::Cells(&frames[k]),
                 rewards: &rewards,
                 dones: &dones,
                 truncated: &no_cut,
-                final_obs: &[],
+                final_obs: protocol::Frames::Cells(&[]),
                 missed: false,
                 cut: false,
             };

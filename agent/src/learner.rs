@@ -12,6 +12,7 @@
 
 use std::time::Instant;
 
+use protocol::Frames;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
@@ -149,6 +150,59 @@ impl UpdateStats {
             out.push((format!("policy/action_share_{a}"), share));
         }
         out
+    }
+}
+
+/// Running mean and variance of every observation input, for `--obs-norm` (as
+/// Gymnasium's `NormalizeObservation`, which CleanRL uses for vector observations): the
+/// batch-parallel update of its `RunningMeanStd` from a count of 1e-4, and inputs
+/// standardised by them and clipped to ±10. Updated by training frames only.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ObsNorm {
+    /// Frames seen (from 1e-4, Gymnasium's epsilon).
+    pub count: f64,
+    /// Mean of each input.
+    pub mean: Vec<f64>,
+    /// Variance of each input.
+    pub var: Vec<f64>,
+}
+
+impl ObsNorm {
+    /// Statistics of frames of `dim` values, none seen.
+    pub fn new(dim: usize) -> Self {
+        Self {
+            count: 1e-4,
+            mean: vec![0.0; dim],
+            var: vec![1.0; dim],
+        }
+    }
+
+    /// Adds a batch of frames (`frames.len()` a multiple of the frame length).
+    pub fn update(&mut self, frames: &[f32]) {
+        let d = self.mean.len();
+        let n = frames.len() / d.max(1);
+        if n == 0 {
+            return;
+        }
+        let nf = n as f64;
+        let total = self.count + nf;
+        for i in 0..d {
+            let col = frames[i..].iter().step_by(d).take(n).map(|&x| x as f64);
+            let bmean = col.clone().sum::<f64>() / nf;
+            let bvar = col.map(|x| (x - bmean) * (x - bmean)).sum::<f64>() / nf;
+            let delta = bmean - self.mean[i];
+            let m2 = self.var[i] * self.count + bvar * nf + delta * delta * self.count * nf / total;
+            self.mean[i] += delta * nf / total;
+            self.var[i] = m2 / total;
+        }
+        self.count = total;
+    }
+
+    /// Standardises one frame in place.
+    pub fn apply(&self, frame: &mut [f32]) {
+        for ((x, &m), &v) in frame.iter_mut().zip(&self.mean).zip(&self.var) {
+            *x = (((*x as f64 - m) / (v + 1e-8).sqrt()).clamp(-10.0, 10.0)) as f32;
+        }
     }
 }
 
@@ -305,16 +359,16 @@ impl Rollout {
 /// What one observation tells the learner, besides the message input.
 #[derive(Clone, Copy, Debug)]
 pub struct Observed<'a> {
-    /// B × obs_dim cells of this step.
-    pub frame: &'a [u8],
+    /// B × obs_dim values of this step: one-hot cells or vectors.
+    pub frame: Frames<'a>,
     /// This agent's rewards of the previous step, one per copy.
     pub rewards: &'a [f32],
     /// Whether each copy's episode ended at the previous step.
     pub dones: &'a [bool],
     /// Whether each copy's episode that ended was cut by the step limit.
     pub truncated: &'a [bool],
-    /// The final frame of every truncated episode, obs_dim cells each, in copy order.
-    pub final_obs: &'a [u8],
+    /// The final frame of every truncated episode, obs_dim values each, in copy order.
+    pub final_obs: Frames<'a>,
     /// The env replaced this agent's previous actions by the no-op (they missed the
     /// deadline).
     pub missed: bool,
@@ -344,6 +398,9 @@ pub struct LearnerState {
     /// Running reward statistics for `--reward-norm`.
     #[serde(default)]
     pub reward_stats: RewardStats,
+    /// Running observation statistics for `--obs-norm`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obs_norm: Option<ObsNorm>,
 }
 
 /// The libtorch device of a `--device` value, if this libtorch can use it here.
@@ -412,6 +469,11 @@ pub struct Learner {
     codebook: Option<ProductCodebook>,
     rng: Pcg64Mcg,
     frames: Vec<f32>,
+    /// The newest frame of each copy as `f32` (standardised under `--obs-norm`), B ×
+    /// obs_dim, before it is stacked.
+    current: Vec<f32>,
+    /// `--obs-norm`'s statistics.
+    obs_norm: Option<ObsNorm>,
     /// Per copy: this agent has no body there in the newest frame (all zeros; only where
     /// [`LearnerSpec::may_lack_body`], else always false). Set as the frame is stacked.
     bodiless: Vec<bool>,
@@ -494,6 +556,8 @@ impl Learner {
         Ok(Self {
             rng: Pcg64Mcg::seed_from_u64(spec.seed),
             frames: vec![0.0; b * obs_in],
+            current: vec![0.0; b * spec.obs_dim],
+            obs_norm: cfg.base.obs_norm.then(|| ObsNorm::new(spec.obs_dim)),
             bodiless: vec![false; b],
             chain: Chain::Fresh,
             rollout: Rollout {
@@ -700,11 +764,10 @@ impl Learner {
         for (j, &c) in cut.iter().enumerate() {
             let dst = &mut stacks[j * f * d..(j + 1) * f * d];
             dst[..(f - 1) * d].copy_from_slice(&self.frames[c * f * d + d..(c + 1) * f * d]);
-            for (x, &y) in dst[(f - 1) * d..]
-                .iter_mut()
-                .zip(&o.final_obs[j * d..(j + 1) * d])
-            {
-                *x = y as f32;
+            let last = &mut dst[(f - 1) * d..];
+            o.final_obs.copy_to(j * d, last);
+            if let Some(norm) = &self.obs_norm {
+                norm.apply(last);
             }
             msgs[j * self.msg_in..(j + 1) * self.msg_in]
                 .copy_from_slice(&final_msg[c * self.msg_in..(c + 1) * self.msg_in]);
@@ -779,24 +842,29 @@ impl Learner {
         }
         // 2. Stack frames (a new episode repeats its first frame).
         let f = self.cfg.base.frames;
+        o.frame.copy_to(0, &mut self.current);
+        if let Some(norm) = &mut self.obs_norm {
+            if train {
+                norm.update(&self.current);
+            }
+            for cur in self.current.chunks_exact_mut(d) {
+                norm.apply(cur);
+            }
+        }
         for (c, &done) in dones.iter().enumerate().take(b) {
             let stack = &mut self.frames[c * f * d..(c + 1) * f * d];
-            let cur = &o.frame[c * d..(c + 1) * d];
+            let cur = &self.current[c * d..(c + 1) * d];
             if self.spec.may_lack_body {
                 // A frame of an agent with a body always has its own cell's bit.
-                self.bodiless[c] = cur.iter().all(|&x| x == 0);
+                self.bodiless[c] = o.frame.all_zero(c * d, (c + 1) * d);
             }
             if done || first {
                 for k in 0..f {
-                    for (x, &y) in stack[k * d..(k + 1) * d].iter_mut().zip(cur) {
-                        *x = y as f32;
-                    }
+                    stack[k * d..(k + 1) * d].copy_from_slice(cur);
                 }
             } else {
                 stack.copy_within(d.., 0);
-                for (x, &y) in stack[(f - 1) * d..].iter_mut().zip(cur) {
-                    *x = y as f32;
-                }
+                stack[(f - 1) * d..].copy_from_slice(cur);
             }
         }
         self.chain = Chain::Idle;
@@ -1206,6 +1274,7 @@ impl Learner {
                 .as_ref()
                 .map_or_else(Vec::new, |pc| pc.parts()[1..].to_vec()),
             reward_stats: self.reward_stats.clone(),
+            obs_norm: self.obs_norm.clone(),
         };
         (tensors, state)
     }
@@ -1281,6 +1350,24 @@ impl Learner {
         self.episodes = state.episodes;
         self.rng = state.rng;
         self.reward_stats = state.reward_stats;
+        match (&self.obs_norm, state.obs_norm) {
+            (None, None) => {}
+            (Some(mine), Some(saved)) if saved.mean.len() == mine.mean.len() => {
+                self.obs_norm = Some(saved)
+            }
+            (mine, saved) => {
+                return Err(Error::Checkpoint(format!(
+                    "the checkpoint was trained {} --obs-norm{}, this agent runs {} it",
+                    if saved.is_some() { "with" } else { "without" },
+                    if saved.is_some() && mine.is_some() {
+                        " of another observation length"
+                    } else {
+                        ""
+                    },
+                    if mine.is_some() { "with" } else { "without" },
+                )))
+            }
+        }
         self.rollout.clear();
         self.chain = Chain::Fresh;
         self.refresh_fast()
@@ -1345,11 +1432,11 @@ mod tests {
         missed: bool,
     ) -> Observed<'a> {
         Observed {
-            frame,
+            frame: Frames::Cells(frame),
             rewards,
             dones,
             truncated: &[false; 3],
-            final_obs: &[],
+            final_obs: Frames::Cells(&[]),
             missed,
             cut: false,
         }
@@ -1698,11 +1785,11 @@ mod tests {
         let final_obs = [1u8, 1, 0, 0];
         let next = [0u8; 12];
         let o = Observed {
-            frame: &next,
+            frame: Frames::Cells(&next),
             rewards: &[0.5; 3],
             dones: &[false, true, true],
             truncated: &[false, true, false],
-            final_obs: &final_obs,
+            final_obs: Frames::Cells(&final_obs),
             missed: false,
             cut: false,
         };
@@ -1719,7 +1806,7 @@ mod tests {
         assert_eq!(l.rollout.terminal, [false, true, true]);
         // The final frame must be one per truncated copy.
         let bad = Observed {
-            final_obs: &[],
+            final_obs: Frames::Cells(&[]),
             ..o
         };
         assert!(l.step(&bad, &[], &[], true).is_err());
@@ -1938,5 +2025,80 @@ mod tests {
             may_lack_body: false,
         };
         assert!(Learner::new(cfg, spec).is_err());
+    }
+
+    #[test]
+    fn obs_norm_keeps_gymnasiums_running_mean_and_variance() {
+        // Two batches of 2-value frames; the statistics of all four frames, with
+        // Gymnasium's prior of 1e-4 frames at mean 0 and variance 1.
+        let mut n = ObsNorm::new(2);
+        n.update(&[1.0, 10.0, 3.0, 10.0]);
+        n.update(&[5.0, 20.0, 7.0, 20.0]);
+        let (c, eps) = (4.0 + 1e-4, 1e-4);
+        let mean = |xs: [f64; 4]| xs.iter().sum::<f64>() / c;
+        let m = [mean([1.0, 3.0, 5.0, 7.0]), mean([10.0, 10.0, 20.0, 20.0])];
+        let var = |xs: [f64; 4], m: f64| {
+            (xs.iter().map(|x| (x - m) * (x - m)).sum::<f64>() + eps * (1.0 + m * m)) / c
+        };
+        let v = [
+            var([1.0, 3.0, 5.0, 7.0], m[0]),
+            var([10.0, 10.0, 20.0, 20.0], m[1]),
+        ];
+        for i in 0..2 {
+            assert!((n.mean[i] - m[i]).abs() < 1e-9, "{:?} vs {m:?}", n.mean);
+            assert!((n.var[i] - v[i]).abs() < 1e-9, "{:?} vs {v:?}", n.var);
+        }
+        let mut f = [n.mean[0] as f32, 1e9];
+        n.apply(&mut f);
+        assert!(f[0].abs() < 1e-5, "the mean maps to 0: {f:?}");
+        assert_eq!(f[1], 10.0, "clipped to 10");
+    }
+
+    #[test]
+    fn vector_frames_are_learned_from_and_normalised_and_the_statistics_are_kept() {
+        let cfg = AgentConfig {
+            comm: CommMode::None,
+            obs_norm: true,
+            ..AgentConfig::default()
+        };
+        let mut l = learner_with(cfg.clone(), 0, 3);
+        let none = vec![0.0; 3 * l.msg_in()];
+        let (rewards, dones) = ([0.5f32, -1.0, 0.0], [false; 3]);
+        let frame: Vec<f32> = (0..12).map(|i| i as f32 * 0.25 - 1.0).collect();
+        for _ in 0..3 {
+            let o = Observed {
+                frame: Frames::Dense(&frame),
+                final_obs: Frames::Dense(&[]),
+                ..seen(&[], &rewards, &dones, false)
+            };
+            l.step(&o, &none, &none, true).unwrap();
+        }
+        let norm = l.obs_norm.clone().expect("--obs-norm keeps statistics");
+        assert!(
+            norm.count > 8.9 && norm.count < 9.1,
+            "3 steps of 3 frames: {}",
+            norm.count
+        );
+        // The stacked frames are the standardised ones, not the raw values.
+        let mut want = frame[..4].to_vec();
+        norm.apply(&mut want);
+        assert_eq!(
+            &l.frames[l.frames.len() / 3 - 4..l.frames.len() / 3],
+            &want[..]
+        );
+        // A wrong length is refused, not read past.
+        let short = Observed {
+            frame: Frames::Dense(&frame[..11]),
+            final_obs: Frames::Dense(&[]),
+            ..seen(&[], &rewards, &dones, false)
+        };
+        assert!(l.step(&short, &none, &none, true).is_err());
+        // A checkpoint keeps the statistics; one without them does not fit this agent.
+        let (tensors, state) = l.snapshot();
+        let mut again = learner_with(cfg, 0, 4);
+        again.restore(&tensors, state.clone()).unwrap();
+        assert_eq!(again.obs_norm, Some(norm));
+        let mut plain = learner(0);
+        assert!(plain.restore(&tensors, state).is_err());
     }
 }

@@ -97,11 +97,11 @@ fn allocations_per_step(mode: CommMode, train: bool, steps: usize) -> Vec<u64> {
             *r = (next() % 3) as f32 - 1.0;
         }
         let o = Observed {
-            frame,
+            frame: protocol::Frames::Cells(frame),
             rewards: &rewards,
             dones: &dones,
             truncated: &no_cut,
-            final_obs: &[],
+            final_obs: protocol::Frames::Cells(&[]),
             missed: false,
             cut: false,
         };

@@ -11,7 +11,7 @@ use env_server::cli::EnvArgs;
 use env_server::server::{ServeConfig, Server};
 use env_server::vec_env::VecEnv;
 use env_server::zenoh_bus::ZenohServerBus;
-use protocol::{Expect, Keys, RunInfo, MAX_COPIES};
+use protocol::{Expect, Keys, ObsKind, RunInfo, Space, MAX_COPIES};
 
 #[derive(Parser)]
 #[command(
@@ -325,9 +325,15 @@ fn serve(a: ServeArgs) -> Result<()> {
         env: spec.name.as_str().to_owned(),
         agents: spec.agents as u16,
         copies: a.copies as u32,
-        obs_dim: spec.obs_dim as u32,
-        actions: spec.actions as u16,
-        noop_action: spec.noop_action,
+        obs_kind: ObsKind::Cells,
+        spaces: vec![
+            Space {
+                obs_dim: spec.obs_dim as u32,
+                actions: spec.actions as u16,
+                noop_action: spec.noop_action,
+            };
+            spec.agents
+        ],
         max_steps: spec.max_steps,
         train_steps: a.train_steps,
         comm: a.comm,

@@ -520,6 +520,8 @@ impl Core {
                 successes: Vec::with_capacity(b),
                 truncated: Vec::with_capacity(b),
                 final_obs: Vec::with_capacity(b * spec.obs_dim),
+                dense: Vec::new(),
+                final_dense: Vec::new(),
                 missed: false,
             },
             train_acc: kept.train,

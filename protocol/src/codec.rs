@@ -150,6 +150,9 @@ pub enum DecodeError {
     /// A NaN or infinite float where a finite one is required.
     #[error("{0}: non-finite value")]
     NonFinite(&'static str),
+    /// An `Obs` with both cells and vector frames, or with the kind the run does not use.
+    #[error("obs: frames of the wrong kind (a run sends either one-hot cells or vectors)")]
+    MixedFrames,
     /// A free-form field that is too long or has too many entries.
     #[error("{field}: {got} entries exceed the limit of {max}")]
     TooMany {
@@ -178,6 +181,8 @@ pub struct Expect {
     pub actions: Option<usize>,
     /// Observation length per copy.
     pub obs_dim: Option<usize>,
+    /// What frames the run's observations are.
+    pub obs_kind: Option<crate::ObsKind>,
     /// Latent vector length per copy.
     pub latent_dim: Option<usize>,
     /// Largest valid step number.

@@ -33,7 +33,7 @@ pub use keys::{KeyError, Keys, Role};
 pub use payload::*;
 
 /// Wire format version; a payload with another version is rejected.
-pub const VERSION: u8 = 3;
+pub const VERSION: u8 = 4;
 /// Two magic bytes that open every payload.
 pub const MAGIC: [u8; 2] = *b"CC";
 /// The reserved cluster index that means "no message" (silence).
@@ -42,6 +42,8 @@ pub const SILENCE: u8 = u8::MAX;
 pub const MAX_K: usize = 255;
 /// Largest accepted payload in bytes (header included).
 pub const MAX_PAYLOAD: usize = 8 << 20;
+/// Longest observation frame (values per copy).
+pub const MAX_OBS_DIM: usize = 4096;
 /// Largest number of agents in a run.
 pub const MAX_AGENTS: usize = 64;
 /// Largest number of parallel env copies in a run.

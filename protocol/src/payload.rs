@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::codec::{DecodeError, Expect, Kind, Payload};
-use crate::{CommMode, MAX_AGENTS, MAX_COPIES, MAX_INDICES, MAX_K, SILENCE};
+use crate::{CommMode, MAX_AGENTS, MAX_COPIES, MAX_INDICES, MAX_K, MAX_OBS_DIM, SILENCE};
 
 /// Whether the env server is training or evaluating; agents learn only in `Train`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -33,7 +33,8 @@ pub struct Obs {
     /// Training or evaluation.
     pub phase: Phase,
     /// B × obs_dim one-hot cells, copy-major (encoded as one byte string: the same wire
-    /// bytes as a sequence, written and read in one copy instead of one call per byte).
+    /// bytes as a sequence, written and read in one copy instead of one call per byte);
+    /// empty in a run of vector observations ([`ObsKind::Dense`]).
     #[serde(with = "serde_bytes")]
     pub obs: Vec<u8>,
     /// Agent k's reward of step t−1, one per copy (zeros at t = 0).
@@ -47,9 +48,17 @@ pub struct Obs {
     pub truncated: Vec<bool>,
     /// The last observation of every truncated episode, before the auto-reset replaced it
     /// in `obs` (as Gymnasium's vector environments hand over the final observation): one
-    /// frame of obs_dim cells per truncated copy, in copy order.
+    /// frame of obs_dim cells per truncated copy, in copy order (empty in a run of vector
+    /// observations).
     #[serde(with = "serde_bytes")]
     pub final_obs: Vec<u8>,
+    /// B × obs_dim vector observations, copy-major, in a run of [`ObsKind::Dense`]
+    /// observations (an environment served by the PettingZoo host); empty in a run of
+    /// cells. Exactly one of `obs` and `dense` carries the frames.
+    pub dense: Vec<f32>,
+    /// The final vector observation of every truncated episode, obs_dim values per
+    /// truncated copy, in copy order (the `final_obs` of a run of vector observations).
+    pub final_dense: Vec<f32>,
     /// Whether copy b's episode that ended at step t−1 was a success (false where
     /// `dones[b]` is false). The agents count their training success rate from these, so
     /// that they need no second subscription (and no second wake-up) per lock-step.
@@ -58,12 +67,81 @@ pub struct Obs {
     pub missed: bool,
 }
 
+impl Obs {
+    /// The frames of this step and the final frames of the truncated copies, of whichever
+    /// kind the run sends.
+    pub fn frames(&self) -> (Frames<'_>, Frames<'_>) {
+        if self.dense.is_empty() && self.final_dense.is_empty() {
+            (Frames::Cells(&self.obs), Frames::Cells(&self.final_obs))
+        } else {
+            (Frames::Dense(&self.dense), Frames::Dense(&self.final_dense))
+        }
+    }
+}
+
+/// A borrowed run of frames: one-hot cells or vector observations.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Frames<'a> {
+    /// One-hot cells, 0 or 1 each.
+    Cells(&'a [u8]),
+    /// Vector observations.
+    Dense(&'a [f32]),
+}
+
+impl Frames<'_> {
+    /// Number of values.
+    pub fn len(&self) -> usize {
+        match self {
+            Frames::Cells(c) => c.len(),
+            Frames::Dense(d) => d.len(),
+        }
+    }
+
+    /// Whether there are no values.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Writes values `from..from + out.len()` into `out` as `f32`.
+    pub fn copy_to(&self, from: usize, out: &mut [f32]) {
+        let n = out.len();
+        match self {
+            Frames::Cells(c) => {
+                for (x, &y) in out.iter_mut().zip(&c[from..from + n]) {
+                    *x = y as f32;
+                }
+            }
+            Frames::Dense(d) => out.copy_from_slice(&d[from..from + n]),
+        }
+    }
+
+    /// Whether values `from..to` are all zero.
+    pub fn all_zero(&self, from: usize, to: usize) -> bool {
+        match self {
+            Frames::Cells(c) => c[from..to].iter().all(|&x| x == 0),
+            Frames::Dense(d) => d[from..to].iter().all(|&x| x == 0.0),
+        }
+    }
+}
+
 impl Payload for Obs {
     const KIND: Kind = Kind::Obs;
     fn validate(&self, e: &Expect) -> Result<(), DecodeError> {
         check_step(self.step, e)?;
+        let dense = !self.dense.is_empty() || !self.final_dense.is_empty();
+        if dense && (!self.obs.is_empty() || !self.final_obs.is_empty()) {
+            return Err(DecodeError::MixedFrames);
+        }
+        match e.obs_kind {
+            Some(ObsKind::Cells) if dense => return Err(DecodeError::MixedFrames),
+            Some(ObsKind::Dense) if !self.obs.is_empty() || !self.final_obs.is_empty() => {
+                return Err(DecodeError::MixedFrames)
+            }
+            _ => {}
+        }
+        let (frames, finals) = self.frames();
         if let (Some(b), Some(d)) = (e.copies, e.obs_dim) {
-            check_len("obs", b * d, self.obs.len())?;
+            check_len("obs", b * d, frames.len())?;
         }
         if let Some(b) = e.copies {
             check_len("rewards", b, self.rewards.len())?;
@@ -90,22 +168,24 @@ impl Payload for Obs {
         }
         let cut = self.truncated.iter().filter(|&&t| t).count();
         match e.obs_dim {
-            Some(d) => check_len("final_obs", cut * d, self.final_obs.len())?,
-            None if cut == 0 => check_len("final_obs", 0, self.final_obs.len())?,
+            Some(d) => check_len("final_obs", cut * d, finals.len())?,
+            None if cut == 0 => check_len("final_obs", 0, finals.len())?,
             None => {
-                if !self.final_obs.len().is_multiple_of(cut) {
+                if !finals.len().is_multiple_of(cut) {
                     return Err(DecodeError::BatchLength {
                         field: "final_obs",
-                        expected: self.final_obs.len().next_multiple_of(cut),
-                        got: self.final_obs.len(),
+                        expected: finals.len().next_multiple_of(cut),
+                        got: finals.len(),
                     });
                 }
             }
         }
-        check_bounded("obs", self.obs.len(), MAX_COPIES * 4096)?;
-        check_bounded("final_obs", self.final_obs.len(), MAX_COPIES * 4096)?;
+        check_bounded("obs", frames.len(), MAX_COPIES * MAX_OBS_DIM)?;
+        check_bounded("final_obs", finals.len(), MAX_COPIES * MAX_OBS_DIM)?;
         check_bounded("rewards", self.rewards.len(), MAX_COPIES)?;
-        check_finite("rewards", &self.rewards)
+        check_finite("rewards", &self.rewards)?;
+        check_finite("dense", &self.dense)?;
+        check_finite("final_dense", &self.final_dense)
     }
 }
 
@@ -504,12 +584,11 @@ pub struct RunInfo {
     pub agents: u16,
     /// Copies B.
     pub copies: u32,
-    /// Observation length per copy (one frame).
-    pub obs_dim: u32,
-    /// Actions |A|.
-    pub actions: u16,
-    /// The no-op action.
-    pub noop_action: u8,
+    /// What a frame is: one-hot cells (the gridworlds) or a vector (the PettingZoo host).
+    pub obs_kind: ObsKind,
+    /// Each agent's observation and action space, one per agent id (in an open team, one
+    /// per seat of the capacity): a speaker and a listener may differ.
+    pub spaces: Vec<Space>,
     /// Episode length limit.
     pub max_steps: u32,
     /// Training budget in env steps (lock-steps × copies).
@@ -522,6 +601,43 @@ pub struct RunInfo {
     /// The run's codebook size K (the agents' `--k`), as the env server was told; `None`
     /// where it was not told. An agent with a codebook and another K refuses to join.
     pub k: Option<u16>,
+}
+
+/// What frames a run's observations are.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ObsKind {
+    /// One-hot cells (`Obs::obs`), 0 or 1 each.
+    Cells,
+    /// Vectors of `f32` (`Obs::dense`).
+    Dense,
+}
+
+/// One agent's observation and action space.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Space {
+    /// Observation length per copy (one frame).
+    pub obs_dim: u32,
+    /// Actions |A|.
+    pub actions: u16,
+    /// The action the env applies for this agent when its action misses the deadline.
+    pub noop_action: u8,
+}
+
+impl RunInfo {
+    /// Agent `k`'s space, `None` past the team.
+    pub fn space(&self, k: usize) -> Option<&Space> {
+        self.spaces.get(k)
+    }
+
+    /// The most actions any agent has (the bound an env server that checks all agents
+    /// alike uses).
+    pub fn max_actions(&self) -> usize {
+        self.spaces
+            .iter()
+            .map(|s| s.actions as usize)
+            .max()
+            .unwrap_or(0)
+    }
 }
 
 impl Payload for RunInfo {
@@ -543,12 +659,22 @@ impl Payload for RunInfo {
                 got: copies,
             });
         }
-        check_bounded("obs_dim", self.obs_dim as usize, 4096)?;
-        if self.actions == 0 || self.noop_action as u16 >= self.actions {
-            return Err(DecodeError::ActionOutOfRange {
-                action: self.noop_action,
-                actions: self.actions as usize,
-            });
+        check_len("spaces", agents, self.spaces.len())?;
+        for s in &self.spaces {
+            check_bounded("obs_dim", s.obs_dim as usize, MAX_OBS_DIM)?;
+            if s.obs_dim == 0 {
+                return Err(DecodeError::BatchLength {
+                    field: "obs_dim",
+                    expected: 1,
+                    got: 0,
+                });
+            }
+            if s.actions == 0 || s.actions > 256 || s.noop_action as u16 >= s.actions {
+                return Err(DecodeError::ActionOutOfRange {
+                    action: s.noop_action,
+                    actions: s.actions as usize,
+                });
+            }
         }
         if let Some(k) = self.k {
             check_bounded("k", k as usize, crate::MAX_K)?;

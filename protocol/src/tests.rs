@@ -12,6 +12,7 @@ fn expect() -> Expect {
         msg_indices: None,
         actions: Some(5),
         obs_dim: Some(4),
+        obs_kind: None,
         latent_dim: Some(2),
         max_step: Some(1000),
     }
@@ -27,6 +28,8 @@ fn obs() -> Obs {
         successes: vec![false, true, false],
         truncated: vec![false, false, true],
         final_obs: vec![0, 1, 1, 0],
+        dense: Vec::new(),
+        final_dense: Vec::new(),
         missed: false,
     }
 }
@@ -87,9 +90,15 @@ fn every_type_roundtrips() {
         env: "closedrooms".into(),
         agents: 2,
         copies: 16,
-        obs_dim: 300,
-        actions: 5,
-        noop_action: 0,
+        obs_kind: ObsKind::Cells,
+        spaces: vec![
+            Space {
+                obs_dim: 300,
+                actions: 5,
+                noop_action: 0,
+            };
+            2
+        ],
         max_steps: 16,
         train_steps: 1000,
         comm: Some(CommMode::Cluster),
@@ -99,9 +108,15 @@ fn every_type_roundtrips() {
         env: "closedrooms".into(),
         agents: 2,
         copies: 16,
-        obs_dim: 300,
-        actions: 5,
-        noop_action: 0,
+        obs_kind: ObsKind::Cells,
+        spaces: vec![
+            Space {
+                obs_dim: 300,
+                actions: 5,
+                noop_action: 0,
+            };
+            2
+        ],
         max_steps: 16,
         train_steps: 1000,
         comm: None,
@@ -343,6 +358,52 @@ fn each_invalid_field_is_rejected() {
             Kind::Centroids => decode::<Centroids>(&bytes, &e).unwrap_err(),
         }
     };
+    // Vector frames: checked like cells, and never mixed with them.
+    let dense = || Obs {
+        obs: Vec::new(),
+        final_obs: Vec::new(),
+        dense: vec![0.25; 12],
+        final_dense: vec![-1.0; 4],
+        ..obs()
+    };
+    assert_eq!(decode::<Obs>(&encode(&dense()), &e), Ok(dense()));
+    let mut o = dense();
+    o.dense.pop();
+    assert!(matches!(
+        bad(encode(&o)),
+        DecodeError::BatchLength { field: "obs", .. }
+    ));
+    let mut o = dense();
+    o.final_dense.pop();
+    assert!(matches!(
+        bad(encode(&o)),
+        DecodeError::BatchLength {
+            field: "final_obs",
+            ..
+        }
+    ));
+    let mut o = dense();
+    o.dense[3] = f32::NAN;
+    assert_eq!(bad(encode(&o)), DecodeError::NonFinite("dense"));
+    let mut o = dense();
+    o.final_obs = vec![1; 4];
+    assert_eq!(bad(encode(&o)), DecodeError::MixedFrames);
+    let cells_run = Expect {
+        obs_kind: Some(ObsKind::Cells),
+        ..e.clone()
+    };
+    assert_eq!(
+        decode::<Obs>(&encode(&dense()), &cells_run),
+        Err(DecodeError::MixedFrames)
+    );
+    let dense_run = Expect {
+        obs_kind: Some(ObsKind::Dense),
+        ..e.clone()
+    };
+    assert_eq!(
+        decode::<Obs>(&encode(&obs()), &dense_run),
+        Err(DecodeError::MixedFrames)
+    );
     // Batch lengths.
     let mut o = obs();
     o.obs.pop();
@@ -530,9 +591,15 @@ fn each_invalid_field_is_rejected() {
         env: "x".into(),
         agents: 0,
         copies: 1,
-        obs_dim: 1,
-        actions: 5,
-        noop_action: 0,
+        obs_kind: ObsKind::Cells,
+        spaces: vec![
+            Space {
+                obs_dim: 1,
+                actions: 5,
+                noop_action: 0,
+            };
+            0
+        ],
         max_steps: 1,
         train_steps: 0,
         comm: None,
@@ -542,9 +609,14 @@ fn each_invalid_field_is_rejected() {
         bad(encode(&info)),
         DecodeError::AgentOutOfRange { .. }
     ));
+    let space = |noop_action| Space {
+        obs_dim: 1,
+        actions: 5,
+        noop_action,
+    };
     let info = RunInfo {
         agents: 2,
-        noop_action: 5,
+        spaces: vec![space(0), space(5)],
         ..info
     };
     assert!(matches!(
@@ -552,9 +624,36 @@ fn each_invalid_field_is_rejected() {
         DecodeError::ActionOutOfRange { .. }
     ));
     let ok = RunInfo {
-        noop_action: 0,
+        spaces: vec![space(0); 2],
         ..info.clone()
     };
+    // One space per agent, each with an observation.
+    assert!(matches!(
+        bad(encode(&RunInfo {
+            spaces: vec![space(0); 3],
+            ..ok.clone()
+        })),
+        DecodeError::BatchLength {
+            field: "spaces",
+            ..
+        }
+    ));
+    assert!(matches!(
+        bad(encode(&RunInfo {
+            spaces: vec![
+                Space {
+                    obs_dim: 0,
+                    ..space(0)
+                };
+                2
+            ],
+            ..ok.clone()
+        })),
+        DecodeError::BatchLength {
+            field: "obs_dim",
+            ..
+        }
+    ));
     // A mode that is not one: the name on the wire is checked when it is read.
     let mut unknown = encode(&RunInfo {
         comm: Some(CommMode::Cluster),
@@ -638,7 +737,7 @@ proptest! {
         let successes: Vec<bool> = dones.iter().zip(&wins).map(|(&d, &w)| d && w).collect();
         let truncated: Vec<bool> = (0..3).map(|c| dones[c] && !successes[c] && cuts[c]).collect();
         let final_obs = truncated.iter().flat_map(|&t| if t { vec![1, 0, 0, 1] } else { vec![] }).collect();
-        let o = Obs { step, phase: Phase::Train, obs: cells, rewards, dones, successes, truncated, final_obs, missed };
+        let o = Obs { step, phase: Phase::Train, obs: cells, rewards, dones, successes, truncated, final_obs, dense: Vec::new(), final_dense: Vec::new(), missed };
         prop_assert_eq!(decode::<Obs>(&encode(&o), &expect()).unwrap(), o);
     }
 
@@ -762,9 +861,22 @@ fn any_obs() -> impl Strategy<Value = Obs> {
                 successes,
                 truncated,
                 final_obs,
+                dense: Vec::new(),
+                final_dense: Vec::new(),
                 missed,
             },
         )
+}
+
+/// An `Obs` of vector frames, lengths near the valid ones.
+fn any_dense_obs() -> impl Strategy<Value = Obs> {
+    (any_obs(), vec_of(any_f32(), 12), vec_of(any_f32(), 4)).prop_map(|(o, dense, fin)| Obs {
+        obs: Vec::new(),
+        final_obs: Vec::new(),
+        dense,
+        final_dense: fin,
+        ..o
+    })
 }
 
 fn any_act() -> impl Strategy<Value = Act> {
@@ -904,9 +1016,19 @@ fn any_run_info() -> impl Strategy<Value = RunInfo> {
                     env,
                     agents,
                     copies,
-                    obs_dim,
-                    actions,
-                    noop_action,
+                    obs_kind: if obs_dim % 2 == 0 {
+                        ObsKind::Cells
+                    } else {
+                        ObsKind::Dense
+                    },
+                    spaces: vec![
+                        Space {
+                            obs_dim,
+                            actions,
+                            noop_action,
+                        };
+                        (agents as usize).min(70)
+                    ],
                     max_steps,
                     train_steps,
                     comm,
@@ -994,6 +1116,7 @@ macro_rules! fuzz_decoder {
 
 fuzz_decoder! {
     fuzz_decode_obs: Obs = any_obs();
+    fuzz_decode_dense_obs: Obs = any_dense_obs();
     fuzz_decode_act: Act = any_act();
     fuzz_decode_msg: Msg = any_msg();
     fuzz_decode_latent: Latent = any_latent();

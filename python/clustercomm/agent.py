@@ -52,10 +52,12 @@ def query_info(session, keys, timeout=60.0):
         time.sleep(0.2)
 
 
-def random_policy(seed):
-    """Uniform random actions, one per copy."""
+def random_policy(seed, agent_id=0):
+    """Uniform random actions of agent ``agent_id``, one per copy."""
     rng = random.Random(seed)
-    return lambda obs, info: [rng.randrange(info["actions"]) for _ in obs["dones"]]
+    return lambda obs, info: [
+        rng.randrange(info["spaces"][agent_id]["actions"]) for _ in obs["dones"]
+    ]
 
 
 def run_agent(run, agent_id, connect, policy=None, speak=None, seed=0, join_timeout=60.0):
@@ -70,7 +72,7 @@ def run_agent(run, agent_id, connect, policy=None, speak=None, seed=0, join_time
     conf = zenoh.Config()
     conf.insert_json5("connect/endpoints", json.dumps([connect]))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    policy = policy or random_policy(seed)
+    policy = policy or random_policy(seed, agent_id)
     inbox = queue.Queue()
     with zenoh.open(conf) as z:
         info = query_info(z, keys, join_timeout)

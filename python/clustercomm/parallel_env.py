@@ -13,7 +13,6 @@ observation returned is the next episode's first). Needs ``eclipse-zenoh``, ``nu
 ``gymnasium`` and ``pettingzoo``.
 """
 
-import functools
 import json
 import os
 import queue
@@ -58,16 +57,20 @@ class ClusterCommParallelEnv(ParallelEnv):
         n = self._info["agents"]
         self.possible_agents = [f"agent_{k}" for k in range(n)]
         self.agents = []
-        self._obs_space = spaces.Box(0, 1, (self._info["obs_dim"],), np.uint8)
-        self._act_space = spaces.Discrete(self._info["actions"])
+        sp = self._info["spaces"]
+        self._obs_spaces = {
+            a: spaces.Box(0, 1, (s["obs_dim"],), np.uint8)
+            for a, s in zip(self.possible_agents, sp)
+        }
+        self._act_spaces = {
+            a: spaces.Discrete(s["actions"]) for a, s in zip(self.possible_agents, sp)
+        }
 
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent):
-        return self._obs_space
+        return self._obs_spaces[agent]
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent):
-        return self._act_space
+        return self._act_spaces[agent]
 
     # --- the server and the bus ------------------------------------------------------
 
@@ -161,9 +164,8 @@ class ClusterCommParallelEnv(ParallelEnv):
     def step(self, actions):
         if not self.agents:
             raise RuntimeError("the episode is over: call reset()")
-        noop = self._info["noop_action"]
         for k, a in enumerate(self.possible_agents):
-            act = int(actions.get(a, noop))
+            act = int(actions.get(a, self._info["spaces"][k]["noop_action"]))
             self._acts[k].put(wire.encode("act", {"step": self._step, "actions": [act]}))
         self._step += 1
         self._fresh = False

@@ -17,7 +17,7 @@ such as index < K, are the caller's).
 import struct
 
 MAGIC = b"CC"
-VERSION = 3
+VERSION = 4
 SILENCE = 255
 MAX_PAYLOAD = 8 << 20
 MAX_COPIES = 4096
@@ -40,6 +40,7 @@ KINDS = {
 _KIND_NAMES = {v: k for k, v in KINDS.items()}
 
 PHASES = ["Train", "Eval"]
+OBS_KINDS = ["Cells", "Dense"]
 AGENT_STATES = ["Acting", "Updating", "Leaving"]
 COMM_MODES = ["none", "latent", "cluster", "cluster-spherical", "centroid", "random"]
 
@@ -82,6 +83,15 @@ class _W:
 
     def f64(self, v):
         self.b += struct.pack("<d", v)
+
+    def f32s(self, xs):
+        """A sequence of f32 in one call (a list, or anything with ``tobytes`` and
+        ``__len__`` such as a float32 numpy array)."""
+        self.uint(len(xs))
+        if hasattr(xs, "tobytes"):
+            self.b += xs.astype("<f4", copy=False).tobytes()
+        else:
+            self.b += struct.pack(f"<{len(xs)}f", *xs)
 
     def raw(self, data):
         self.uint(len(data))
@@ -138,6 +148,12 @@ class _R:
 
     def f64(self):
         return struct.unpack("<d", self.take(8))[0]
+
+    def f32s(self):
+        n = self.uint()
+        if n > MAX_PAYLOAD:
+            raise WireError(f"{n} items cannot fit a payload")
+        return list(struct.unpack(f"<{n}f", self.take(4 * n)))
 
     def raw(self):
         return self.take(self.uint())
@@ -228,11 +244,13 @@ def _f32s(w, xs):
 def _enc_obs(w, p):
     w.uint(p["step"])
     w.uint(PHASES.index(p["phase"]))
-    w.raw(p["obs"])
-    _f32s(w, p["rewards"])
+    w.raw(p.get("obs", b""))
+    w.f32s(p["rewards"])
     _bools(w, p["dones"])
     _bools(w, p["truncated"])
-    w.raw(p["final_obs"])
+    w.raw(p.get("final_obs", b""))
+    w.f32s(p.get("dense", []))
+    w.f32s(p.get("final_dense", []))
     _bools(w, p["successes"])
     w.boolean(p["missed"])
 
@@ -246,6 +264,8 @@ def _dec_obs(r):
         "dones": r.seq(r.boolean),
         "truncated": r.seq(r.boolean),
         "final_obs": list(r.raw()),
+        "dense": r.f32s(),
+        "final_dense": r.f32s(),
         "successes": r.seq(r.boolean),
         "missed": r.boolean(),
     }
@@ -404,13 +424,22 @@ def _dec_option(r, some):
     return some() if tag else None
 
 
+def _enc_space(w, s):
+    w.uint(s["obs_dim"])
+    w.uint(s["actions"])
+    w.u8(s["noop_action"])
+
+
+def _dec_space(r):
+    return {"obs_dim": r.uint(32), "actions": r.uint(16), "noop_action": r.u8()}
+
+
 def _enc_run_info(w, p):
     w.string(p["env"])
     w.uint(p["agents"])
     w.uint(p["copies"])
-    w.uint(p["obs_dim"])
-    w.uint(p["actions"])
-    w.u8(p["noop_action"])
+    w.uint(OBS_KINDS.index(p["obs_kind"]))
+    w.seq(p["spaces"], lambda s: _enc_space(w, s))
     w.uint(p["max_steps"])
     w.uint(p["train_steps"])
     _enc_option(w, p["comm"], w.string)
@@ -422,9 +451,8 @@ def _dec_run_info(r):
         "env": r.string(),
         "agents": r.uint(16),
         "copies": r.uint(32),
-        "obs_dim": r.uint(32),
-        "actions": r.uint(16),
-        "noop_action": r.u8(),
+        "obs_kind": r.variant(OBS_KINDS),
+        "spaces": r.seq(lambda: _dec_space(r)),
         "max_steps": r.uint(32),
         "train_steps": r.uint(),
         "comm": _dec_option(r, r.string),

@@ -143,7 +143,7 @@ impl Scripted {
         let expect = Expect {
             agents: Some(info.agents as usize),
             copies: Some(info.copies as usize),
-            obs_dim: Some(info.obs_dim as usize),
+            obs_dim: Some(info.spaces[0].obs_dim as usize),
             ..Default::default()
         };
         let errors: Arc<Mutex<Vec<String>>> = Arc::default();
@@ -175,7 +175,7 @@ impl Scripted {
         let seen: Arc<Mutex<Vec<Seen>>> = Arc::default();
         let stop = Arc::new(AtomicBool::new(false));
         let (p, sn, st) = (presence.clone(), seen.clone(), stop.clone());
-        let (copies, actions) = (info.copies as usize, info.actions);
+        let (copies, actions) = (info.copies as usize, info.spaces[0].actions);
         let thread = std::thread::spawn(move || {
             let mut rng = rand::rng();
             while !st.load(Ordering::Relaxed) {
@@ -328,8 +328,11 @@ fn scripted_agents_complete_episodes_and_stats_arrive() {
     assert_eq!(info.env, "closedrooms");
     assert_eq!((info.agents, info.copies), (2, COPIES as u32));
     assert_eq!(info.train_steps, STEPS * COPIES as u64);
-    assert_eq!(info.actions, 5, "ClosedRooms: stay, right, down, left, up");
-    assert!(info.obs_dim > 0 && info.noop_action < 5);
+    assert_eq!(
+        info.spaces[0].actions, 5,
+        "ClosedRooms: stay, right, down, left, up"
+    );
+    assert!(info.spaces[0].obs_dim > 0 && info.spaces[0].noop_action < 5);
 
     let episodes = env.bus.record(&keys.episodes());
     let counters = env.bus.record(&keys.env_counters());
@@ -666,7 +669,7 @@ fn garbage_on_the_act_topic_is_counted_and_the_server_keeps_stepping() {
     let server_expect = Expect {
         agents: Some(2),
         copies: Some(COPIES),
-        actions: Some(info.actions as usize),
+        actions: Some(info.spaces[0].actions as usize),
         ..Default::default()
     };
     let valid = |step: u64| Act {
@@ -699,7 +702,7 @@ fn garbage_on_the_act_topic_is_counted_and_the_server_keeps_stepping() {
         }), // batch too long
         encode(&Act {
             step,
-            actions: vec![1, 2, info.actions as u8, 0],
+            actions: vec![1, 2, info.spaces[0].actions as u8, 0],
         }), // action out of range
         encode(&Act {
             step,

@@ -21,8 +21,8 @@ use std::time::Duration;
 
 use e2e::*;
 use protocol::{
-    encode, AgentState, Centroids, Control, Episode, EpisodeStats, Latent, Msg, Obs, Phase,
-    RunInfo, Status, SILENCE,
+    encode, AgentState, Centroids, Control, Episode, EpisodeStats, Latent, Msg, Obs, ObsKind,
+    Phase, RunInfo, Space, Status, SILENCE,
 };
 
 fn golden_dir() -> PathBuf {
@@ -61,6 +61,8 @@ fn payloads() -> BTreeMap<&'static str, String> {
         dones: vec![false, true, true],
         truncated: vec![false, false, true],
         final_obs: vec![0, 0, 1, 0],
+        dense: Vec::new(),
+        final_dense: Vec::new(),
         successes: vec![false, true, false],
         missed: true,
     };
@@ -69,9 +71,17 @@ fn payloads() -> BTreeMap<&'static str, String> {
         missed: false,
         ..obs.clone()
     };
+    let dense_obs = Obs {
+        obs: Vec::new(),
+        final_obs: Vec::new(),
+        dense: vec![0.5, -1.25, 3.0, 0.0, 0.125, -0.0625],
+        final_dense: vec![2.5, -4.0],
+        ..obs.clone()
+    };
     let mut m = BTreeMap::new();
     m.insert("obs", hex(&encode(&obs)));
     m.insert("obs_eval", hex(&encode(&eval_obs)));
+    m.insert("obs_dense", hex(&encode(&dense_obs)));
     m.insert(
         "act",
         hex(&encode(&protocol::Act {
@@ -136,13 +146,44 @@ fn payloads() -> BTreeMap<&'static str, String> {
             env: "closedrooms".into(),
             agents: 2,
             copies: 16,
-            obs_dim: 825,
-            actions: 5,
-            noop_action: 0,
+            obs_kind: ObsKind::Cells,
+            spaces: vec![
+                Space {
+                    obs_dim: 825,
+                    actions: 5,
+                    noop_action: 0,
+                };
+                2
+            ],
             max_steps: 32,
             train_steps: 50_000,
             comm: Some(protocol::CommMode::ClusterSpherical),
             k: Some(8),
+        })),
+    );
+    m.insert(
+        "run_info_dense",
+        hex(&encode(&RunInfo {
+            env: "pettingzoo:mpe2:simple_speaker_listener_v4".into(),
+            agents: 2,
+            copies: 4,
+            obs_kind: ObsKind::Dense,
+            spaces: vec![
+                Space {
+                    obs_dim: 3,
+                    actions: 3,
+                    noop_action: 0,
+                },
+                Space {
+                    obs_dim: 11,
+                    actions: 5,
+                    noop_action: 0,
+                },
+            ],
+            max_steps: 25,
+            train_steps: 1_000_000,
+            comm: Some(protocol::CommMode::Cluster),
+            k: Some(4),
         })),
     );
     m.insert(
@@ -192,14 +233,14 @@ fn every_recorded_payload_decodes_and_encodes_back_to_the_same_bytes() {
             .map(|i| u8::from_str_radix(&hex[i..i + 2], 16).expect("hex digits"))
             .collect();
         let again = match name.as_str() {
-            "obs" | "obs_eval" => reencode::<Obs>(&bytes),
+            "obs" | "obs_eval" | "obs_dense" => reencode::<Obs>(&bytes),
             "act" => reencode::<protocol::Act>(&bytes),
             "msg_k8" | "msg_k16_silence" => reencode::<Msg>(&bytes),
             "latent" => reencode::<Latent>(&bytes),
             "centroids" => reencode::<Centroids>(&bytes),
             "status" => reencode::<Status>(&bytes),
             "episodes" => reencode::<EpisodeStats>(&bytes),
-            "run_info" => reencode::<RunInfo>(&bytes),
+            "run_info" | "run_info_dense" => reencode::<RunInfo>(&bytes),
             "control" => reencode::<Control>(&bytes),
             other => panic!("wire.json names an unknown payload `{other}`"),
         };

@@ -207,14 +207,14 @@ fn expects(info: &RunInfo) -> Expects {
         env: Expect {
             agents: Some(2),
             copies: Some(COPIES),
-            actions: Some(info.actions as usize),
+            actions: Some(info.spaces[0].actions as usize),
             ..Default::default()
         },
         agent: Expect {
             agents: Some(2),
             copies: Some(COPIES),
             k: Some(K),
-            obs_dim: Some(info.obs_dim as usize),
+            obs_dim: Some(info.spaces[0].obs_dim as usize),
             latent_dim: Some(HIDDEN),
             ..Default::default()
         },
@@ -342,7 +342,7 @@ fn hostile_shots(
 ) -> Vec<Shot> {
     let ex = expects(info);
     let b = COPIES;
-    let d = info.obs_dim as usize;
+    let d = info.spaces[0].obs_dim as usize;
     let run = keys.run();
     let mut s = Vec::new();
 
@@ -356,6 +356,8 @@ fn hostile_shots(
         successes: vec![false; b],
         truncated: vec![false; b],
         final_obs: Vec::new(),
+        dense: Vec::new(),
+        final_dense: Vec::new(),
         missed: false,
     };
     let act = Act {
@@ -434,7 +436,7 @@ fn hostile_shots(
                 item(
                     "action out of range",
                     f(
-                        [vec![0; b - 1], vec![info.actions as u8]].concat(),
+                        [vec![0; b - 1], vec![info.spaces[0].actions as u8]].concat(),
                         real_step,
                     ),
                 ),

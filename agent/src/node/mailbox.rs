@@ -117,6 +117,8 @@ pub(crate) mod tests {
             dones: vec![false],
             truncated: vec![false],
             final_obs: Vec::new(),
+            dense: Vec::new(),
+            final_dense: Vec::new(),
             successes: vec![false],
             missed: false,
         }

@@ -167,13 +167,20 @@ fn join(cfg: &NodeConfig, info: &RunInfo) -> Result<(Learner, Expect, serde_json
     }
     lc.check_run(&info.env, cfg.comm_origin, info.comm, info.k)
         .map_err(|e| Error::Join(format!("agent {me} of run {}: {e}", cfg.run)))?;
+    let space = info.space(me).ok_or_else(|| {
+        Error::Join(format!(
+            "run {} announces {} observation spaces for {n} agents",
+            cfg.run,
+            info.spaces.len()
+        ))
+    })?;
     let spec = LearnerSpec {
         agent: me,
         agents: n,
         copies: info.copies as usize,
-        obs_dim: info.obs_dim as usize,
-        actions: info.actions as usize,
-        noop: info.noop_action,
+        obs_dim: space.obs_dim as usize,
+        actions: space.actions as usize,
+        noop: space.noop_action,
         total_steps: info.train_steps,
         seed: cfg.seed.wrapping_mul(1000).wrapping_add(me as u64),
         may_lack_body: protocol::defaults::takes_open_teams(&info.env),
@@ -185,8 +192,8 @@ fn join(cfg: &NodeConfig, info: &RunInfo) -> Result<(Learner, Expect, serde_json
     }
     let config = serde_json::json!({
         "run": cfg.run, "id": me, "config": lc, "spec": spec, "info": {
-            "env": info.env, "agents": n, "copies": info.copies, "obs_dim": info.obs_dim,
-            "actions": info.actions, "train_steps": info.train_steps },
+            "env": info.env, "agents": n, "copies": info.copies, "obs_kind": info.obs_kind,
+            "obs_dim": spec.obs_dim, "actions": spec.actions, "train_steps": info.train_steps },
         "parameters": learner.parameter_count(),
     });
     runfiles::write_json_atomic(&cfg.run_dir.join("agent-config.json"), &config)?;
@@ -196,6 +203,7 @@ fn join(cfg: &NodeConfig, info: &RunInfo) -> Result<(Learner, Expect, serde_json
         k: Some(lc.k),
         msg_indices: Some(lc.base.msg_indices),
         obs_dim: Some(spec.obs_dim),
+        obs_kind: Some(info.obs_kind),
         latent_dim: Some(lc.base.hidden),
         ..Default::default()
     };

@@ -34,12 +34,13 @@ struct EpisodeTally {
 /// What the learner takes of `obs`; `cut`: its done flags end episodes that a take-over
 /// of the env server cut (see [`Observed::cut`]).
 fn observed(obs: &Obs, cut: bool) -> Observed<'_> {
+    let (frame, final_obs) = obs.frames();
     Observed {
-        frame: &obs.obs,
+        frame,
         rewards: &obs.rewards,
         dones: &obs.dones,
         truncated: &obs.truncated,
-        final_obs: &obs.final_obs,
+        final_obs,
         missed: obs.missed,
         cut,
     }

@@ -7,7 +7,8 @@ use std::time::{Duration, Instant};
 
 use clap::Parser;
 use protocol::{
-    decode, Act, AgentState, CommMode, Control, Expect, Msg, Obs, Phase, RunInfo, Status,
+    decode, Act, AgentState, CommMode, Control, Expect, Msg, Obs, ObsKind, Phase, RunInfo, Space,
+    Status,
 };
 
 use super::*;
@@ -91,9 +92,15 @@ fn start(mode: CommMode, flags: &[&str]) -> Agent {
             env: "closedrooms".into(),
             agents: 2,
             copies: 2,
-            obs_dim: 4,
-            actions: 5,
-            noop_action: 0,
+            obs_kind: ObsKind::Cells,
+            spaces: vec![
+                Space {
+                    obs_dim: 4,
+                    actions: 5,
+                    noop_action: 0,
+                };
+                2
+            ],
             max_steps: 10,
             train_steps: 10_000,
             comm: Some(mode),
@@ -152,6 +159,8 @@ fn obs(step: u64) -> Obs {
         dones: vec![false; 2],
         truncated: vec![false; 2],
         final_obs: Vec::new(),
+        dense: Vec::new(),
+        final_dense: Vec::new(),
         successes: vec![false; 2],
         missed: false,
     }
@@ -343,9 +352,15 @@ fn an_agent_outside_the_team_is_refused() {
             env: "closedrooms".into(),
             agents: 2,
             copies: 1,
-            obs_dim: 4,
-            actions: 5,
-            noop_action: 0,
+            obs_kind: ObsKind::Cells,
+            spaces: vec![
+                Space {
+                    obs_dim: 4,
+                    actions: 5,
+                    noop_action: 0,
+                };
+                2
+            ],
             max_steps: 10,
             train_steps: 100,
             comm: None,

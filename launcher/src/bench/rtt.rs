@@ -41,6 +41,8 @@ fn payload_sizes(agents: usize, copies: usize) -> Result<(usize, usize)> {
         successes: vec![false; copies],
         truncated: vec![false; copies],
         final_obs: Vec::new(),
+        dense: Vec::new(),
+        final_dense: Vec::new(),
         missed: false,
     };
     let act = Act {
