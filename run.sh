@@ -23,6 +23,13 @@ cmd=${1:-help}
 case "$cmd" in
     launcher|env-server|agent)
         cargo build --release --quiet --workspace --all-targets
+        # A PettingZoo environment is served by the Python host: its packages, once.
+        case " $* " in
+            *pettingzoo:*)
+                ensure_pyclient
+                export CLUSTERCOMM_HOST_PYTHON=${CLUSTERCOMM_HOST_PYTHON:-$CLUSTERCOMM_PYCLIENT_PYTHON}
+                ;;
+        esac
         exec "$CARGO_TARGET_DIR/release/$cmd" "$@"
         ;;
     build)

@@ -101,7 +101,7 @@ ensure_tensorboard() {
 
 # ensure_pyclient: eclipse-zenoh (the version of the Rust side) and PettingZoo from PyPI,
 # for the tests that seat a Python agent in a Rust team and run PettingZoo's API test over
-# the bus; exports CLUSTERCOMM_PYCLIENT_PYTHON. The clustercomm package itself is used
+# the bus, and for the PettingZoo host (`launcher up --env pettingzoo:...`); exports CLUSTERCOMM_PYCLIENT_PYTHON. The clustercomm package itself is used
 # from python/ (PYTHONPATH), not installed.
 ensure_pyclient() {
     local venv="$CLUSTERCOMM_CACHE/pyclient-zenoh-$ZENOH_PY_VERSION-pettingzoo-$PETTINGZOO_VERSION"

@@ -6,7 +6,8 @@ use crate::{Error, Result};
 /// Which environment, and its options.
 #[derive(clap::Args, Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EnvArgs {
-    /// Environment: bottleneck, closedrooms, redbluedoors or lbf.
+    /// Environment: bottleneck, closedrooms, redbluedoors or lbf; or, for the launcher,
+    /// pettingzoo:MODULE:FACTORY (any PettingZoo ParallelEnv, served by the Python host).
     #[arg(long, value_name = "NAME")]
     pub env: String,
     /// Number of agents (bottleneck: 2, 3 or 4; lbf: 2 to 16; the others: 2) [default: 2].
@@ -34,7 +35,22 @@ pub struct EnvArgs {
     #[arg(long)]
     #[serde(default)]
     pub random_starts: bool,
+    /// pettingzoo: keyword arguments of the factory, a JSON object.
+    #[arg(long, value_name = "JSON")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub env_kwargs: Option<String>,
+    /// pettingzoo: an episode is a success when an agent's final info[KEY] is true.
+    #[arg(long, value_name = "KEY")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub success_key: Option<String>,
+    /// pettingzoo: an episode is a success when the team's mean return reaches X.
+    #[arg(long, value_name = "X", allow_negative_numbers = true)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub success_return: Option<f64>,
 }
+
+/// The prefix of an environment served by the PettingZoo host.
+pub const PETTINGZOO: &str = "pettingzoo:";
 
 impl EnvArgs {
     /// Flags for `env` with every option at its default.
@@ -48,11 +64,35 @@ impl EnvArgs {
             lbf_size: None,
             lbf_food: None,
             random_starts: false,
+            env_kwargs: None,
+            success_key: None,
+            success_return: None,
         }
+    }
+
+    /// `MODULE:FACTORY` of a `pettingzoo:MODULE:FACTORY` environment; `None` for a
+    /// gridworld.
+    pub fn pettingzoo(&self) -> Option<&str> {
+        self.env.strip_prefix(PETTINGZOO)
     }
 
     /// The validated environment configuration.
     pub fn to_config(&self) -> Result<EnvConfig> {
+        if self.pettingzoo().is_some() {
+            return Err(Error::InvalidConfig(format!(
+                "--env {}: a PettingZoo environment is served by the Python host (`launcher up \
+                 --env {}` starts it), not by env-server",
+                self.env, self.env
+            )));
+        }
+        if self.env_kwargs.is_some() || self.success_key.is_some() || self.success_return.is_some()
+        {
+            return Err(Error::InvalidConfig(format!(
+                "--env-kwargs, --success-key and --success-return are for pettingzoo:MODULE:FACTORY \
+                 environments; {} takes none",
+                self.env
+            )));
+        }
         let name = EnvName::parse(&self.env)?;
         let mut cfg = EnvConfig::new(name, self.agents)?;
         cfg.view = self.view;

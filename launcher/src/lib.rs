@@ -14,6 +14,7 @@ pub mod experiment;
 pub mod faults;
 pub mod folder;
 pub mod paper;
+pub mod pettingzoo;
 pub mod progress;
 pub mod records;
 pub mod replay;

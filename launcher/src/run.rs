@@ -130,9 +130,17 @@ impl RunConfig {
     pub fn check(&self) -> Result<()> {
         check_bin(&self.bin_dir, "env-server")?;
         check_bin(&self.bin_dir, "agent")?;
-        let env_name = self.env.to_config()?.spec().name;
-        crate::settings::codebook_size(env_name.as_str(), &self.agent_args)?;
+        crate::settings::codebook_size(&self.env_name()?, &self.agent_args)?;
         Ok(())
+    }
+
+    /// The environment's name as the agents resolve their defaults by it: `closedrooms`,
+    /// …, or `pettingzoo:MODULE:FACTORY`.
+    pub fn env_name(&self) -> Result<String> {
+        Ok(match self.env.pettingzoo() {
+            Some(_) => self.env.env.clone(),
+            None => self.env.to_config()?.spec().name.as_str().to_owned(),
+        })
     }
 
     /// The paths of a configuration read from `folder`, resolved there.
@@ -225,6 +233,11 @@ struct Proc {
     args: Vec<String>,
     /// Stopped by a fault on purpose: its exit is not a failure.
     killed_on_purpose: bool,
+    /// Extra environment variables of the process.
+    vars: Vec<(String, std::ffi::OsString)>,
+    /// An env server that a new one can replace (`--take-over`); false for the
+    /// PettingZoo host, whose environments' state dies with it.
+    replaceable: bool,
 }
 
 impl Proc {
@@ -245,6 +258,8 @@ impl Proc {
             bin: bin.to_owned(),
             args: args.to_vec(),
             killed_on_purpose: false,
+            vars: Vec::new(),
+            replaceable: true,
         }
     }
 
@@ -272,6 +287,7 @@ impl Proc {
                 std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()),
             )
             .env("NO_COLOR", "1")
+            .envs(self.vars.iter().map(|(k, v)| (k, v)))
             .spawn()
             .with_context(|| format!("starting {} ({})", self.name, self.bin.display()))?;
         self.child = Some(child);
@@ -420,10 +436,18 @@ pub fn launch(
         tracing::info!(path = %p.display(), "removed a temporary file of an earlier writer");
     }
 
-    let mut env_args = vec!["serve".to_owned()];
-    let mut env = cfg.env.clone();
-    env.agents = Some(cfg.open_team.as_ref().map_or(cfg.agents, |o| o.start));
-    env_args.extend(env.to_args());
+    let pettingzoo = cfg.env.pettingzoo().is_some();
+    let (env_bin, mut env_args) = if pettingzoo {
+        let mut a = crate::pettingzoo::host_args("serve");
+        a.extend(crate::pettingzoo::env_flags(&cfg.env)?);
+        (crate::pettingzoo::python(), a)
+    } else {
+        let mut env = cfg.env.clone();
+        env.agents = Some(cfg.open_team.as_ref().map_or(cfg.agents, |o| o.start));
+        let mut a = vec!["serve".to_owned()];
+        a.extend(env.to_args());
+        (env_bin, a)
+    };
     if cfg.open_team.is_some() {
         env_args.extend(["--max-agents".to_owned(), cfg.agents.to_string()]);
     }
@@ -452,8 +476,7 @@ pub fn launch(
     );
     // The agents' communication mode and K, for the run information: an agent started
     // with others (by hand, on another host) refuses to join.
-    let env_name = cfg.env.to_config()?.spec().name;
-    let k = crate::settings::codebook_size(env_name.as_str(), &cfg.agent_args)?;
+    let k = crate::settings::codebook_size(&cfg.env_name()?, &cfg.agent_args)?;
     env_args.extend([
         "--comm".to_owned(),
         cfg.comm.to_string(),
@@ -471,12 +494,19 @@ pub fn launch(
         File::create(&log).with_context(|| format!("creating {}", log.display()))?;
     }
     let mut procs = Vec::new();
-    procs.push(Proc::spawn(
+    let mut env_proc = Proc::later(
         "env-server",
         &env_bin,
         &env_args,
         &logs.join("env-server.log"),
-    )?);
+    );
+    if pettingzoo {
+        env_proc.name = "pettingzoo host".into();
+        env_proc.vars = vec![("PYTHONPATH".into(), crate::pettingzoo::python_path())];
+        env_proc.replaceable = false;
+    }
+    env_proc.start()?;
+    procs.push(env_proc);
     for k in 0..cfg.agents {
         let mut a = vec![
             "--run".to_owned(),
@@ -784,6 +814,9 @@ fn replace_env(
     use std::os::unix::process::ExitStatusExt;
     let env_steps = progress.env_steps();
     let planned = p.killed_on_purpose;
+    if !p.replaceable {
+        return Ok(false);
+    }
     if !planned {
         if (env_steps == 0 && status.signal().is_none()) || flog.env_crashes >= MAX_ENV_CRASHES {
             return Ok(false);

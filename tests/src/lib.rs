@@ -761,3 +761,27 @@ impl Bus {
         })
     }
 }
+
+/// The Python of a venv with `eclipse-zenoh` and PettingZoo (`CLUSTERCOMM_PYCLIENT_PYTHON`,
+/// which `./run.sh test` installs and sets); without it the test named `what` says so on
+/// stderr and is skipped, unless `CC_E2E_REQUIRE_PYCLIENT=1` (as in CI) makes that a
+/// failure.
+pub fn pyclient_python(what: &str) -> Option<String> {
+    let py = std::env::var("CLUSTERCOMM_PYCLIENT_PYTHON").ok();
+    if py.is_none() {
+        assert!(
+            std::env::var_os("CC_E2E_REQUIRE_PYCLIENT").is_none_or(|v| v != "1"),
+            "CC_E2E_REQUIRE_PYCLIENT=1 but CLUSTERCOMM_PYCLIENT_PYTHON is not set (./run.sh test sets it)"
+        );
+        eprintln!(
+            "[e2e] SKIPPED {what}: CLUSTERCOMM_PYCLIENT_PYTHON is not set (./run.sh test \
+             installs eclipse-zenoh and sets it)"
+        );
+    }
+    py
+}
+
+/// The repository's root.
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}

@@ -13,24 +13,9 @@ use std::path::Path;
 
 use e2e::*;
 
-fn python() -> Option<String> {
-    let py = std::env::var("CLUSTERCOMM_PYCLIENT_PYTHON").ok();
-    if py.is_none() {
-        assert!(
-            std::env::var_os("CC_E2E_REQUIRE_PYCLIENT").is_none_or(|v| v != "1"),
-            "CC_E2E_REQUIRE_PYCLIENT=1 but CLUSTERCOMM_PYCLIENT_PYTHON is not set (./run.sh test sets it)"
-        );
-        eprintln!(
-            "[e2e] SKIPPED mixed-team test: CLUSTERCOMM_PYCLIENT_PYTHON is not set (./run.sh \
-             test installs eclipse-zenoh and sets it)"
-        );
-    }
-    py
-}
-
 #[test]
 fn a_rust_agent_and_a_python_agent_play_closedrooms_to_the_end() {
-    let Some(python) = python() else {
+    let Some(python) = pyclient_python("mixed-team test") else {
         return;
     };
     let _heavy = heavy_lock();
@@ -114,7 +99,7 @@ fn a_rust_agent_and_a_python_agent_play_closedrooms_to_the_end() {
 
 #[test]
 fn pettingzoo_s_api_test_passes_on_the_env_server_over_the_bus() {
-    let Some(python) = python() else {
+    let Some(python) = pyclient_python("mixed-team test") else {
         return;
     };
     let _heavy = heavy_lock();

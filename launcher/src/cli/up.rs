@@ -198,18 +198,83 @@ pub(super) fn run_id(dir: &std::path::Path) -> String {
     format!("{base}-{:08x}", rand::random::<u32>())
 }
 
+/// The environment and team of a new run.
+struct Team {
+    /// `closedrooms`, …, or `pettingzoo:MODULE:FACTORY`.
+    name: String,
+    /// Agents N (an open team's capacity).
+    agents: usize,
+}
+
+impl Team {
+    /// The team of `env` and the size it starts with; an open team's world is built for
+    /// its capacity. A PettingZoo environment is asked for its agents.
+    fn of(env: &env_server::cli::EnvArgs, max_agents: Option<usize>) -> Result<(Self, usize)> {
+        if env.pettingzoo().is_some() {
+            if max_agents.is_some() || env.agents.is_some() {
+                bail!(
+                    "--agents and --max-agents: a PettingZoo environment's team is its \
+                     possible_agents (set its size through --env-kwargs)"
+                );
+            }
+            let d = crate::pettingzoo::describe(env)?;
+            let n = d.agents.len();
+            return Ok((
+                Self {
+                    name: d.env,
+                    agents: n,
+                },
+                n,
+            ));
+        }
+        let (cfg, start) = env.team(max_agents)?;
+        let spec = cfg.spec();
+        Ok((
+            Self {
+                name: spec.name.as_str().to_owned(),
+                agents: spec.agents,
+            },
+            start,
+        ))
+    }
+
+    /// The name in a run folder's name: `pettingzoo:pkg.mod:make` as `pkg.mod`.
+    fn folder_name(&self) -> String {
+        match self.name.strip_prefix(env_server::cli::PETTINGZOO) {
+            Some(t) => t
+                .split(':')
+                .next()
+                .unwrap_or("pettingzoo")
+                .chars()
+                .map(|c| {
+                    if c.is_ascii_alphanumeric() || c == '.' {
+                        c
+                    } else {
+                        '-'
+                    }
+                })
+                .collect(),
+            None => self.name.clone(),
+        }
+    }
+}
+
 pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
     if let Some(dir) = a.resume.clone() {
         return resume(a, &dir, cancel);
     }
-    // An open team's world is built for its capacity.
-    let (env_cfg, start) = a.env.team(a.max_agents)?;
-    let spec = env_cfg.spec();
+    let (spec, start) = Team::of(&a.env, a.max_agents)?;
     if a.max_agents.is_none() && a.faults.changes_team() {
         bail!("--join and --leave change an open team; give --max-agents (the team's capacity, lbf only)");
     }
     let faults = a.faults.plan(spec.agents)?;
     faults.check_team(start, a.max_agents)?;
+    if a.env.pettingzoo().is_some() && faults.actions().iter().any(|x| x.agent.is_none()) {
+        bail!(
+            "--kill env/--restart env: a PettingZoo host keeps its environments' state in its \
+             own process, so no new host can take a run over; fault the agents instead"
+        );
+    }
     if let Some(k) = a.init_from {
         if k >= start {
             bail!("--init-from {k}: name an agent of the starting team (0..{start}), whose checkpoints exist when others join");
@@ -243,7 +308,7 @@ pub(super) fn up(a: UpArgs, cancel: &Arc<AtomicBool>) -> Result<()> {
         let t = chrono_like_now();
         PathBuf::from("runs").join(format!(
             "{}-{}a-{}-s{}-{t}",
-            spec.name.as_str(),
+            spec.folder_name(),
             spec.agents,
             a.comm,
             a.seed
