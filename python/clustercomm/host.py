@@ -321,6 +321,9 @@ class Host:
         }
         self.lock_steps = -(-a.train_steps // a.copies)
         self.interrupted = False
+        # Where the training lock-steps' time goes, seconds: waiting for the agents'
+        # actions, stepping the environments, encoding and publishing observations.
+        self.spent = {"wait": 0.0, "env": 0.0, "publish": 0.0}
 
     # The bus.
     def info(self):
@@ -542,6 +545,9 @@ class Host:
         while not self.interrupted:
             acts, missed, clean = self.collect(step, published)
             closed = time.monotonic()
+            training = phase == "Train"
+            if training:
+                self.spent["wait"] += closed - published
             if clean:
                 lat.append(int((closed - published) * 1e6))
             if phase == "Train" and step == self.lock_steps:
@@ -599,6 +605,9 @@ class Host:
                 dones.append(done)
                 truncs.append(trunc)
                 succs.append(success)
+            stepped = time.monotonic()
+            if training:
+                self.spent["env"] += stepped - closed
             if phase == "Train":
                 self.counters["env_steps"] += b
             else:
@@ -619,6 +628,8 @@ class Host:
                 break
             self.publish(step, phase, rewards, dones, truncs, finals, succs, missed)
             published = time.monotonic()
+            if training:
+                self.spent["publish"] += published - stepped
             if outbox and (published - last_sent >= 0.25 or len(outbox) + b > 4096):
                 self._flush(outbox, phase, step - 1)
                 last_sent = published
@@ -669,6 +680,7 @@ class Host:
             "peak_rss_kb": _peak_rss_kb(),
             "cpu_seconds": usage.ru_utime + usage.ru_stime,
             "build": {"commit": "unknown", "dirty": False},
+            "host_seconds": dict(self.spent),
         }
         if out:
             _write_json_atomic(os.path.join(out, "env-stats.json"), report)
