@@ -103,6 +103,20 @@ fn rust_agents_learn_to_whisper_through_the_python_host_and_only_with_messages()
         })
         .collect();
     assert_eq!(spaces, [(2, 1), (1, 2)]);
+
+    // `launcher eval` of the trained team starts the host again, evaluation only.
+    let root = repo_root();
+    let mut cmd = command(&binary("launcher", "CC_LAUNCHER_BIN"));
+    cmd.arg("eval")
+        .arg(&run)
+        .args(["--episodes", "100", "--json"])
+        .env("CLUSTERCOMM_HOST_PYTHON", &python)
+        .env("PYTHONPATH", root.join("python/examples"));
+    let mut eval = Child::spawn(cmd, scratch.path(), "eval");
+    eval.expect_success(RUN_TIMEOUT);
+    let e: serde_json::Value = serde_json::from_str(eval.stdout().lines().last().unwrap_or(""))
+        .unwrap_or_else(|err| panic!("eval --json: {err}: {}", eval.stdout()));
+    assert!(e["success_rate"].as_f64().unwrap_or(0.0) >= 0.95, "{e}");
 }
 
 #[test]
