@@ -2101,4 +2101,63 @@ mod tests {
         let mut plain = learner(0);
         assert!(plain.restore(&tensors, state).is_err());
     }
+
+    #[test]
+    fn a_hand_computed_rollout_gives_the_losses_of_the_real_update() {
+        // Two lock-steps of 3 copies, one epoch over one minibatch, no advantage
+        // normalisation: the update's first (and only) losses are then −mean(A) (the
+        // ratio is 1) and ½·mean(A²) (returns are A + V), with A the GAE computed here by
+        // hand from the rewards, the done flags and the learner's own values.
+        let (gamma, lambda) = (0.9, 0.8);
+        let cfg = AgentConfig {
+            comm: CommMode::None,
+            num_steps: Some(2),
+            num_minibatches: 1,
+            update_epochs: 1,
+            norm_adv: false,
+            gamma,
+            gae_lambda: lambda,
+            ..AgentConfig::default()
+        };
+        let mut l = learner_with(cfg, 0, 11);
+        let none = vec![0.0; 3 * l.msg_in()];
+        let frame = |t: u8| -> Vec<u8> { (0..12).map(|i| (i * 7 + t) % 2).collect() };
+        let rewards = [[1.0f32, 0.0, -1.0], [0.5, 2.0, 0.25]];
+        let dones = [[false, true, false], [false, false, true]];
+        plain_step(&mut l, &frame(0), &[0.0; 3], &[false; 3], false);
+        let v0 = l.values.clone();
+        plain_step(&mut l, &frame(1), &rewards[0], &dones[0], false);
+        let v1 = l.values.clone();
+        // The observation that fills the rollout: its values bootstrap the last step.
+        let f2 = frame(2);
+        l.observe(&seen(&f2, &rewards[1], &dones[1], false), &none, true);
+        assert!(l.will_update(true));
+        let (h, a) = (l.cfg.base.hidden, l.spec.actions);
+        let (mut z, mut p, mut v2) = (vec![0.0; 3 * h], vec![0.0; 3 * a], vec![0.0; 3]);
+        let frames = l.frames.clone();
+        l.fast.forward(&frames, &none, 3, &mut z, &mut p, &mut v2);
+        let mut adv = Vec::new();
+        for c in 0..3 {
+            let live = |d: bool| if d { 0.0 } else { 1.0 };
+            let d1 = rewards[1][c] as f64 + gamma * v2[c] as f64 * live(dones[1][c]) - v1[c] as f64;
+            let d0 = rewards[0][c] as f64 + gamma * v1[c] as f64 * live(dones[0][c]) - v0[c] as f64;
+            adv.push(d0 + gamma * lambda * live(dones[0][c]) * d1);
+            adv.push(d1);
+        }
+        let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len() as f64;
+        let obs = matrix(&frames, 3, l.obs_in, l.device);
+        let stats = l.update(&obs, None).unwrap();
+        let want_pg = -mean(&adv);
+        let want_v = 0.5 * mean(&adv.iter().map(|x| x * x).collect::<Vec<_>>());
+        assert!(
+            (stats.policy_loss - want_pg).abs() < 1e-5,
+            "policy loss {} vs −mean(A) {want_pg} (A = {adv:?})",
+            stats.policy_loss
+        );
+        assert!(
+            (stats.value_loss - want_v).abs() < 1e-4 * want_v.max(1.0),
+            "value loss {} vs ½·mean(A²) {want_v}",
+            stats.value_loss
+        );
+    }
 }
