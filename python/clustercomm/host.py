@@ -125,6 +125,7 @@ class Copy:
 
     def __init__(self, env, names, dims, seed):
         self.env, self.names, self.dims = env, names, dims
+        self.known = frozenset(names)
         self.first_seed = seed
         self.obs = None  # per agent: float32 vector
         self.returns = [0.0] * len(names)
@@ -139,8 +140,7 @@ class Copy:
                 f"agent {self.names[k]!r}: an observation of {v.shape[0]} values, its space "
                 f"has {self.dims[k]}"
             )
-        if not np.isfinite(v).all():
-            raise HostError(f"agent {self.names[k]!r}: a non-finite observation value")
+        # Finiteness is checked once per lock-step over every copy's frames (publish).
         return v
 
     def reset(self):
@@ -152,13 +152,13 @@ class Copy:
         self.length = 0
 
     def _check_agents(self, d, where):
-        extra = set(d) - set(self.names)
+        extra = d.keys() - self.known
         if extra:
             raise HostError(
                 f"{where} returned agents {sorted(map(str, extra))} that are not in "
                 f"possible_agents {self.names}"
             )
-        if where == "reset" and set(d) != set(self.names):
+        if where == "reset" and d.keys() != self.known:
             raise HostError(
                 f"reset returned observations of {sorted(map(str, d))}, possible_agents "
                 f"are {self.names}: every agent must be there at the start"
@@ -488,6 +488,8 @@ class Host:
         for k in range(self.n):
             frames = np.concatenate([c.obs[k] for c in self.copies])
             fin = [finals[c][k] for c in range(b) if truncated[c]]
+            if not np.isfinite(frames).all() or (fin and not np.isfinite(np.concatenate(fin)).all()):
+                raise HostError(f"agent {self.names[k]!r}: a non-finite observation value")
             p = {
                 "step": step,
                 "phase": phase,
