@@ -46,7 +46,7 @@ import traceback
 from . import wire
 from .keys import Keys
 
-# An agent's key names it: `<root>/<topic>/<k>` with k a canonical decimal.
+# The longest frame a run carries (the Rust protocol's MAX_OBS_DIM).
 _MAX_OBS_DIM = 4096
 
 
@@ -355,13 +355,15 @@ class Host:
         conf = zenoh.Config()
         if self.a.listen:
             conf.insert_json5("listen/endpoints", json.dumps([self.a.listen]))
-        for c in self.a.connect:
+        if self.a.connect:
             conf.insert_json5("connect/endpoints", json.dumps(self.a.connect))
-            break
         conf.insert_json5("scouting/multicast/enabled", "false")
         self.z = zenoh.open(conf)
         block = zenoh.CongestionControl.BLOCK
-        pub = lambda k: self.z.declare_publisher(k, congestion_control=block, express=True)  # noqa
+
+        def pub(key):
+            return self.z.declare_publisher(key, congestion_control=block, express=True)
+
         self.obs_pubs = [pub(self.keys.obs(k)) for k in range(self.n)]
         self.episodes_pub = pub(self.keys.episodes())
         self.counters_pub = pub(self.keys.env_counters())
