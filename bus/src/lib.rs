@@ -4,7 +4,7 @@
 //! `--mode`, `-e/--connect`, `-l/--listen`, `--multicast-scouting`), as in zenoh's own
 //! examples; [`open`] turns it into a session with this project's defaults (peer mode,
 //! multicast scouting off). [`publisher`] declares the lock-step publishers (congestion
-//! control `Block`, express), [`FaultLog`] counts bad payloads and logs them at a bounded
+//! control `Block`, express), [`BadPayloadLog`] counts bad payloads and logs them at a bounded
 //! rate. [`build_info`] is the git commit the binary was built from (baked in by this
 //! crate's build script). Only this crate and the binaries touch zenoh; the libraries
 //! that learn and simulate do not.
@@ -207,17 +207,19 @@ pub fn alive(session: &Session, key: String) -> Result<zenoh::liveliness::Liveli
         .map_err(Error::zenoh)
 }
 
-/// Counts faulty payloads and logs them at most once per `every` (the count of the
-/// suppressed ones goes with the next line), so that a flood cannot flood the log.
+/// Counts bad payloads (malformed, forged, out of range) and logs them at most once per
+/// `every` (the count of the suppressed ones goes with the next line), so that a flood
+/// cannot flood the log. (The launcher's `run::FaultLog` is another thing: the faults a
+/// run injected on purpose.)
 #[derive(Debug)]
-pub struct FaultLog {
+pub struct BadPayloadLog {
     what: &'static str,
     count: AtomicU64,
     every: Duration,
     state: Mutex<(Option<Instant>, u64)>,
 }
 
-impl FaultLog {
+impl BadPayloadLog {
     /// A counter for faults of kind `what`, logging at most once per `every`.
     pub fn new(what: &'static str, every: Duration) -> Self {
         Self {
@@ -273,7 +275,7 @@ pub fn subscribe<T, F>(
     session: &Session,
     key: String,
     expect: Expect,
-    faults: std::sync::Arc<FaultLog>,
+    faults: std::sync::Arc<BadPayloadLog>,
     handler: F,
 ) -> Result<Subscriber<()>>
 where
@@ -303,7 +305,7 @@ pub fn subscribe_agents<T, F>(
     keys: &Keys,
     agents: usize,
     expect: Expect,
-    faults: std::sync::Arc<FaultLog>,
+    faults: std::sync::Arc<BadPayloadLog>,
     handler: F,
 ) -> Result<Subscriber<()>>
 where
@@ -546,7 +548,7 @@ mod tests {
 
     #[test]
     fn fault_log_counts_everything_and_logs_rarely() {
-        let f = FaultLog::new("test", Duration::from_secs(3600));
+        let f = BadPayloadLog::new("test", Duration::from_secs(3600));
         for _ in 0..100 {
             f.record("k", &"bad");
         }

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use bus::zenoh::pubsub::{Publisher, Subscriber};
 use bus::zenoh::{Session, Wait};
-use bus::FaultLog;
+use bus::BadPayloadLog;
 use protocol::{encode, Act, Expect, Keys, Role, RunInfo, Status};
 
 use crate::server::{Event, ServerBus};
@@ -19,7 +19,7 @@ pub struct ZenohServerBus {
     episodes: Publisher<'static>,
     counters: Publisher<'static>,
     control: Publisher<'static>,
-    faults: Arc<FaultLog>,
+    faults: Arc<BadPayloadLog>,
 }
 
 /// The receive side, live while held: subscriptions, the run-info queryable and the env
@@ -46,7 +46,7 @@ impl ZenohServerBus {
             episodes: pubr(keys.episodes())?,
             counters: pubr(keys.env_counters())?,
             control: pubr(keys.control())?,
-            faults: Arc::new(FaultLog::new("env-server", Duration::from_secs(2))),
+            faults: Arc::new(BadPayloadLog::new("env-server", Duration::from_secs(2))),
         })
     }
 

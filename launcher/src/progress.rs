@@ -44,7 +44,7 @@ impl Progress {
         let mut subs = Vec::new();
         if let Some(s) = session {
             // The launcher only watches: a bad stats payload is dropped, counted here.
-            let faults = Arc::new(bus::FaultLog::new("launcher", Duration::from_secs(10)));
+            let faults = Arc::new(bus::BadPayloadLog::new("launcher", Duration::from_secs(10)));
             let sh = shared.clone();
             let episodes = bus::subscribe(
                 s,

@@ -1127,7 +1127,7 @@ fn hostile_traffic_on_every_key_is_counted_dropped_and_changes_nothing() {
             );
         }
     }
-    // Logged, at a bounded rate (FaultLog: a line per 2 s at most, plus the first).
+    // Logged, at a bounded rate (BadPayloadLog: a line per 2 s at most, plus the first).
     let procs: Vec<&Child> = std::iter::once(&a.env.child).chain(&a.agents).collect();
     for p in procs {
         let log = p.stderr();

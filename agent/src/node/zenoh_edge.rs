@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use bus::zenoh::pubsub::Publisher;
 use bus::zenoh::{Session, Wait};
-use bus::FaultLog;
+use bus::BadPayloadLog;
 use protocol::{decode, Centroids, Control, Expect, Keys, Latent, Msg, Obs, Role, RunInfo};
 
 use super::{AgentBus, Inlet, Topic};
@@ -24,7 +24,7 @@ pub struct ZenohAgentBus {
     centroids: Publisher<'static>,
     status: Publisher<'static>,
     train: Publisher<'static>,
-    faults: Arc<FaultLog>,
+    faults: Arc<BadPayloadLog>,
 }
 
 fn z(e: impl std::fmt::Display) -> Error {
@@ -45,7 +45,7 @@ impl ZenohAgentBus {
             centroids: pubr(keys.centroids(me))?,
             status: pubr(keys.status(me))?,
             train: pubr(keys.train_stats(me))?,
-            faults: Arc::new(FaultLog::new("agent", Duration::from_secs(2))),
+            faults: Arc::new(BadPayloadLog::new("agent", Duration::from_secs(2))),
             session,
             keys,
             me,

@@ -381,7 +381,10 @@ pub fn echo(a: &EchoArgs, cancel: &AtomicBool) -> Result<()> {
         .map_err(z)?;
     let done = Arc::new(AtomicBool::new(false));
     let d = done.clone();
-    let faults = Arc::new(bus::FaultLog::new("zenoh-echo", Duration::from_secs(2)));
+    let faults = Arc::new(bus::BadPayloadLog::new(
+        "zenoh-echo",
+        Duration::from_secs(2),
+    ));
     let _control = bus::subscribe(
         &session,
         keys.control(),
