@@ -14,8 +14,10 @@ fn an_agent_joins_a_running_team_and_another_leaves() {
     let run_s = run.display().to_string();
     let launcher = binary("launcher", "CC_LAUNCHER_BIN");
     let mut cmd = command(&launcher);
-    // 30k env steps of 8 copies: 3,750 lock-steps, episodes of 128; agent 2 joins at 8k,
-    // starting from agent 0's newest checkpoint, and agent 1 leaves at 18k.
+    // 40k env steps of 8 copies: 5,000 lock-steps, episodes of 128; agent 2 joins at 8k,
+    // starting from agent 0's newest checkpoint, and agent 1 leaves at 28k. The run takes
+    // a few seconds, and a joining process can take one to start under a loaded suite
+    // (libtorch loads): 20k env steps between the two keep their order.
     cmd.args([
         "up",
         "--env",
@@ -27,11 +29,11 @@ fn an_agent_joins_a_running_team_and_another_leaves() {
         "--join",
         "2@8k",
         "--leave",
-        "1@18k",
+        "1@28k",
         "--init-from",
         "0",
         "--steps",
-        "30k",
+        "40k",
         "--copies",
         "8",
         "--eval-episodes",
@@ -44,7 +46,7 @@ fn an_agent_joins_a_running_team_and_another_leaves() {
     ]);
     Child::spawn(cmd, scratch.path(), "up-open-team").expect_success(Duration::from_secs(600));
     let s = read_json(&run.join("summary.json"));
-    assert_eq!(json_u64(&s, "/env_steps"), 30_000);
+    assert_eq!(json_u64(&s, "/env_steps"), 40_000);
     assert_eq!(json_u64(&s, "/eval/episodes"), 16);
     let m = &s["membership"];
     assert_eq!(m["capacity"], 3, "{m}");
@@ -64,7 +66,7 @@ fn an_agent_joins_a_running_team_and_another_leaves() {
     assert_eq!((seen[0].0, seen[0].1), (2, true), "{m}");
     assert_eq!((seen[1].0, seen[1].1), (1, false), "{m}");
     assert!(
-        seen[0].2 >= 8_000 && seen[1].2 >= 18_000 && seen[1].2 < 30_000,
+        seen[0].2 >= 8_000 && seen[1].2 >= 28_000 && seen[1].2 < 40_000,
         "{m}"
     );
     for c in &changes {
