@@ -93,14 +93,7 @@ fn start(mode: CommMode, flags: &[&str]) -> Agent {
             agents: 2,
             copies: 2,
             obs_kind: ObsKind::Cells,
-            spaces: vec![
-                Space {
-                    obs_dim: 4,
-                    actions: 5,
-                    noop_action: 0,
-                };
-                2
-            ],
+            spaces: two_spaces(),
             max_steps: 10,
             train_steps: 10_000,
             comm: Some(mode),
@@ -353,14 +346,7 @@ fn an_agent_outside_the_team_is_refused() {
             agents: 2,
             copies: 1,
             obs_kind: ObsKind::Cells,
-            spaces: vec![
-                Space {
-                    obs_dim: 4,
-                    actions: 5,
-                    noop_action: 0,
-                };
-                2
-            ],
+            spaces: two_spaces(),
             max_steps: 10,
             train_steps: 100,
             comm: None,
@@ -420,4 +406,14 @@ fn a_returning_env_server_hears_the_step_and_its_cut_episodes_are_not_counted() 
     let col = header.iter().position(|h| *h == "charts/episodes").unwrap();
     let row: Vec<&str> = rows.lines().nth(1).unwrap().split(',').collect();
     assert_eq!(row[col], "1", "only the episode played to its end:\n{rows}");
+}
+
+/// The observation and action spaces of both agents of the test runs: 4 cells, 5 actions.
+fn two_spaces() -> Vec<Space> {
+    let one = Space {
+        obs_dim: 4,
+        actions: 5,
+        noop_action: 0,
+    };
+    vec![one; 2]
 }
